@@ -1,0 +1,45 @@
+"""Camera drivers behind one contract (:class:`~ringlocd.drivers.base.Camera`).
+
+:func:`camera_for_url` is the one factory: it picks the backend by URL scheme and imports it lazily,
+so the hardware stack (depthai, pyusb) is only imported when an ``oak://`` camera is asked for.
+"""
+
+from __future__ import annotations
+
+from ringlocd.drivers.base import Camera
+from ringlocd.drivers.urls import parse_source_url, typed_params
+
+from ringlocd.clock import Clock
+from ringlocd.errors import CameraUnavailable, ConfigError
+
+__all__ = ["SCHEMES", "Camera", "camera_for_url"]
+
+SCHEMES = ("sim", "replay", "oak")
+
+
+def camera_for_url(url: str, *, clock: Clock | None = None) -> Camera:
+    """Build (but do not open) the camera for ``url``.
+
+    ``sim://?seed=..&rings=..`` (see SimParams), ``replay:///abs/path/to/take[?pace=recorded|fast]``,
+    ``oak://[device-id]``. ``clock`` overrides the source's clock (tests pass a VirtualClock).
+    Raises ConfigError for an unknown scheme or a bad parameter.
+    """
+    source = parse_source_url(url)
+    if source.scheme == "sim":
+        from ringlocd.drivers.sim.camera import SimCamera
+        from ringlocd.drivers.sim.params import SimParams
+
+        return SimCamera(url, typed_params(source, SimParams), clock)
+    if source.scheme == "replay":
+        from ringlocd.drivers.replay import ReplayCamera, ReplayParams
+
+        return ReplayCamera(url, source.location, typed_params(source, ReplayParams), clock)
+    if source.scheme == "oak":
+        raise CameraUnavailable(
+            f"source {url!r}: the OAK-D Pro driver is not available in this build yet "
+            "(it lands with the real-camera issue); use sim:// or replay:// meanwhile"
+        )
+    raise ConfigError(
+        f"source {url!r}: unknown scheme {source.scheme!r}; expected one of "
+        f"{', '.join(s + '://' for s in SCHEMES)}"
+    )

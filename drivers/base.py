@@ -1,0 +1,183 @@
+"""The camera contract. Every backend (sim, replay, oak, the test fakes) implements this class.
+
+Contract
+--------
+Construction never touches hardware and never fails because a camera is absent; only ``open()``
+does, with :class:`~ringlocd.errors.CameraUnavailable`.
+
+``open()`` / ``close()``
+    Both idempotent: calling either twice is harmless. ``close()`` never raises. A camera is a
+    context manager: ``with open_camera(url) as cam:`` opens and closes it.
+``online``
+    True between a successful ``open()`` and ``close()`` (or a fault that took the device away).
+``intrinsics``
+    :class:`~ringlocd.frames.Intrinsics` of the gray grid: fx, fy, cx, cy, width, height and the
+    depth scale (depth units per metre). Valid once open; raises CameraUnavailable before.
+``capture_gray(mode)`` then ``capture_depth(mode)``
+    The two-step acquisition: a clean gray image (flood light on, projector off), then depth
+    (projector on). ``capture_oneshot(mode)`` is the simultaneous acquisition: one exposure with
+    the projector on, so the gray image shows the speckle dots. ``mode`` is a quality-mode name
+    from :mod:`ringlocd.modes` (or its row); an unknown name raises ConfigError.
+Frames
+    Gray is uint8 HxW, depth uint16 HxW with 0 = invalid, registered to the gray grid: same size,
+    same pixel mapping, so pixel (u, v) of both images sees the same ray. Each frame carries its
+    own CLOCK_REALTIME stamp in ns, the device time where the device has one, and a sequence
+    number that never goes backwards. Live cameras count every capture; replay re-emits the
+    take's frame index, which the gray and depth of one pair share.
+Errors
+    CameraUnavailable (not open, unplugged), CaptureTimeout (deadline passed), BadFrame (the
+    backend produced something that breaks this contract), EndOfStream (a take ran out),
+    BadRecording (a malformed take). A driver never returns garbage silently: every frame is
+    checked here, in the base class, before it reaches the caller.
+"""
+
+from __future__ import annotations
+
+import abc
+import logging
+from types import TracebackType
+
+import numpy as np
+
+from ringlocd.errors import BadFrame, CameraUnavailable
+from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
+from ringlocd.modes import QualityMode, get_mode
+
+log = logging.getLogger(__name__)
+
+
+class Camera(abc.ABC):
+    """Abstract camera. Subclasses implement the ``_``-prefixed hooks; callers use the rest."""
+
+    #: The URL scheme this backend serves (``sim``, ``replay``, ``oak``).
+    scheme: str = ""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self._online = False
+        self._last_seq: int | None = None
+
+    # --- lifecycle -----------------------------------------------------------------------------
+    def open(self) -> None:
+        """Open the device. Idempotent. Raises CameraUnavailable when it cannot be opened."""
+        if self._online:
+            return
+        self._open()
+        self._online = True
+        log.info("camera %s opened", self.url)
+
+    def close(self) -> None:
+        """Release the device. Idempotent and never raises."""
+        if not self._online:
+            return
+        self._online = False
+        try:
+            self._close()
+        except Exception:
+            log.exception("camera %s: error while closing", self.url)
+        log.info("camera %s closed", self.url)
+
+    @property
+    def online(self) -> bool:
+        """True while the camera is open and delivering frames."""
+        return self._online
+
+    def __enter__(self) -> Camera:
+        self.open()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    # --- facts -----------------------------------------------------------------------------------
+    @property
+    def intrinsics(self) -> Intrinsics:
+        """Intrinsics of the gray grid (and so of the registered depth)."""
+        self._require_online()
+        return self._intrinsics()
+
+    # --- acquisition -----------------------------------------------------------------------------
+    def capture_gray(self, mode: str | QualityMode) -> GrayFrame:
+        """Step one of the two-step acquisition: a gray image with the projector off."""
+        row = get_mode(mode)
+        self._require_online()
+        return self._check_gray(self._capture_gray(row))
+
+    def capture_depth(self, mode: str | QualityMode) -> DepthFrame:
+        """Step two: a depth map with the projector on, registered to the gray grid."""
+        row = get_mode(mode)
+        self._require_online()
+        return self._check_depth(self._capture_depth(row))
+
+    def capture_oneshot(self, mode: str | QualityMode) -> tuple[GrayFrame, DepthFrame]:
+        """Gray and depth from one exposure with the projector on (speckle on the gray)."""
+        row = get_mode(mode)
+        self._require_online()
+        gray, depth = self._capture_oneshot(row)
+        return self._check_gray(gray), self._check_depth(depth)
+
+    def acquire(self, mode: str | QualityMode) -> tuple[GrayFrame, DepthFrame]:
+        """One acquisition in ``mode``: gray then depth, or both at once for a oneshot mode."""
+        row = get_mode(mode)
+        if row.oneshot:
+            return self.capture_oneshot(row)
+        gray = self.capture_gray(row)
+        return gray, self.capture_depth(row)
+
+    # --- hooks for backends -----------------------------------------------------------------
+    @abc.abstractmethod
+    def _open(self) -> None: ...
+
+    @abc.abstractmethod
+    def _close(self) -> None: ...
+
+    @abc.abstractmethod
+    def _intrinsics(self) -> Intrinsics: ...
+
+    @abc.abstractmethod
+    def _capture_gray(self, mode: QualityMode) -> GrayFrame: ...
+
+    @abc.abstractmethod
+    def _capture_depth(self, mode: QualityMode) -> DepthFrame: ...
+
+    @abc.abstractmethod
+    def _capture_oneshot(self, mode: QualityMode) -> tuple[GrayFrame, DepthFrame]: ...
+
+    # --- the checks that keep garbage out ---------------------------------------------------
+    def _require_online(self) -> None:
+        if not self._online:
+            raise CameraUnavailable(f"camera {self.url} is not open")
+
+    def _check_image(self, what: str, image: object, dtype: type, seq: int) -> None:
+        shape = self._intrinsics().shape
+        if not isinstance(image, np.ndarray):
+            raise BadFrame(
+                f"{self.url}: {what} frame {seq} is {type(image).__name__}, not an array"
+            )
+        if image.dtype != dtype or image.shape != shape:
+            raise BadFrame(
+                f"{self.url}: {what} frame {seq} is {image.dtype} {image.shape}, "
+                f"expected {np.dtype(dtype)} {shape}"
+            )
+
+    def _check_seq(self, what: str, seq: int) -> None:
+        # Gray and depth of one two-step pair may share a seq (replay re-emits the take's index),
+        # so the sequence may repeat but must never go backwards.
+        if self._last_seq is not None and seq < self._last_seq:
+            raise BadFrame(f"{self.url}: {what} seq {seq} went backwards from {self._last_seq}")
+        self._last_seq = seq
+
+    def _check_gray(self, frame: GrayFrame) -> GrayFrame:
+        self._check_image("gray", frame.image, np.uint8, frame.seq)
+        self._check_seq("gray", frame.seq)
+        return frame
+
+    def _check_depth(self, frame: DepthFrame) -> DepthFrame:
+        self._check_image("depth", frame.depth, np.uint16, frame.seq)
+        self._check_seq("depth", frame.seq)
+        return frame

@@ -1,0 +1,117 @@
+"""``sim://``: the simulated speckle structured-light camera behind the camera contract."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from ringlocd.drivers.base import Camera
+from ringlocd.drivers.sim.params import SimParams
+from ringlocd.drivers.sim.render import INTRINSICS, Renderer
+from ringlocd.drivers.sim.scene import Scene, build_scene
+
+from ringlocd.clock import Clock, SystemClock, VirtualClock
+from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
+from ringlocd.modes import QualityMode
+
+
+class SimCamera(Camera):
+    """A deterministic simulated OAK-D Pro looking at rings on a breathing abdomen.
+
+    Each capture takes its mode's time on the injected clock (``gray_s`` for the gray step, the rest
+    for the depth step), so a daemon on ``sim://`` keeps the real schedule and tests on a
+    :class:`~ringlocd.clock.VirtualClock` run instantly. Frames carry the ground truth at their
+    own capture time.
+    """
+
+    scheme = "sim"
+
+    def __init__(self, url: str, params: SimParams, clock: Clock | None = None) -> None:
+        super().__init__(url)
+        self.params = params
+        if clock is None:
+            clock = VirtualClock() if params.clock == "virtual" else SystemClock()
+        self._clock = clock
+        self._scene: Scene | None = None
+        self._renderer: Renderer | None = None
+        self._seq = 0
+        self._t_open = 0.0
+
+    def _open(self) -> None:
+        if self._renderer is None:  # the scene is fixed for a seed: build it once per camera
+            self._scene = build_scene(self.params)
+            self._renderer = Renderer(self._scene, INTRINSICS)
+        self._t_open = self._clock.monotonic()
+
+    def _close(self) -> None:
+        pass  # nothing to release; the scene is kept so a reopened camera shows the same world
+
+    def _intrinsics(self) -> Intrinsics:
+        return INTRINSICS
+
+    @property
+    def scene(self) -> Scene:
+        """The scene being rendered (for tests and the bench)."""
+        self._require_online()
+        assert self._scene is not None
+        return self._scene
+
+    # --- captures --------------------------------------------------------------------------------
+    def _breathing_mm(self, t: float) -> float:
+        p = self.params
+        return p.breathing_mm * math.sin(2 * math.pi * p.breathing_hz * (t - self._t_open))
+
+    def _expose(self, step_s: float) -> tuple[float, int, int]:
+        """Wait out one acquisition step; return the breathing offset, the stamp and device time."""
+        start = self._clock.monotonic()
+        offset = self._breathing_mm(start + step_s / 2)  # the body as seen mid-step
+        self._clock.sleep(start + step_s - self._clock.monotonic())
+        device_ns = round((self._clock.monotonic() - self._t_open) * 1e9)
+        return offset, self._clock.now_ns(), device_ns
+
+    def _next_seq(self) -> int:
+        self._seq += 1
+        return self._seq
+
+    def _rng(self, seq: int, stream: int) -> np.random.Generator:
+        return np.random.default_rng([self.params.seed, seq, stream])
+
+    def _render(self, offset: float) -> tuple[Renderer, Scene, np.ndarray]:
+        assert self._renderer is not None and self._scene is not None
+        # Moving the body by +offset along its normal is moving the camera by -offset.
+        return self._renderer, self._scene, -offset * self._scene.body_normal
+
+    def _gray(self, mode: QualityMode, step_s: float) -> GrayFrame:
+        offset, stamp, dev = self._expose(step_s)
+        renderer, scene, origin = self._render(offset)
+        seq = self._next_seq()
+        image = renderer.gray(
+            renderer.hits(origin), origin, mode, self.params.lux, self._rng(seq, 1)
+        )
+        return GrayFrame(image, seq, stamp, mode.name, dev, scene.truth(offset))
+
+    def _depth(self, mode: QualityMode, step_s: float) -> DepthFrame:
+        offset, stamp, dev = self._expose(step_s)
+        renderer, scene, origin = self._render(offset)
+        seq = self._next_seq()
+        depth = renderer.depth(renderer.hits(origin), origin, mode, self._rng(seq, 2))
+        return DepthFrame(depth, seq, stamp, mode.name, dev, scene.truth(offset))
+
+    def _capture_gray(self, mode: QualityMode) -> GrayFrame:
+        return self._gray(mode, mode.gray_s)
+
+    def _capture_depth(self, mode: QualityMode) -> DepthFrame:
+        return self._depth(mode, mode.depth_s)
+
+    def _capture_oneshot(self, mode: QualityMode) -> tuple[GrayFrame, DepthFrame]:
+        offset, stamp, dev = self._expose(mode.acquisition_s)
+        renderer, scene, origin = self._render(offset)
+        hits = renderer.hits(origin)
+        seq = self._next_seq()
+        image = renderer.gray(hits, origin, mode, self.params.lux, self._rng(seq, 1))
+        depth = renderer.depth(hits, origin, mode, self._rng(seq, 2))
+        truth = scene.truth(offset)
+        return (
+            GrayFrame(image, seq, stamp, mode.name, dev, truth),
+            DepthFrame(depth, seq, stamp, mode.name, dev, truth),
+        )

@@ -1,0 +1,24 @@
+"""Parameters of ``sim://`` URLs, typed and range-checked (see drivers/urls.py)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class SimParams:
+    """Everything a ``sim://?key=value&...`` URL can set. Defaults give one ring at 400 mm."""
+
+    seed: int = field(default=0, metadata={"range": (0, 2**31 - 1)})
+    rings: int = field(default=1, metadata={"range": (0, 6)})
+    distance_mm: float = field(default=400.0, metadata={"range": (200.0, 1000.0)})
+    tilt_deg: float = field(default=0.0, metadata={"range": (0.0, 70.0)})
+    lux: float = field(default=300.0, metadata={"range": (0.0, 2000.0)})
+    surround: bool = True
+    distractors: int = field(default=0, metadata={"range": (0, 4)})
+    breathing_mm: float = field(default=0.0, metadata={"range": (0.0, 20.0)})
+    breathing_hz: float = field(default=0.25, metadata={"range": (0.05, 2.0)})
+    radius_mm: float = field(default=200.0, metadata={"range": (120.0, 400.0)})
+    # real: captures take their mode's acquisition time on the wall clock (like the device);
+    # virtual: stamps advance by the same times but nothing waits (records, benches, tests).
+    clock: str = field(default="real", metadata={"choices": ("real", "virtual")})

@@ -1,0 +1,298 @@
+"""Ray-cast rendering of the simulated OAK-D Pro: an 8-bit gray image and a uint16 mm depth map.
+
+Physics, in the order it is applied (issue 2, section 6):
+
+Gray
+    Lambertian shading of the IR flood light at the camera (irradiance ~ cos(i) / r^2) plus ambient
+    light proportional to lux. Edge pixels are supersampled 4x4, so a white rim covers a pixel
+    fractionally as it would on a real sensor (single rays would alias edges to whole pixels and
+    make sub-pixel edge localisation meaningless). In oneshot the projector's dot pattern, seen from
+    the projector's position, adds the paper's "snowflake" speckle. Optical blur is a Gaussian whose
+    sigma is smallest at the focus distance and grows with defocus |1/z - 1/z_focus| (the paper's
+    Figure 4). Shot noise follows the collected electrons (so short exposures are noisier), read
+    noise is added, and the result is rounded to 8 bits.
+Depth
+    Stereo depth noise sigma_z = z^2 / (f * B) * sigma_d (disparity noise sigma_d in pixels of the
+    matching grid), so it grows as z^2 and doubles at 400P. It is spatially correlated over about a
+    pixel, divided by sqrt(frames averaged), and the result is rounded to 1 mm. Pixels are invalid
+    where the right camera or the projector cannot see the point (stereo shadow), at occluding
+    edges, at grazing incidence, on most black matte material, and at random (1 %).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import open3d as o3d
+from ringlocd.drivers.sim.scene import ALBEDO, Scene
+
+from ringlocd.frames import Intrinsics
+from ringlocd.modes import QualityMode
+
+# --- the simulated device (one place for its physical constants) ------------------------------
+INTRINSICS = Intrinsics(width=1280, height=800, fx=880.0, fy=880.0, cx=639.5, cy=399.5)
+BASELINE_MM = 75.0  # OAK-D Pro stereo baseline; the right camera sits at +x
+PROJECTOR_X_MM = 37.5  # the dot projector sits between the two mono cameras
+DISPARITY_SIGMA_PX = 0.2  # sub-pixel matching noise of one stereo frame
+DEPTH_CORRELATION_PX = 1.0  # sigma of the Gaussian that correlates neighbouring depth errors
+DROPOUT = 0.01
+MATTE_VALID = 0.15  # fraction of black matte pixels the stereo matcher still fills
+MATTE_ALBEDO = 0.1  # below this albedo a surface counts as black matte for stereo
+GRAZING_COS = 0.26  # about 75 degrees incidence: no stereo match beyond
+EDGE_JUMP_MM = 1.5  # a 3x3 depth range above this is an occluding edge
+FLOOD_DN = 200.0  # white (albedo 1) facing the camera at 400 mm, at the reference exposure
+AMBIENT_DN_PER_LUX = 40.0 / 500.0
+SPECKLE_DN = 150.0  # peak of one projector dot on white at 400 mm
+REF_EXPOSURE_US = 8000.0  # exposure at which gain is 1
+ELECTRONS_PER_DN = 10.0  # at gain 1
+READ_NOISE_E = 6.0
+FOCUS_MM = 400.0
+BLUR_MIN_PX = 0.7
+DEFOCUS_PX_MM = 1200.0  # blur sigma grows by this times |1/z - 1/z_focus|
+_SUPERSAMPLE = 4
+
+
+def depth_sigma_mm(
+    z_mm: np.ndarray | float, mode: QualityMode, albedo: np.ndarray | float = 0.5
+) -> np.ndarray:
+    """The model's per-pixel depth noise sigma (before 1 mm rounding) for one mode."""
+    f_match = INTRINSICS.fx / mode.depth_scale_px
+    a = np.asarray(albedo, dtype=float)
+    dark = np.where(a < 0.3, np.sqrt(0.3 / np.maximum(a, 0.05)), 1.0)  # fewer photons, worse match
+    z = np.asarray(z_mm, dtype=float)
+    return z * z / (f_match * BASELINE_MM) * DISPARITY_SIGMA_PX * dark / np.sqrt(mode.depth_frames)
+
+
+def blur_sigma_px(z_mm: np.ndarray) -> np.ndarray:
+    """Optical blur sigma in pixels at distance z: smallest at focus (paper, Figure 4)."""
+    defocus = DEFOCUS_PX_MM * np.abs(1.0 / np.maximum(z_mm, 1.0) - 1.0 / FOCUS_MM)
+    return np.sqrt(BLUR_MIN_PX**2 + defocus**2)
+
+
+@dataclass(frozen=True)
+class Hits:
+    """Primary-ray results on the pixel grid."""
+
+    t: np.ndarray  # (H, W) ray length in mm, inf where nothing was hit
+    z: np.ndarray  # (H, W) depth along the optical axis, inf where nothing was hit
+    albedo: np.ndarray  # (H, W)
+    cos_i: np.ndarray  # (H, W) |n . d|
+    radiance_flood: np.ndarray  # (H, W) flood term before flood intensity, supersampled at edges
+    points: np.ndarray  # (H, W, 3) hit points in the camera frame
+
+
+class Renderer:
+    """Renders one :class:`Scene` for the simulated camera. Deterministic for given inputs."""
+
+    def __init__(self, scene: Scene, intrinsics: Intrinsics = INTRINSICS) -> None:
+        self.intr = intrinsics
+        self._rc = o3d.t.geometry.RaycastingScene()
+        albedo: list[float] = []
+        for mesh in scene.meshes:
+            t = o3d.t.geometry.TriangleMesh()
+            t.vertex.positions = o3d.core.Tensor.from_numpy(mesh.vertices.astype(np.float32))
+            t.triangle.indices = o3d.core.Tensor.from_numpy(mesh.triangles.astype(np.int32))
+            gid = self._rc.add_triangles(t)
+            assert gid == len(albedo)  # geometry ids are handed out in order
+            albedo.append(ALBEDO[mesh.material])
+        # One extra slot for misses (Open3D reports INVALID_ID, which we clip to it).
+        self._albedo = np.array([*albedo, 0.0])
+        h, w = intrinsics.shape
+        u, v = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
+        self._dirs = self._directions(u, v)
+        self._speckle = _speckle_pattern()
+        self._cache: tuple[tuple[float, float, float], Hits] | None = None
+
+    # --- rays ----------------------------------------------------------------------------------
+    def _directions(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        i = self.intr
+        d = np.stack([(u - i.cx) / i.fx, (v - i.cy) / i.fy, np.ones_like(u)], axis=-1)
+        return d / np.linalg.norm(d, axis=-1, keepdims=True)
+
+    def _cast(self, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, ...]:
+        flat = dirs.reshape(-1, 3)
+        rays = np.concatenate([np.broadcast_to(origin, flat.shape), flat], axis=1)
+        ans = self._rc.cast_rays(o3d.core.Tensor.from_numpy(rays.astype(np.float32)))
+        t = ans["t_hit"].numpy().astype(np.float64)
+        gid = ans["geometry_ids"].numpy().astype(np.int64)
+        gid = np.where(np.isfinite(t), gid, len(self._albedo) - 1)
+        normals = ans["primitive_normals"].numpy().astype(np.float64)
+        cos_i = np.abs(np.einsum("ij,ij->i", normals, flat))
+        shape = dirs.shape[:-1]
+        return t.reshape(shape), gid.reshape(shape), cos_i.reshape(shape)
+
+    def _flood(self, t: np.ndarray, albedo: np.ndarray, cos_i: np.ndarray) -> np.ndarray:
+        r = np.where(np.isfinite(t), t, 1e9)
+        return albedo * cos_i * (FOCUS_MM / r) ** 2
+
+    def hits(self, origin: np.ndarray) -> Hits:
+        """Cast the primary rays from ``origin`` (cached: two-step captures reuse one cast)."""
+        key = (float(origin[0]), float(origin[1]), float(origin[2]))
+        if self._cache is not None and self._cache[0] == key:
+            return self._cache[1]
+        t, gid, cos_i = self._cast(origin, self._dirs)
+        albedo = self._albedo[gid]
+        flood = self._flood(t, albedo, cos_i)
+        flood = self._supersample_edges(origin, gid, flood)
+        z = t * self._dirs[..., 2]
+        points = origin + self._dirs * np.where(np.isfinite(t), t, 0.0)[..., None]
+        hits = Hits(t, z, albedo, cos_i, flood, points)
+        self._cache = (key, hits)
+        return hits
+
+    def _supersample_edges(
+        self, origin: np.ndarray, gid: np.ndarray, flood: np.ndarray
+    ) -> np.ndarray:
+        """Replace the flood term of edge pixels by the mean of 4x4 sub-pixel rays."""
+        edge = np.zeros(gid.shape, dtype=bool)
+        for axis in (0, 1):
+            a = np.take(gid, range(1, gid.shape[axis]), axis=axis)
+            b = np.take(gid, range(gid.shape[axis] - 1), axis=axis)
+            fa = np.take(flood, range(1, gid.shape[axis]), axis=axis)
+            fb = np.take(flood, range(gid.shape[axis] - 1), axis=axis)
+            jump = (a != b) | (np.abs(fa - fb) > 0.08 * np.maximum(fa, fb) + 0.005)
+            lo = [slice(None)] * 2
+            hi = [slice(None)] * 2
+            lo[axis] = slice(0, -1)
+            hi[axis] = slice(1, None)
+            edge[tuple(lo)] |= jump
+            edge[tuple(hi)] |= jump
+        vs, us = np.nonzero(edge)
+        if len(vs) == 0:
+            return flood
+        offs = (np.arange(_SUPERSAMPLE) + 0.5) / _SUPERSAMPLE - 0.5
+        du, dv = np.meshgrid(offs, offs)
+        su = us[:, None] + du.ravel()[None, :]
+        sv = vs[:, None] + dv.ravel()[None, :]
+        dirs = self._directions(su, sv)
+        t, gid_s, cos_i = self._cast(origin, dirs)
+        sub = self._flood(t, self._albedo[gid_s], cos_i).mean(axis=1)
+        out = flood.copy()
+        out[vs, us] = sub
+        return out
+
+    # --- gray ----------------------------------------------------------------------------------
+    def gray(
+        self,
+        hits: Hits,
+        origin: np.ndarray,
+        mode: QualityMode,
+        lux: float,
+        rng: np.random.Generator,
+    ) -> np.ndarray:
+        """The 8-bit gray image for ``mode`` (projector on only in oneshot)."""
+        radiance = mode.flood * FLOOD_DN * hits.radiance_flood
+        radiance = radiance + hits.albedo * AMBIENT_DN_PER_LUX * lux
+        if mode.oneshot:
+            radiance = radiance + mode.projector * self._speckle_term(hits, origin)
+        radiance = self._blur(radiance, hits.z)
+        return _expose(radiance, mode.gray_exposure_us, rng)
+
+    def _speckle_term(self, hits: Hits, origin: np.ndarray) -> np.ndarray:
+        p = hits.points - (origin + np.array([PROJECTOR_X_MM, 0.0, 0.0]))
+        z = np.where(p[..., 2] > 1.0, p[..., 2], 1.0)
+        ph, pw = self._speckle.shape
+        f = INTRINSICS.fx
+        map_x = (f * p[..., 0] / z + pw / 2).astype(np.float32)
+        map_y = (f * p[..., 1] / z + ph / 2).astype(np.float32)
+        dots = cv2.remap(self._speckle, map_x, map_y, cv2.INTER_LINEAR, borderValue=0.0)
+        r = np.linalg.norm(p, axis=-1)
+        return SPECKLE_DN * dots * hits.albedo * hits.cos_i * (FOCUS_MM / np.maximum(r, 1.0)) ** 2
+
+    def _blur(self, radiance: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Depth-dependent Gaussian blur: a few blur levels, interpolated per pixel by its depth."""
+        finite = np.isfinite(z)
+        zf = np.where(finite, z, np.median(z[finite]) if finite.any() else FOCUS_MM)
+        sigma = blur_sigma_px(zf)
+        lo, hi = float(sigma.min()), float(sigma.max())
+        img = radiance.astype(np.float32)
+        if hi - lo < 0.05:
+            return cv2.GaussianBlur(img, (0, 0), (lo + hi) / 2).astype(np.float64)
+        levels = np.linspace(lo, hi, 6)
+        stack = np.stack([cv2.GaussianBlur(img, (0, 0), s) for s in levels])
+        pos = (sigma - lo) / (levels[1] - levels[0])
+        i0 = np.clip(np.floor(pos).astype(int), 0, len(levels) - 2)
+        frac = pos - i0
+        rows, cols = np.indices(sigma.shape)
+        return (1 - frac) * stack[i0, rows, cols] + frac * stack[i0 + 1, rows, cols]
+
+    # --- depth ---------------------------------------------------------------------------------
+    def depth(
+        self, hits: Hits, origin: np.ndarray, mode: QualityMode, rng: np.random.Generator
+    ) -> np.ndarray:
+        """The uint16 depth map in mm (0 = invalid) for ``mode``, registered to the gray grid."""
+        z = hits.z
+        valid = np.isfinite(z) & (hits.cos_i >= GRAZING_COS)
+        valid &= self._visible_from(hits, origin + np.array([BASELINE_MM, 0.0, 0.0]))
+        valid &= self._visible_from(hits, origin + np.array([PROJECTOR_X_MM, 0.0, 0.0]))
+        valid &= ~_occluding_edges(z, valid)
+        matte = hits.albedo < MATTE_ALBEDO
+        valid &= ~matte | (rng.random(z.shape) < MATTE_VALID * mode.projector)
+        valid &= rng.random(z.shape) >= DROPOUT
+        s = mode.depth_scale_px
+        if s > 1:  # 400P: match on the binned grid, then upsample to the gray grid
+            z, valid = _bin(z, valid, s)
+        albedo = hits.albedo[::s, ::s]
+        sigma = depth_sigma_mm(np.where(valid, z, 0.0), mode, albedo)
+        noisy = np.where(valid, z, 0.0) + sigma * _correlated_noise(z.shape, rng)
+        mm = np.where(valid, np.rint(noisy), 0.0)
+        out = np.clip(mm, 0, 65535).astype(np.uint16)
+        if s > 1:
+            out = np.repeat(np.repeat(out, s, axis=0), s, axis=1)
+        return out
+
+    def _visible_from(self, hits: Hits, eye: np.ndarray) -> np.ndarray:
+        """True where the straight line from the hit point to ``eye`` is free."""
+        pts = hits.points.reshape(-1, 3)
+        to_eye = eye - pts
+        to_eye /= np.maximum(np.linalg.norm(to_eye, axis=1, keepdims=True), 1e-9)
+        start = pts + 0.02 * to_eye  # step off the surface so it does not occlude itself
+        rays = np.concatenate([start, to_eye], axis=1).astype(np.float32)
+        blocked = (
+            self._rc.test_occlusions(o3d.core.Tensor.from_numpy(rays)).numpy().reshape(hits.z.shape)
+        )
+        return ~blocked
+
+
+def _occluding_edges(z: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    far = np.where(valid, z, 0.0).astype(np.float32)
+    near = np.where(valid, z, 1e6).astype(np.float32)
+    k = np.ones((3, 3), np.uint8)
+    return (cv2.dilate(far, k) - cv2.erode(near, k)) > EDGE_JUMP_MM
+
+
+def _bin(z: np.ndarray, valid: np.ndarray, s: int) -> tuple[np.ndarray, np.ndarray]:
+    h, w = z.shape
+    zb = np.where(valid, z, 0.0).reshape(h // s, s, w // s, s)
+    vb = valid.reshape(h // s, s, w // s, s)
+    return zb.mean(axis=(1, 3)), np.asarray(vb.all(axis=(1, 3)))
+
+
+def _correlated_noise(shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
+    """Unit-variance Gaussian noise correlated over about DEPTH_CORRELATION_PX."""
+    white = rng.standard_normal(shape).astype(np.float32)
+    k = cv2.getGaussianKernel(7, DEPTH_CORRELATION_PX)
+    field = cv2.sepFilter2D(white, -1, k, k, borderType=cv2.BORDER_REFLECT)
+    # A separable kernel shrinks white noise's std by sum(k^2) (the 2-D kernel's L2 norm).
+    return field.astype(np.float64) / float(np.sum(k**2))
+
+
+def _expose(radiance_dn: np.ndarray, exposure_us: float, rng: np.random.Generator) -> np.ndarray:
+    """Electrons with shot and read noise, gain back to the reference brightness, 8-bit."""
+    electrons = np.maximum(radiance_dn, 0.0) * ELECTRONS_PER_DN * (exposure_us / REF_EXPOSURE_US)
+    noisy = electrons + rng.standard_normal(electrons.shape) * np.sqrt(electrons + READ_NOISE_E**2)
+    dn = noisy / ELECTRONS_PER_DN * (REF_EXPOSURE_US / exposure_us)
+    return np.clip(np.rint(dn), 0, 255).astype(np.uint8)
+
+
+def _speckle_pattern(seed: int = 7) -> np.ndarray:
+    """The projector's fixed dot pattern (one per device): sparse dots about 2 px across."""
+    rng = np.random.default_rng(seed)
+    h, w = 1100, 1500
+    impulses = np.zeros((h, w), np.float32)
+    n = h * w // 16
+    impulses[rng.integers(0, h, n), rng.integers(0, w, n)] = 1.0
+    dots = cv2.GaussianBlur(impulses, (0, 0), 0.7)
+    return np.asarray(dots / dots.max(), dtype=np.float32)

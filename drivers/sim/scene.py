@@ -1,0 +1,290 @@
+"""The simulated scene: a soft curved abdomen on a CT bed, ring markers and look-alikes.
+
+Pure geometry (numpy only). Every object is a closed triangle mesh in the camera optical frame
+(mm, x right, y down, z forward), tagged with a material the renderer shades.
+
+The abdomen is a cylinder of radius ``radius_mm`` (axis along the image's vertical, head to foot)
+with a few gentle Gaussian bumps, rotated by ``tilt_deg`` about the camera's x axis around the
+point ``distance_mm`` straight ahead. A rigid ring cannot follow the skin's curvature, so the skin
+is pressed flat under each object: inside the object's footprint the height field is exactly the
+tangent plane at the object's centre, blending back to the natural surface a few mm outside. That
+makes the ground truth exact: the entry point is on that plane, the hole floor is that plane.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from ringlocd.drivers.sim.params import SimParams
+
+from ringlocd import geometry as g
+from ringlocd.frames import DistractorTruth, MarkerTruth, Truth
+
+# Near-infrared reflectance (the OAK-D Pro monos see the 850 nm flood and ambient light).
+ALBEDO = {
+    "skin": 0.50,
+    "bed": 0.30,
+    "ceramic": 0.90,
+    "matte_black": 0.04,
+    "sticker": 0.85,
+    "foam": 0.80,
+    "snap": 0.35,
+}
+
+_SEGMENTS = 256  # chord error on the 12 mm rim: 12 * (1 - cos(pi / 256)) < 0.001 mm
+_BODY_STEP_MM = 1.5
+_BED_DEPTH_MM = 260.0  # bed surface behind the skin apex, along the body axis
+_BLEND_MM = 5.0  # skin returns to its natural shape over this distance outside a footprint
+# Candidate object centres on the skin (body-frame x, y in mm); ring 0 takes the first.
+_SLOTS = (
+    (0, 0), (65, 0), (-65, 0), (0, 60), (0, -60), (65, 60),
+    (-65, -60), (65, -60), (-65, 60), (0, 120), (0, -120),
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Mesh:
+    """A closed triangle mesh with one material."""
+
+    material: str
+    vertices: np.ndarray  # (n, 3) float64, camera frame, mm
+    triangles: np.ndarray  # (m, 3) int32
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where an object sits: centre of its skin-side face, its axis toward the camera, a basis."""
+
+    kind: str  # ring, sticker, electrode
+    centre: np.ndarray  # (3,)
+    axis: np.ndarray  # (3,) unit, from the skin toward the camera
+    e1: np.ndarray  # (3,) unit, in the skin plane
+    e2: np.ndarray  # (3,) unit, in the skin plane
+
+
+@dataclass(frozen=True)
+class Scene:
+    """Meshes to render, the objects placed on the skin, and the breathing direction."""
+
+    meshes: tuple[Mesh, ...]
+    placements: tuple[Placement, ...]
+    body_normal: np.ndarray  # unit, toward the camera: the body moves along it when breathing
+
+    def truth(self, offset_mm: float = 0.0) -> Truth:
+        """Ground truth with the body moved ``offset_mm`` along ``body_normal`` (breathing)."""
+        shift = offset_mm * self.body_normal
+        markers = []
+        distractors = []
+        for p in self.placements:
+            centre = tuple(float(c) for c in p.centre + shift)
+            axis = tuple(float(c) for c in p.axis)
+            if p.kind == "ring":
+                markers.append(MarkerTruth(entry_point_mm=centre, normal=axis))  # type: ignore[arg-type]
+            else:
+                distractors.append(DistractorTruth(p.kind, centre, axis))  # type: ignore[arg-type]
+        return Truth(markers=tuple(markers), distractors=tuple(distractors))
+
+
+def _rot_x(deg: float) -> np.ndarray:
+    a = np.deg2rad(deg)
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+class _Skin:
+    """The body surface as a height field h(x, y) in the body frame (z away from the camera)."""
+
+    def __init__(self, radius: float, rng: np.random.Generator) -> None:
+        self.radius = radius
+        n = 6
+        self.bump_xy = rng.uniform([-150, -250], [150, 250], size=(n, 2))
+        self.bump_sigma = rng.uniform(30, 70, size=n)
+        self.bump_amp = rng.uniform(-3.0, 3.0, size=n)
+        self.flats: list[tuple[np.ndarray, np.ndarray, float]] = []  # (point, normal, radius)
+
+    def natural(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        r = self.radius
+        h = r - np.sqrt(np.maximum(r * r - x * x, 1e-6))
+        for (bx, by), s, a in zip(self.bump_xy, self.bump_sigma, self.bump_amp, strict=True):
+            h = h + a * np.exp(-((x - bx) ** 2 + (y - by) ** 2) / (2 * s * s))
+        return h
+
+    def natural_normal(self, x: float, y: float) -> np.ndarray:
+        """Unit normal toward the camera (-z side) of the natural skin, by central differences."""
+        e = 1e-3
+        hx = self.natural(np.array(x + e), np.array(y)) - self.natural(np.array(x - e), np.array(y))
+        hy = self.natural(np.array(x), np.array(y + e)) - self.natural(np.array(x), np.array(y - e))
+        n = np.array([float(hx) / (2 * e), float(hy) / (2 * e), -1.0])
+        return n / np.linalg.norm(n)
+
+    def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """The skin with every footprint pressed flat onto its tangent plane."""
+        h = self.natural(x, y)
+        for p, n, rad in self.flats:
+            plane = p[2] - (n[0] * (x - p[0]) + n[1] * (y - p[1])) / n[2]
+            d = np.hypot(x - p[0], y - p[1])
+            t = np.clip((d - rad) / _BLEND_MM, 0.0, 1.0)
+            w = 1.0 - t * t * (3 - 2 * t)  # smoothstep: 1 inside the footprint, 0 past the blend
+            h = w * plane + (1 - w) * h
+        return h
+
+
+def _grid_mesh(xs: np.ndarray, ys: np.ndarray, zs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices and triangles of a height field sampled on the grid xs x ys."""
+    gx, gy = np.meshgrid(xs, ys)
+    verts = np.stack([gx, gy, zs], axis=-1).reshape(-1, 3)
+    ny, nx = gx.shape
+    idx = np.arange(ny * nx).reshape(ny, nx)
+    a, b = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel()
+    c, d = idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    tris = np.concatenate([np.stack([a, c, b], 1), np.stack([b, c, d], 1)])
+    return verts, tris.astype(np.int32)
+
+
+def annulus_solid(r_in: float, r_out: float, w0: float, w1: float) -> tuple[np.ndarray, np.ndarray]:
+    """A closed annulus (or disc when r_in == 0) between heights w0 and w1, in local (u, v, w)."""
+    ang = np.linspace(0.0, 2 * np.pi, _SEGMENTS, endpoint=False)
+    ring = np.stack([np.cos(ang), np.sin(ang)], 1)
+    n = _SEGMENTS
+    rows = [r_out * ring]
+    if r_in > 0:
+        rows.append(r_in * ring)
+    rims = []
+    for w in (w0, w1):
+        for pts in rows:
+            rims.append(np.column_stack([pts, np.full(n, w)]))
+    verts = np.concatenate(rims)
+    nxt = (np.arange(n) + 1) % n
+    cur = np.arange(n)
+    tris = []
+
+    def band(i0: int, i1: int, flip: bool) -> None:
+        a, b, c, d = i0 * n + cur, i0 * n + nxt, i1 * n + cur, i1 * n + nxt
+        t = np.concatenate([np.stack([a, b, c], 1), np.stack([b, d, c], 1)])
+        tris.append(t[:, ::-1] if flip else t)
+
+    if r_in > 0:  # rims: 0 outer@w0, 1 inner@w0, 2 outer@w1, 3 inner@w1
+        band(0, 2, False)  # outer wall
+        band(1, 3, True)  # inner wall
+        band(2, 3, False)  # top face
+        band(0, 1, True)  # bottom face
+    else:  # rims: 0 outer@w0, 1 outer@w1; caps are fans around two centre vertices
+        band(0, 1, False)
+        centres = np.array([[0.0, 0.0, w0], [0.0, 0.0, w1]])
+        c0, c1 = len(verts), len(verts) + 1
+        verts = np.concatenate([verts, centres])
+        tris.append(np.stack([np.full(n, c1), n + cur, n + nxt], 1))
+        tris.append(np.stack([np.full(n, c0), nxt, cur], 1))
+    return verts, np.concatenate(tris).astype(np.int32)
+
+
+def _place(p: Placement, local: tuple[np.ndarray, np.ndarray], material: str) -> Mesh:
+    v, t = local
+    world = p.centre + v[:, :1] * p.e1 + v[:, 1:2] * p.e2 + v[:, 2:3] * p.axis
+    return Mesh(material, world, t)
+
+
+def _object_meshes(p: Placement, surround: bool) -> list[Mesh]:
+    if p.kind == "ring":
+        meshes = [
+            _place(
+                p,
+                annulus_solid(g.RING.hole_radius_mm, g.RING.outer_radius_mm, 0.0, g.RING.height_mm),
+                "ceramic",
+            )
+        ]
+        if surround:
+            meshes.append(
+                _place(
+                    p,
+                    annulus_solid(
+                        g.RING.outer_radius_mm + 0.05,
+                        g.SURROUND_OUTER_RADIUS_MM,
+                        0.0,
+                        g.SURROUND_THICKNESS_MM,
+                    ),
+                    "matte_black",
+                )
+            )
+        return meshes
+    if p.kind == "sticker":
+        return [
+            _place(
+                p,
+                annulus_solid(
+                    g.STICKER_HOLE_RADIUS_MM, g.STICKER_OUTER_RADIUS_MM, 0.0, g.STICKER_THICKNESS_MM
+                ),
+                "sticker",
+            )
+        ]
+    foam = annulus_solid(0.0, g.ELECTRODE_RADIUS_MM, 0.0, g.ELECTRODE_THICKNESS_MM)
+    snap = annulus_solid(
+        0.0,
+        g.ELECTRODE_SNAP_RADIUS_MM,
+        g.ELECTRODE_THICKNESS_MM - 0.01,
+        g.ELECTRODE_THICKNESS_MM + g.ELECTRODE_SNAP_HEIGHT_MM,
+    )
+    return [_place(p, foam, "foam"), _place(p, snap, "snap")]
+
+
+def _footprint(kind: str, surround: bool) -> float:
+    if kind == "ring":
+        return g.SURROUND_OUTER_RADIUS_MM if surround else g.RING.outer_radius_mm
+    if kind == "sticker":
+        return g.STICKER_OUTER_RADIUS_MM
+    return g.ELECTRODE_RADIUS_MM
+
+
+def build_scene(params: SimParams) -> Scene:
+    """Build the deterministic scene for ``params`` (the same seed gives the same scene)."""
+    rng = np.random.default_rng([params.seed, 1])
+    skin = _Skin(params.radius_mm, rng)
+    rot = _rot_x(params.tilt_deg)
+    apex = np.array([0.0, 0.0, params.distance_mm])
+
+    kinds = ["ring"] * params.rings
+    kinds += ["sticker" if i % 2 == 0 else "electrode" for i in range(params.distractors)]
+    jitter = rng.uniform(-5.0, 5.0, size=(len(_SLOTS), 2))
+    spin = rng.uniform(0.0, 2 * np.pi, size=len(_SLOTS))
+    body_items = []
+    for i, kind in enumerate(kinds):
+        x, y = np.array(_SLOTS[i], dtype=float) + (jitter[i] if i else 0.0)
+        z = float(skin.natural(np.array(x), np.array(y)))
+        n = skin.natural_normal(x, y)
+        skin.flats.append((np.array([x, y, z]), n, _footprint(kind, params.surround) + 0.5))
+        body_items.append((kind, np.array([x, y, z]), n, spin[i]))
+
+    def to_cam(p: np.ndarray) -> np.ndarray:
+        return p @ rot.T + apex
+
+    placements = []
+    for kind, at, n, phi in body_items:
+        axis = rot @ n
+        ref = np.array([1.0, 0.0, 0.0])
+        e1 = ref - axis * (ref @ axis)
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(axis, e1)
+        c, s = np.cos(phi), np.sin(phi)  # spin each object so no edge lines up with the pixel grid
+        e1, e2 = c * e1 + s * e2, -s * e1 + c * e2
+        placements.append(Placement(kind, to_cam(at), axis, e1, e2))
+
+    r = params.radius_mm
+    xs = np.arange(-0.9 * r, 0.9 * r + 1e-9, _BODY_STEP_MM)
+    ys = np.arange(-400.0, 400.0 + 1e-9, _BODY_STEP_MM)
+    gx, gy = np.meshgrid(xs, ys)
+    bv, bt = _grid_mesh(xs, ys, skin.height(gx, gy))
+    meshes = [Mesh("skin", to_cam(bv), bt)]
+    bed = np.array(
+        [
+            [-3000, -3000, _BED_DEPTH_MM],
+            [3000, -3000, _BED_DEPTH_MM],
+            [-3000, 3000, _BED_DEPTH_MM],
+            [3000, 3000, _BED_DEPTH_MM],
+        ],
+        dtype=float,
+    )
+    meshes.append(Mesh("bed", to_cam(bed), np.array([[0, 2, 1], [1, 2, 3]], dtype=np.int32)))
+    for p in placements:
+        meshes.extend(_object_meshes(p, params.surround))
+    return Scene(tuple(meshes), tuple(placements), rot @ np.array([0.0, 0.0, -1.0]))

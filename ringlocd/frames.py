@@ -1,0 +1,95 @@
+"""Plain data that crosses the driver/core boundary: intrinsics, frames and ground truth.
+
+Conventions (also in the README): the camera optical frame, millimetres, x right, y down,
+z forward. Pixel (u, v) = (column, row), with pixel centres on integer coordinates, so a point
+(x, y, z) projects to u = fx * x / z + cx, v = fy * y / z + cy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    """Pinhole intrinsics of the gray grid, which the depth map is registered to.
+
+    ``depth_scale`` is depth units per metre, as in Open3D: 1000.0 means the uint16 depth is mm.
+    """
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    depth_scale: float = 1000.0
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """The 3x3 camera matrix K."""
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """The (rows, columns) of every image on this grid."""
+        return (self.height, self.width)
+
+    def mm_per_unit(self) -> float:
+        """Millimetres per depth unit (1.0 when ``depth_scale`` is 1000)."""
+        return 1000.0 / self.depth_scale
+
+
+@dataclass(frozen=True)
+class MarkerTruth:
+    """Ground truth for one ring, from the simulator: where the needle enters, and the ring axis."""
+
+    entry_point_mm: tuple[float, float, float]
+    normal: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class DistractorTruth:
+    """Ground truth for one look-alike (``kind`` is ``sticker`` or ``electrode``)."""
+
+    kind: str
+    centre_mm: tuple[float, float, float]
+    normal: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class Truth:
+    """What the scene held when a frame was taken (only simulated sources and their takes)."""
+
+    markers: tuple[MarkerTruth, ...]
+    distractors: tuple[DistractorTruth, ...] = ()
+
+
+@dataclass(frozen=True)
+class GrayFrame:
+    """A uint8 gray image (H x W) with its stamps.
+
+    ``stamp_ns`` is CLOCK_REALTIME at the end of exposure; ``device_ns`` the device's own clock
+    where it has one (None otherwise); ``seq`` increases by at least 1 per capture of a camera.
+    """
+
+    image: np.ndarray
+    seq: int
+    stamp_ns: int
+    mode: str
+    device_ns: int | None = None
+    truth: Truth | None = None
+
+
+@dataclass(frozen=True)
+class DepthFrame:
+    """A uint16 depth map (H x W), 0 = invalid, in 1/depth_scale metre, on the gray grid."""
+
+    depth: np.ndarray
+    seq: int
+    stamp_ns: int
+    mode: str
+    device_ns: int | None = None
+    truth: Truth | None = None

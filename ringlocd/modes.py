@@ -1,0 +1,78 @@
+"""The quality-mode table: the one place that says what each acquisition mode does.
+
+The seed paper (section 4) names five camera modes, from high to low quality: static quality,
+static balance, static fast, dynamic balance and dynamic fast, with acquisition times of 2.1 s,
+1.7 s and 0.5 s for the first, second and last. ``oneshot`` is the simultaneous acquisition of
+section 2: gray and depth from one exposure with the dot projector on, so the gray image carries
+the speckle ("snowflake") pattern.
+
+Why the two times the paper does not give: acquisition time is dominated by the depth frames a mode
+averages (each costs about a stereo frame plus the temporal filter's settling), and the gray step
+costs a fixed illumination switch (flood on, projector off, in-flight frames discarded). With 8, 6,
+4, 2 and 1 averaged depth frames the two known end points put static fast at 1.2 s and dynamic
+balance at 0.8 s, which keeps the steps between neighbours roughly even (0.4, 0.5, 0.4, 0.3 s).
+
+Resolution: every mode delivers gray and depth on the same 1280x800 pixel grid (the contract).
+``depth_resolution`` is the grid stereo matching runs on. 800P needs extended disparity at 400 mm
+(without it the minimum depth is about 700 mm); 400P halves the focal length in pixels and so
+doubles the depth noise, and its depth is upsampled to the gray grid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from types import MappingProxyType
+
+from ringlocd.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class QualityMode:
+    """One row of the mode table. Times are seconds, exposures microseconds, intensities 0..1."""
+
+    name: str
+    gray_exposure_us: int
+    flood: float
+    projector: float
+    depth_frames: int
+    depth_resolution: str  # "800P" or "400P": the stereo matching grid
+    extended_disparity: bool
+    stereo_preset: str  # depthai v3 dai.node.StereoDepth.PresetMode name
+    acquisition_s: float  # expected total: gray step plus depth step (or one oneshot capture)
+    gray_s: float  # the gray step's share of acquisition_s (0 for oneshot: one exposure)
+    oneshot: bool = False
+
+    @property
+    def depth_s(self) -> float:
+        """The depth step's share of the acquisition time."""
+        return self.acquisition_s - self.gray_s
+
+    @property
+    def depth_scale_px(self) -> int:
+        """How many output pixels one stereo-matching pixel spans along each axis."""
+        return 2 if self.depth_resolution == "400P" else 1
+
+
+_TABLE = (
+    QualityMode("static_quality", 8000, 1.0, 1.0, 8, "800P", True, "HIGH_DETAIL", 2.1, 0.3),
+    QualityMode("static_balance", 8000, 1.0, 1.0, 6, "800P", True, "HIGH_DETAIL", 1.7, 0.3),
+    QualityMode("static_fast", 6000, 1.0, 1.0, 4, "800P", True, "DEFAULT", 1.2, 0.25),
+    QualityMode("dynamic_balance", 3000, 1.0, 0.8, 2, "800P", True, "FAST_ACCURACY", 0.8, 0.2),
+    QualityMode("dynamic_fast", 2000, 1.0, 0.8, 1, "400P", True, "FAST_DENSITY", 0.5, 0.15),
+    QualityMode("oneshot", 3000, 0.3, 1.0, 1, "800P", True, "FAST_ACCURACY", 0.25, 0.0, True),
+)
+
+MODES: MappingProxyType[str, QualityMode] = MappingProxyType({m.name: m for m in _TABLE})
+DEFAULT_MODE = "static_balance"
+
+
+def get_mode(mode: str | QualityMode) -> QualityMode:
+    """Return the table row for ``mode`` (a name or a row); unknown names raise ConfigError."""
+    if isinstance(mode, QualityMode):
+        return mode
+    try:
+        return MODES[mode]
+    except KeyError:
+        raise ConfigError(
+            f"unknown quality mode {mode!r}; expected one of {', '.join(MODES)}"
+        ) from None

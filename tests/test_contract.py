@@ -1,0 +1,96 @@
+"""One contract suite for every camera backend (sim and replay here; the OAK fake joins later)."""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from ringlocd.drivers import Camera, camera_for_url
+
+from ringlocd.clock import VirtualClock
+from ringlocd.errors import CameraUnavailable, ConfigError
+from ringlocd.modes import MODES
+
+from .conftest import SIM_URL
+
+
+@pytest.fixture(params=["sim", "replay"])
+def camera(request: pytest.FixtureRequest, sim_take: Path) -> Iterator[Camera]:
+    if request.param == "sim":
+        cam = camera_for_url(SIM_URL, clock=VirtualClock())
+    else:
+        cam = camera_for_url(f"replay://{sim_take}?loop=1", clock=VirtualClock())
+    yield cam
+    cam.close()
+
+
+def test_construction_touches_nothing_and_intrinsics_need_open(camera: Camera) -> None:
+    assert not camera.online
+    with pytest.raises(CameraUnavailable):
+        _ = camera.intrinsics
+    with pytest.raises(CameraUnavailable):
+        camera.capture_gray("static_fast")
+
+
+def test_open_and_close_are_idempotent(camera: Camera) -> None:
+    camera.open()
+    camera.open()
+    assert camera.online
+    camera.close()
+    camera.close()
+    assert not camera.online
+    with camera as cam:
+        assert cam.online
+    assert not camera.online
+
+
+def test_intrinsics_describe_the_frames(camera: Camera) -> None:
+    with camera:
+        intr = camera.intrinsics
+        assert intr.fx > 0 and intr.fy > 0 and intr.depth_scale == 1000.0
+        assert 0 < intr.cx < intr.width and 0 < intr.cy < intr.height
+        gray = camera.capture_gray("static_fast")
+        depth = camera.capture_depth("static_fast")
+    assert gray.image.dtype == np.uint8 and gray.image.shape == intr.shape
+    assert depth.depth.dtype == np.uint16 and depth.depth.shape == intr.shape
+    valid = depth.depth > 0
+    assert 0.3 < valid.mean() < 1.0  # a real scene: mostly valid, some holes
+    assert gray.image.std() > 5  # not blank
+
+
+def test_stamps_and_sequence_never_go_backwards(camera: Camera) -> None:
+    with camera:
+        frames = []
+        for _ in range(2):
+            g, d = camera.acquire("static_fast")
+            frames += [g, d]
+        g, d = camera.capture_oneshot("oneshot")
+        frames += [g, d]
+    seqs = [f.seq for f in frames]
+    stamps = [f.stamp_ns for f in frames]
+    assert seqs == sorted(seqs) and len(set(seqs)) >= 3
+    assert all(b >= a for a, b in itertools.pairwise(stamps))
+    assert all(s > 1_600_000_000 * 10**9 for s in stamps)  # CLOCK_REALTIME ns, not monotonic
+    assert frames[0].stamp_ns < frames[1].stamp_ns  # gray is taken before its depth
+
+
+def test_unknown_mode_is_a_config_error(camera: Camera) -> None:
+    with camera, pytest.raises(ConfigError, match="unknown quality mode 'turbo'"):
+        camera.capture_gray("turbo")
+
+
+def test_every_mode_delivers(camera: Camera) -> None:
+    with camera:
+        for name in MODES:
+            gray, depth = camera.acquire(name)
+            assert gray.image.shape == depth.depth.shape
+
+
+def test_the_sim_opens_as_a_url_parameter_says() -> None:
+    cam = camera_for_url("sim://?rings=0&clock=virtual")
+    with cam:
+        g = cam.capture_gray("static_fast")
+    assert g.truth is not None and g.truth.markers == ()

@@ -1,0 +1,181 @@
+"""Takes: record -> replay round trip, takes from other writers, malformed takes named."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from ringlocd.drivers import camera_for_url
+
+from ringlocd.cli import main as cli_main
+from ringlocd.clock import VirtualClock
+from ringlocd.errors import BadRecording, EndOfStream
+
+from .conftest import SIM_URL
+
+
+def test_record_then_replay_is_bit_exact(sim_take: Path) -> None:
+    live = camera_for_url(SIM_URL)
+    replay = camera_for_url(f"replay://{sim_take}?pace=fast")
+    with live, replay:
+        assert replay.intrinsics == live.intrinsics
+        for _ in range(3):
+            g0, d0 = live.acquire("static_balance")
+            g1, d1 = replay.acquire("static_balance")
+            assert np.array_equal(g0.image, g1.image)
+            assert np.array_equal(d0.depth, d1.depth)
+            assert (g0.stamp_ns, d0.stamp_ns) == (g1.stamp_ns, d1.stamp_ns)
+            assert (g0.device_ns, d0.device_ns) == (g1.device_ns, d1.device_ns)
+            assert d1.mode == "static_balance"
+            assert d1.truth is not None and d0.truth is not None
+            assert d1.truth.markers == d0.truth.markers
+        with pytest.raises(EndOfStream):
+            replay.acquire("static_balance")
+
+
+def _independent_take(root: Path, n: int = 2, width: int = 64, height: int = 48) -> Path:
+    """Write a take the way another tool would: plain json and OpenCV, no ringlocd code."""
+    root.mkdir()
+    cam = {
+        "width": width,
+        "height": height,
+        "intrinsic_matrix": [50.0, 0, 0, 0, 51.0, 0, 31.5, 23.5, 1],
+        "schema": "ringloc.recording/1",
+        "camera_id": "other",
+        "depth_scale": 1000.0,
+        "made_by": "test",
+    }
+    (root / "camera.json").write_text(json.dumps(cam))
+    rng = np.random.default_rng(0)
+    with (root / "frames.jsonl").open("w") as f:
+        for i in range(n):
+            gray = rng.integers(0, 256, (height, width), dtype=np.uint8)
+            depth = rng.integers(0, 2000, (height, width), dtype=np.uint16)
+            cv2.imwrite(str(root / f"{i:06d}.gray.png"), gray)
+            cv2.imwrite(str(root / f"{i:06d}.depth.png"), depth)
+            f.write(
+                json.dumps(
+                    {
+                        "index": i,
+                        "gray_stamp_ns": 1000 + 10 * i,
+                        "depth_stamp_ns": 1005 + 10 * i,
+                        "mode": "oneshot",
+                        "note": "extra keys are allowed",
+                    }
+                )
+                + "\n"
+            )
+    return root
+
+
+def test_replay_reads_a_take_from_another_writer(tmp_path: Path) -> None:
+    root = _independent_take(tmp_path / "other")
+    cam = camera_for_url(f"replay://{root}?pace=fast")
+    with cam:
+        intr = cam.intrinsics
+        assert (intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy) == (
+            64,
+            48,
+            50.0,
+            51.0,
+            31.5,
+            23.5,
+        )
+        g, d = cam.acquire("oneshot")
+        assert np.array_equal(g.image, cv2.imread(str(root / "000000.gray.png"), -1))
+        assert np.array_equal(d.depth, cv2.imread(str(root / "000000.depth.png"), -1))
+        assert (g.seq, g.stamp_ns, d.stamp_ns, g.truth) == (0, 1000, 1005, None)
+
+
+def test_replay_keeps_the_recorded_pace_on_the_clock(tmp_path: Path) -> None:
+    root = _independent_take(tmp_path / "paced", n=3)
+    clock = VirtualClock()
+    t0 = clock.monotonic()
+    with camera_for_url(f"replay://{root}", clock=clock) as cam:
+        for _ in range(3):
+            cam.acquire("oneshot")
+    # First gray at 1000 ns, last depth at 1025 ns: 25 ns of recorded time was waited out.
+    assert clock.monotonic() - t0 == pytest.approx(25e-9, abs=2e-9)
+
+
+def _break(root: Path, how: str) -> str:
+    """Damage a copy of a good take; return the file the error must name."""
+    if how == "no camera.json":
+        (root / "camera.json").unlink()
+        return "camera.json"
+    if how == "bad json":
+        (root / "frames.jsonl").write_text('{"index": 0, "gray_stamp_ns": 1,\n')
+        return "frames.jsonl:1"
+    if how == "bad schema":
+        doc = json.loads((root / "camera.json").read_text())
+        doc["schema"] = "something/2"
+        (root / "camera.json").write_text(json.dumps(doc))
+        return "camera.json"
+    if how == "missing png":
+        (root / "000001.depth.png").unlink()
+        return "000001.depth.png"
+    if how == "8-bit depth":
+        cv2.imwrite(str(root / "000001.depth.png"), np.zeros((48, 64), np.uint8))
+        return "000001.depth.png"
+    if how == "wrong size":
+        cv2.imwrite(str(root / "000001.gray.png"), np.zeros((40, 64), np.uint8))
+        return "000001.gray.png"
+    if how == "colour gray":
+        cv2.imwrite(str(root / "000000.gray.png"), np.zeros((48, 64, 3), np.uint8))
+        return "000000.gray.png"
+    if how == "unknown mode":
+        lines = (root / "frames.jsonl").read_text().splitlines()
+        lines[1] = lines[1].replace("oneshot", "warp")
+        (root / "frames.jsonl").write_text("\n".join(lines) + "\n")
+        return "frames.jsonl:2"
+    raise AssertionError(how)
+
+
+@pytest.mark.parametrize(
+    "how",
+    [
+        "no camera.json",
+        "bad json",
+        "bad schema",
+        "missing png",
+        "8-bit depth",
+        "wrong size",
+        "colour gray",
+        "unknown mode",
+    ],
+)
+def test_malformed_takes_name_the_file(tmp_path: Path, how: str) -> None:
+    root = _independent_take(tmp_path / "good")
+    bad = tmp_path / "bad"
+    shutil.copytree(root, bad)
+    named = _break(bad, how)
+    cam = camera_for_url(f"replay://{bad}?pace=fast")
+    with pytest.raises(BadRecording) as err:
+        cam.open()
+        for _ in range(2):
+            cam.acquire("oneshot")
+    assert named in str(err.value)
+    assert err.value.problem
+
+
+def test_record_refuses_to_overwrite_a_take(
+    sim_take: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rc = cli_main(["record", "--source", SIM_URL, "--frames", "1", "--out", str(sim_take)])
+    assert rc == 2
+    assert "already holds a take" in capsys.readouterr().err
+
+
+def test_record_reports_a_bad_source_and_exits_nonzero(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    rc = cli_main(
+        ["record", "--source", "sim://?rings=9", "--frames", "1", "--out", str(tmp_path / "t")]
+    )
+    assert rc == 2
+    assert "rings=9 is outside 0..6" in capsys.readouterr().err
+    assert not (tmp_path / "t").exists()

@@ -1,0 +1,162 @@
+"""The simulated speckle camera: determinism, noise statistics, truth, timing, physics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from ringlocd.drivers import camera_for_url
+from ringlocd.drivers.sim.params import SimParams
+from ringlocd.drivers.sim.render import INTRINSICS, Renderer, depth_sigma_mm
+from ringlocd.drivers.sim.scene import build_scene
+
+from ringlocd import geometry as g
+from ringlocd.clock import VirtualClock
+from ringlocd.frames import Truth
+from ringlocd.modes import MODES
+
+from .conftest import SIM_URL
+
+
+def _pair(url: str, mode: str = "static_balance") -> tuple[np.ndarray, np.ndarray, Truth]:
+    with camera_for_url(url, clock=VirtualClock()) as cam:
+        gray, depth = cam.acquire(mode)
+    assert depth.truth is not None
+    return gray.image, depth.depth, depth.truth
+
+
+def test_same_seed_same_bits_other_seed_other_scene() -> None:
+    g1, d1, t1 = _pair(SIM_URL)
+    g2, d2, t2 = _pair(SIM_URL)
+    assert np.array_equal(g1, g2) and np.array_equal(d1, d2) and t1 == t2
+    g3, _, t3 = _pair(SIM_URL.replace("seed=3", "seed=4"))
+    assert not np.array_equal(g1, g3) and t1 != t3
+
+
+def _patch_residual_std(depth: np.ndarray, v0: int, u0: int, half: int = 20) -> float:
+    """Std of valid depth about a quadratic surface fitted over a (2*half)^2 skin patch."""
+    patch = depth[v0 - half : v0 + half, u0 - half : u0 + half].astype(float)
+    vv, uu = np.mgrid[-half:half, -half:half].astype(float)
+    ok = patch > 0
+    a = np.column_stack(
+        [np.ones(ok.sum()), uu[ok], vv[ok], uu[ok] ** 2, uu[ok] * vv[ok], vv[ok] ** 2]
+    )
+    coef, *_ = np.linalg.lstsq(a, patch[ok], rcond=None)
+    return float(np.std(patch[ok] - a @ coef))
+
+
+@pytest.mark.parametrize("distance", [300.0, 400.0, 600.0])
+def test_depth_noise_matches_the_model(distance: float) -> None:
+    # A skin patch away from the rings, tilted so the true depth spans several mm: then the 1 mm
+    # rounding acts as uniform noise of variance 1/12 and adds to the model's variance.
+    mode = MODES["oneshot"]
+    url = f"sim://?seed=5&rings=0&distance_mm={distance}&tilt_deg=30&clock=virtual"
+    with camera_for_url(url) as cam:
+        _, depth = cam.capture_oneshot(mode)
+    measured = _patch_residual_std(depth.depth, 400, 640)
+    sigma = float(depth_sigma_mm(distance, mode))
+    expected = np.sqrt(sigma**2 + 1.0 / 12.0)
+    assert measured == pytest.approx(expected, rel=0.2)
+    assert sigma >= 0.25 * (distance / 400.0) ** 2  # the issue's floor for one frame
+
+
+def test_averaging_frames_reduces_depth_noise() -> None:
+    url = "sim://?seed=5&rings=0&distance_mm=600&tilt_deg=30&clock=virtual"
+    with camera_for_url(url) as cam:
+        one = _patch_residual_std(cam.capture_oneshot("oneshot")[1].depth, 400, 640)
+        eight = _patch_residual_std(cam.acquire("static_quality")[1].depth, 400, 640)
+    assert eight < 0.6 * one
+    for m in MODES.values():
+        assert depth_sigma_mm(400.0, m) <= depth_sigma_mm(400.0, MODES["oneshot"]) * 2.0
+
+
+def _ring_heights(
+    points: np.ndarray, centre: np.ndarray, axis: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    rel = points - centre
+    h = rel @ axis
+    radial = np.linalg.norm(rel - h[:, None] * axis, axis=1)
+    return h, radial
+
+
+def test_truth_matches_the_rendered_geometry() -> None:
+    params = SimParams(seed=2, rings=3, tilt_deg=30.0)
+    scene = build_scene(params)
+    renderer = Renderer(scene)
+    hits = renderer.hits(np.zeros(3))
+    pts = hits.points.reshape(-1, 3)[np.isfinite(hits.t.ravel())]
+    truth = scene.truth()
+    assert len(truth.markers) == 3
+    for m in truth.markers:
+        h, radial = _ring_heights(pts, np.array(m.entry_point_mm), np.array(m.normal))
+        floor = radial < g.RING.hole_radius_mm - 1.0
+        top = (radial > g.RING.hole_radius_mm + 1.0) & (radial < g.RING.outer_radius_mm - 1.0)
+        top &= np.abs(h) < 10
+        assert floor.sum() > 50 and top.sum() > 500
+        assert np.abs(h[floor]).max() < 0.01  # the skin seen through the hole is at the entry point
+        assert np.abs(h[top] - g.RING.height_mm).max() < 0.01  # the top face is 3 mm above it
+        assert np.linalg.norm(m.normal) == pytest.approx(1.0)
+        assert m.normal[2] < 0  # the normal points from the skin toward the camera
+
+
+def test_noisy_depth_agrees_with_truth_on_average() -> None:
+    _, depth, truth = _pair("sim://?seed=2&rings=3&tilt_deg=30&clock=virtual")
+    i = INTRINSICS
+    v, u = np.nonzero(depth)
+    z = depth[v, u].astype(float)
+    pts = np.column_stack([(u - i.cx) / i.fx * z, (v - i.cy) / i.fy * z, z])
+    for m in truth.markers:
+        h, radial = _ring_heights(pts, np.array(m.entry_point_mm), np.array(m.normal))
+        top = (radial > 6.5) & (radial < 10.5) & (np.abs(h) < 10)
+        assert abs(np.mean(h[top]) - g.RING.height_mm) < 0.3
+
+
+def test_each_mode_takes_its_time_on_the_clock() -> None:
+    clock = VirtualClock()
+    with camera_for_url("sim://?rings=1", clock=clock) as cam:
+        for m in MODES.values():
+            start = clock.now_ns()
+            gray, depth = cam.acquire(m)
+            assert depth.stamp_ns - start == pytest.approx(m.acquisition_s * 1e9, abs=1e3)
+            gray_s = m.acquisition_s if m.oneshot else m.gray_s  # oneshot: one exposure for both
+            assert gray.stamp_ns - start == pytest.approx(gray_s * 1e9, abs=1e3)
+
+
+def test_breathing_moves_the_body_along_its_normal() -> None:
+    url = "sim://?rings=1&breathing_mm=4&breathing_hz=0.25&clock=virtual"
+    with camera_for_url(url) as cam:
+        truths = []
+        for _ in range(8):  # 8 x 0.5 s covers one 4 s breathing period
+            gray, depth = cam.acquire("dynamic_fast")
+            assert gray.truth is not None and depth.truth is not None
+            truths.append(np.array(depth.truth.markers[0].entry_point_mm))
+        assert gray.truth.markers[0] != depth.truth.markers[0]  # the body moved between steps
+    track = np.array(truths)
+    span = np.linalg.norm(track.max(axis=0) - track.min(axis=0))
+    assert 6.0 < span <= 8.0 + 1e-6  # peak to peak is at most twice the amplitude
+
+
+def test_oneshot_gray_carries_the_speckle() -> None:
+    clean, _, _ = _pair("sim://?rings=0&clock=virtual", "static_fast")
+    with camera_for_url("sim://?rings=0&clock=virtual") as cam:
+        speckled = cam.capture_oneshot("oneshot")[0].image
+
+    def high_freq(img: np.ndarray) -> float:
+        patch = img[300:500, 500:780].astype(float)
+        return float(np.mean(np.abs(patch[1:, :] - patch[:-1, :])) / max(patch.mean(), 1.0))
+
+    assert high_freq(speckled) > 2.0 * high_freq(clean)
+
+
+def test_matte_surround_is_mostly_invalid_and_skin_mostly_valid() -> None:
+    params = SimParams(seed=1, rings=1, surround=True)
+    _, depth, truth = _pair("sim://?seed=1&rings=1&surround=1&clock=virtual")
+    i = INTRINSICS
+    c = np.array(truth.markers[0].entry_point_mm)
+    u0, v0 = i.fx * c[0] / c[2] + i.cx, i.fy * c[1] / c[2] + i.cy
+    vv, uu = np.mgrid[0 : i.height, 0 : i.width]
+    r_px = np.hypot(uu - u0, vv - v0) * c[2] / i.fx  # mm at the ring's distance
+    surround = (r_px > g.RING.outer_radius_mm + 1.5) & (r_px < g.SURROUND_OUTER_RADIUS_MM - 1.5)
+    skin = (r_px > g.SURROUND_OUTER_RADIUS_MM + 10) & (r_px < g.SURROUND_OUTER_RADIUS_MM + 40)
+    assert (depth[surround] > 0).mean() < 0.3
+    assert 0.95 < (depth[skin] > 0).mean() < 0.995  # about 1 % random dropouts
+    assert params.surround
