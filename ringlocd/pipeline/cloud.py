@@ -1,0 +1,29 @@
+"""Stage 4, cloud: back-project masked depth pixels to an ROI point cloud in the camera frame."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ringlocd.frames import Intrinsics
+
+
+def back_project(u: np.ndarray, v: np.ndarray, z_mm: np.ndarray, intr: Intrinsics) -> np.ndarray:
+    """(N, 3) points in mm for pixels (u, v) at depth z (x right, y down, z forward)."""
+    x = (u - intr.cx) / intr.fx * z_mm
+    y = (v - intr.cy) / intr.fy * z_mm
+    return np.column_stack([x, y, z_mm])
+
+
+def pixel_rays(u: np.ndarray, v: np.ndarray, intr: Intrinsics) -> np.ndarray:
+    """(N, 3) ray directions (z = 1) through pixels (u, v)."""
+    return np.column_stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u)])
+
+
+def project(points: np.ndarray, intr: Intrinsics) -> np.ndarray:
+    """(N, 2) pixel coordinates of camera-frame points (N, 3)."""
+    return np.column_stack(
+        [
+            intr.fx * points[:, 0] / points[:, 2] + intr.cx,
+            intr.fy * points[:, 1] / points[:, 2] + intr.cy,
+        ]
+    )

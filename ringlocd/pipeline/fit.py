@@ -1,0 +1,169 @@
+"""Stage 5, fit: deterministic geometric fits (no RANSAC, no random numbers anywhere).
+
+- A robust plane through the ring's top face: iteratively reweighted least squares with Tukey's
+  biweight, so stray pixels (mixed edges, the wall) lose their weight instead of being sampled away.
+- Gray-image edge points back-projected onto that plane. This is the exact perspective correction:
+  the centre of a projected circle's ellipse is not the projection of the circle's centre, but a
+  point on the ellipse back-projected onto the circle's own plane lies on the circle itself.
+- One centre with two radii fitted to the rim and the hole at once (they are concentric), first
+  algebraically (linear), then geometrically (Gauss-Newton on point-to-circle distance).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+TUKEY_C = 4.685  # biweight constant: 95 % efficiency under Gaussian noise
+
+
+@dataclass(frozen=True)
+class Plane:
+    """n . p + d = 0, with the unit normal ``n`` pointing toward the camera."""
+
+    normal: np.ndarray
+    d: float
+    rms_mm: float
+    inliers: int
+
+    def signed_distance(self, points: np.ndarray) -> np.ndarray:
+        """Positive on the camera's side of the plane."""
+        return points @ self.normal + self.d
+
+    def intersect(self, rays: np.ndarray) -> np.ndarray:
+        """Where rays from the camera centre (N, 3) meet the plane."""
+        t = -self.d / (rays @ self.normal)
+        return rays * t[:, None]
+
+
+def _mad_scale(r: np.ndarray) -> float:
+    return float(1.4826 * np.median(np.abs(r - np.median(r))))
+
+
+def fit_plane(points: np.ndarray, iterations: int = 6, floor_mm: float = 0.05) -> Plane:
+    """Robust plane through (N >= 3) points; raises ValueError if they are degenerate."""
+    if len(points) < 3:
+        raise ValueError(f"a plane needs 3 points, got {len(points)}")
+    w = np.ones(len(points))
+    normal = np.zeros(3)
+    centroid = points.mean(axis=0)
+    for _ in range(iterations):
+        centroid = (w[:, None] * points).sum(axis=0) / w.sum()
+        q = points - centroid
+        cov = (w[:, None] * q).T @ q
+        evals, evecs = np.linalg.eigh(cov)
+        if evals[1] <= 1e-9 * max(evals[2], 1e-12):
+            raise ValueError("points are collinear")
+        normal = evecs[:, 0]
+        r = q @ normal
+        scale = max(_mad_scale(r), floor_mm)
+        u = r / (TUKEY_C * scale)
+        w = np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
+        if w.sum() < 3:
+            w = np.ones(len(points))
+            break
+    if normal @ centroid > 0:  # point it toward the camera at the origin
+        normal = -normal
+    r = (points - centroid) @ normal
+    used = w > 0
+    return Plane(
+        normal, float(-normal @ centroid), float(np.sqrt(np.mean(r[used] ** 2))), int(used.sum())
+    )
+
+
+def plane_basis(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors spanning the plane, chosen deterministically from the normal."""
+    ref = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = ref - normal * (ref @ normal)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(normal, e1)
+
+
+@dataclass(frozen=True)
+class Circles:
+    """A common centre (plane coordinates, mm) with one radius per edge set."""
+
+    centre: np.ndarray
+    radii: tuple[float, ...]
+    rms_mm: float
+    used: tuple[int, ...]
+
+
+def _algebraic(sets: list[np.ndarray]) -> tuple[np.ndarray, list[float]]:
+    rows, rhs = [], []
+    for k, pts in enumerate(sets):
+        block = np.zeros((len(pts), 2 + len(sets)))
+        block[:, 0:2] = 2 * pts
+        block[:, 2 + k] = 1.0
+        rows.append(block)
+        rhs.append((pts**2).sum(axis=1))
+    sol, *_ = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)
+    c = sol[:2]
+    radii = [float(np.sqrt(max(ck + c @ c, 1e-12))) for ck in sol[2:]]
+    return c, radii
+
+
+def _geometric(
+    sets: list[np.ndarray], c: np.ndarray, radii: list[float], iterations: int = 4
+) -> tuple[np.ndarray, list[float]]:
+    params = np.concatenate([c, radii])
+    for _ in range(iterations):
+        jac, res = [], []
+        for k, pts in enumerate(sets):
+            diff = pts - params[:2]
+            dist = np.linalg.norm(diff, axis=1)
+            dist = np.maximum(dist, 1e-9)
+            block = np.zeros((len(pts), len(params)))
+            block[:, 0:2] = -diff / dist[:, None]
+            block[:, 2 + k] = -1.0
+            jac.append(block)
+            res.append(dist - params[2 + k])
+        step, *_ = np.linalg.lstsq(np.vstack(jac), -np.concatenate(res), rcond=None)
+        params = params + step
+        if np.abs(step).max() < 1e-9:
+            break
+    return params[:2], [float(r) for r in params[2:]]
+
+
+def _residuals(sets: list[np.ndarray], c: np.ndarray, radii: list[float]) -> list[np.ndarray]:
+    return [np.linalg.norm(p - c, axis=1) - r for p, r in zip(sets, radii, strict=True)]
+
+
+def fit_concentric(sets: list[np.ndarray], min_points: int = 12) -> Circles:
+    """Fit concentric circles to point sets (each (N_k, 2)); two robust passes.
+
+    Points further than 3 robust sigmas (at least 0.05 mm) from their circle after the first pass
+    are dropped before the second. Raises ValueError if a set has too few points.
+    """
+    for k, pts in enumerate(sets):
+        if len(pts) < min_points:
+            raise ValueError(f"edge set {k} has {len(pts)} points, need {min_points}")
+    c, radii = _geometric(sets, *_algebraic(sets))
+    kept = []
+    for pts, r in zip(sets, _residuals(sets, c, radii), strict=True):
+        limit = max(3.0 * _mad_scale(r), 0.05)
+        kept.append(pts[np.abs(r - np.median(r)) <= limit])
+    if all(len(p) >= min_points for p in kept):
+        sets = kept
+        c, radii = _geometric(sets, c, radii)
+    res = np.concatenate(_residuals(sets, c, radii))
+    return Circles(c, tuple(radii), float(np.sqrt(np.mean(res**2))), tuple(len(p) for p in sets))
+
+
+def robust_mean(values: np.ndarray, iterations: int = 5, floor: float = 0.05) -> float:
+    """Tukey-biweight location of ``values``: a mean that ignores gross outliers.
+
+    Unlike the median it is not stuck on the 1 mm steps of quantised depth.
+    """
+    if len(values) == 0:
+        raise ValueError("no values")
+    m = float(np.median(values))
+    for _ in range(iterations):
+        r = values - m
+        u = r / (TUKEY_C * max(_mad_scale(values), floor))
+        w = np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
+        if w.sum() <= 0:
+            break
+        m = float((w * values).sum() / w.sum())
+    return m

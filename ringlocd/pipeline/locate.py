@@ -1,0 +1,128 @@
+"""The pipeline for one gray/depth pair: enhance, detect, mask, then per ROI refine or baseline.
+
+``locate_frame`` is a pure function of its inputs (the timer only measures, it never changes a
+result), so the same frame always gives the same output bits.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ringlocd.errors import BadFrame
+from ringlocd.frames import Intrinsics
+from ringlocd.pipeline.detect import ClassicalDetector, Detector, propose
+from ringlocd.pipeline.enhance import enhance
+from ringlocd.pipeline.gate import GateLimits
+from ringlocd.pipeline.mask import analyse_blob, label_mask, masked_depth, touches_border
+from ringlocd.pipeline.refine import refine_ring
+from ringlocd.pipeline.traditional import locate_traditional
+from ringlocd.pipeline.types import FrameResult, Rejection, RingPose
+
+METHODS = ("refined", "traditional")
+STAGES = ("enhance", "detect", "mask", "cloud", "fit", "register", "gate")
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """How to locate: the method, the detector, and the gate limits."""
+
+    method: str = "refined"
+    detector: Detector = field(default_factory=ClassicalDetector)
+    limits: GateLimits = field(default_factory=GateLimits)
+
+
+class _Laps:
+    """Adds the time since the previous lap to a stage's total."""
+
+    def __init__(self, clock: Callable[[], float]) -> None:
+        self.clock = clock
+        self.totals = dict.fromkeys(STAGES, 0.0)
+        self.start = self.last = clock()
+
+    def __call__(self, stage: str) -> None:
+        now = self.clock()
+        self.totals[stage] += now - self.last
+        self.last = now
+
+    def ms(self) -> dict[str, float]:
+        out = {k: round(v * 1e3, 3) for k, v in self.totals.items()}
+        out["total"] = round((self.last - self.start) * 1e3, 3)
+        return out
+
+
+def check_inputs(gray: np.ndarray, depth: np.ndarray, intr: Intrinsics) -> None:
+    """Raise BadFrame unless gray is uint8 HxW and depth uint16 HxW on the intrinsics' grid."""
+    for name, img, dtype in (("gray", gray, np.uint8), ("depth", depth, np.uint16)):
+        if not isinstance(img, np.ndarray) or img.dtype != dtype or img.shape != intr.shape:
+            got = f"{img.dtype} {img.shape}" if isinstance(img, np.ndarray) else type(img).__name__
+            raise BadFrame(f"{name} is {got}, expected {np.dtype(dtype)} {intr.shape}")
+
+
+def _dedupe(poses: list[RingPose], limit_mm: float) -> tuple[list[RingPose], list[Rejection]]:
+    """Keep one pose per ring when two ROIs landed on the same one."""
+    kept: list[RingPose] = []
+    dropped: list[Rejection] = []
+    for p in poses:
+        if any(
+            np.linalg.norm(np.subtract(p.entry_point_mm, k.entry_point_mm)) < limit_mm for k in kept
+        ):
+            dropped.append(Rejection("duplicate of another detection", p.roi))
+        else:
+            kept.append(p)
+    return kept, dropped
+
+
+def locate_frame(
+    gray: np.ndarray,
+    depth: np.ndarray,
+    intr: Intrinsics,
+    config: PipelineConfig | None = None,
+    *,
+    speckle: bool = False,
+    clock: Callable[[], float] = time.perf_counter,
+) -> FrameResult:
+    """Locate every ring in one registered gray/depth pair.
+
+    ``speckle`` says the gray image carries the projector's dots (oneshot). Raises BadFrame for
+    arrays that break the frame contract; everything else (no depth, a ring at the border, a
+    distractor) becomes a rejection with its reason.
+    """
+    cfg = config or PipelineConfig()
+    if cfg.method not in METHODS:
+        raise ValueError(f"unknown method {cfg.method!r}; expected one of {', '.join(METHODS)}")
+    check_inputs(gray, depth, intr)
+    laps = _Laps(clock)
+    enhanced = enhance(gray)
+    laps("enhance")
+    detections = propose(cfg.detector, gray, enhanced)
+    laps("detect")
+    rejected: list[Rejection] = []
+    blobs = []
+    for det in detections:
+        blob = analyse_blob(gray, det)
+        if blob is None:
+            rejected.append(Rejection("blob analysis found no ring contour", det.box))
+        elif touches_border(blob.roi, gray.shape) and cfg.method == "refined":
+            rejected.append(Rejection("ROI touches the image border", blob.roi))
+        else:
+            blobs.append(blob)
+    mask = label_mask(gray.shape, blobs)
+    laps("mask")
+    poses: list[RingPose] = []
+    for k, blob in enumerate(blobs):
+        if cfg.method == "traditional":
+            result: RingPose | Rejection = locate_traditional(blob, depth, intr)
+        else:
+            u, v, z = masked_depth(depth, mask, k + 1, blob.roi, intr.mm_per_unit())
+            laps("mask")
+            result = refine_ring(
+                gray, blob, u.astype(float), v.astype(float), z, intr, speckle, cfg.limits, laps
+            )
+        (poses if isinstance(result, RingPose) else rejected).append(result)  # type: ignore[arg-type]
+    poses, dupes = _dedupe(poses, cfg.limits.duplicate_mm)
+    laps("gate")
+    return FrameResult(tuple(poses), tuple(rejected + dupes), laps.ms())

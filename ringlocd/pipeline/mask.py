@@ -1,0 +1,149 @@
+"""Stage 3, mask: BLOB analysis per ROI, a contour mask the size of the depth map, masked depth.
+
+Section 2.2.4 of the paper: the ROI is segmented (equalise, Gaussian, binarise), the blob's contour
+is drawn into an empty array the size of the depth map, and the mask multiplies the depth. The
+multiplication is done in floating point, never through uint8 (which would destroy the depth), and
+the zeros (outside the mask, or invalid depth) are dropped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ringlocd.pipeline.types import Box, Detection
+
+ROI_GROW = 0.45  # each side of the detector's box grows by this fraction, to include the skin
+MASK_GROW = 0.35  # the mask reaches this fraction of the outer radius beyond the ring's contour
+
+
+@dataclass(frozen=True)
+class Ellipse:
+    """An image ellipse: centre (px), semi-axes a (along ``angle_deg``) and b, as cv2 fits them."""
+
+    cx: float
+    cy: float
+    a: float
+    b: float
+    angle_deg: float
+
+    @classmethod
+    def from_contour(cls, contour: np.ndarray, offset: tuple[int, int] = (0, 0)) -> Ellipse:
+        (cx, cy), (w, h), ang = cv2.fitEllipse(contour)
+        return cls(cx + offset[0], cy + offset[1], w / 2.0, h / 2.0, ang)
+
+    def level(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """sqrt of the implicit form: < 1 inside, 1 on the ellipse, > 1 outside."""
+        t = np.deg2rad(self.angle_deg)
+        du, dv = u - self.cx, v - self.cy
+        x = du * np.cos(t) + dv * np.sin(t)
+        y = -du * np.sin(t) + dv * np.cos(t)
+        return np.sqrt((x / self.a) ** 2 + (y / self.b) ** 2)
+
+    def points(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """``n`` points on the ellipse and their unit outward normals, both (n, 2)."""
+        s = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+        t = np.deg2rad(self.angle_deg)
+        rot = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+        local = np.column_stack([self.a * np.cos(s), self.b * np.sin(s)])
+        normal = np.column_stack([self.b * np.cos(s), self.a * np.sin(s)])
+        normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+        return local @ rot.T + [self.cx, self.cy], normal @ rot.T
+
+
+@dataclass(frozen=True)
+class Blob:
+    """The BLOB analysis of one ROI: the ring's outer contour and its hole, in image pixels."""
+
+    roi: Box
+    outer: Ellipse
+    hole: Ellipse | None
+    contour: np.ndarray  # (n, 1, 2) int32, full-image coordinates
+
+
+def grow_box(box: Box, shape: tuple[int, int], grow: float = ROI_GROW) -> Box:
+    """``box`` grown by ``grow`` of its size on each side, clipped to the image."""
+    x, y, w, h = box
+    dx, dy = round(w * grow), round(h * grow)
+    x0, y0 = max(0, x - dx), max(0, y - dy)
+    x1, y1 = min(shape[1], x + w + dx), min(shape[0], y + h + dy)
+    return (x0, y0, x1 - x0, y1 - y0)
+
+
+def touches_border(box: Box, shape: tuple[int, int], margin: int = 2) -> bool:
+    """True if ``box`` comes within ``margin`` px of the image edge."""
+    x, y, w, h = box
+    return x <= margin or y <= margin or x + w >= shape[1] - margin or y + h >= shape[0] - margin
+
+
+def analyse_blob(gray: np.ndarray, det: Detection) -> Blob | None:
+    """Equalise, blur and binarise the ROI; return the blob nearest its centre, or None."""
+    roi = grow_box(det.box, gray.shape)
+    x, y, w, h = roi
+    if w < 8 or h < 8:
+        return None
+    patch = cv2.GaussianBlur(cv2.equalizeHist(gray[y : y + h, x : x + w]), (5, 5), 0)
+    # Binarise between the white ring and what its centre shows (the skin through the hole, or
+    # an electrode's snap): a global Otsu split would often fall between the black surround and
+    # the skin instead, merging ring and skin into one blob without a hole.
+    bx, by, bw, bh = det.box
+    inner = patch[by - y : by - y + bh, bx - x : bx - x + bw]
+    cu, cv_ = round(det.centre[0]) - x, round(det.centre[1]) - y
+    r = max(1, min(bw, bh) // 12)
+    centre_level = float(np.median(patch[cv_ - r : cv_ + r + 1, cu - r : cu + r + 1]))
+    white = float(np.percentile(inner, 90))
+    if white - centre_level < 20:
+        return None
+    _, binary = cv2.threshold(patch, (white + centre_level) / 2, 255, cv2.THRESH_BINARY)
+    contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    if hierarchy is None:
+        return None
+    centre = np.array(det.centre) - (x, y)
+    best, best_key = -1, None
+    for i, c in enumerate(contours):
+        if hierarchy[0][i][3] != -1 or len(c) < 5:  # outer contours only
+            continue
+        area = cv2.contourArea(c)
+        dist = abs(cv2.pointPolygonTest(c, (float(centre[0]), float(centre[1])), True))
+        inside = cv2.pointPolygonTest(c, (float(centre[0]), float(centre[1])), False) >= 0
+        key = (inside, area - 4.0 * dist * dist)
+        if best_key is None or key > best_key:
+            best, best_key = i, key
+    if best < 0:
+        return None
+    outer = contours[best]
+    holes = [
+        contours[j]
+        for j in range(len(contours))
+        if hierarchy[0][j][3] == best and len(contours[j]) >= 5
+    ]
+    hole = Ellipse.from_contour(max(holes, key=cv2.contourArea), (x, y)) if holes else None
+    return Blob(roi, Ellipse.from_contour(outer, (x, y)), hole, outer + np.array([x, y]))
+
+
+def label_mask(shape: tuple[int, int], blobs: list[Blob]) -> np.ndarray:
+    """A uint8 map the size of the depth map: blob k's contour, filled and grown, has label k+1."""
+    mask = np.zeros(shape, np.uint8)
+    for k, blob in enumerate(blobs):
+        x, y, w, h = blob.roi
+        drawn = np.zeros((h, w), np.uint8)  # drawn in the ROI window: the rest stays 0
+        cv2.drawContours(drawn, [blob.contour - np.array([x, y])], -1, 1, thickness=cv2.FILLED)
+        grow = max(3, round(MASK_GROW * max(blob.outer.a, blob.outer.b)))
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow + 1, 2 * grow + 1))
+        grown = cv2.dilate(drawn, kernel)
+        window = mask[y : y + h, x : x + w]
+        window[(grown > 0) & (window == 0)] = k + 1
+    return mask
+
+
+def masked_depth(
+    depth: np.ndarray, mask: np.ndarray, label: int, roi: Box, mm_per_unit: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(u, v, z_mm) of the pixels of ``label`` with valid depth: mask x depth in float, zeros out."""
+    x, y, w, h = roi
+    window = (slice(y, y + h), slice(x, x + w))
+    product = (mask[window] == label).astype(np.float64) * depth[window].astype(np.float64)
+    vs, us = np.nonzero(product)
+    return us + x, vs + y, product[vs, us] * mm_per_unit

@@ -1,0 +1,120 @@
+"""Stage 6, register: point-to-plane ICP with a Tukey loss against the ring template (paper 2.3.2).
+
+The template is the 24/10/3 mm CAD ring, sampled every ``TEMPLATE_STEP_MM``, together with the skin
+seen through the hole (a disc at the entry point). It is the ICP *target*, so the point-to-plane
+residuals use its exact CAD normals rather than normals estimated from noisy depth. The ROI cloud is
+the source; ICP starts from the fitted pose.
+
+Why k = 1.0 mm for the Tukey loss: per-pixel depth noise is 0.2-0.5 mm at 300-500 mm, so true ring
+points keep almost full weight, while mixed pixels at occluding edges, the skin beyond the template
+and the black surround (errors of millimetres) get zero weight.
+
+Point-to-plane on a flat annulus is free to slide sideways, so the lateral centre is not taken from
+ICP: the caller keeps the gray-edge centre and uses ICP for the plane (normal and height) and for
+its residuals, which the gates check.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import open3d as o3d
+
+from ringlocd.geometry import RING
+
+TEMPLATE_STEP_MM = 0.5  # about a depth pixel at 300 mm; finer costs time, not accuracy
+TUKEY_K_MM = 1.0
+MAX_CORRESPONDENCE_MM = 2.0
+MAX_ITERATIONS = 10  # it starts from the fit, so the normal settles within a few steps
+SOURCE_RADIUS_MM = RING.outer_radius_mm + 2.5  # ROI points further from the axis are not the ring
+
+
+def _disc(r0: float, r1: float, z: float, step: float) -> tuple[np.ndarray, np.ndarray]:
+    pts = []
+    for r in np.arange(max(r0, step / 2), r1, step):
+        n = max(6, round(2 * np.pi * r / step))
+        a = np.arange(n) * (2 * np.pi / n)
+        pts.append(np.column_stack([r * np.cos(a), r * np.sin(a), np.full(n, z)]))
+    p = np.vstack(pts)
+    return p, np.tile([0.0, 0.0, 1.0], (len(p), 1))
+
+
+def _wall(
+    r: float, z0: float, z1: float, step: float, outward: float
+) -> tuple[np.ndarray, np.ndarray]:
+    n = round(2 * np.pi * r / step)
+    a = np.arange(n) * (2 * np.pi / n)
+    zs = np.arange(z0 + step / 2, z1, step)
+    aa, zz = np.meshgrid(a, zs)
+    p = np.column_stack([r * np.cos(aa.ravel()), r * np.sin(aa.ravel()), zz.ravel()])
+    nrm = np.column_stack([np.cos(aa.ravel()), np.sin(aa.ravel()), np.zeros(aa.size)]) * outward
+    return p, nrm
+
+
+@lru_cache(maxsize=1)
+def ring_template() -> o3d.geometry.PointCloud:
+    """The CAD ring plus the skin through its hole, in the ring frame (mm).
+
+    Ring frame: origin at the entry point, z along the ring axis toward the camera, so the top face
+    is at z = RING.height_mm. Built once per process.
+    """
+    h, ro, ri, s = RING.height_mm, RING.outer_radius_mm, RING.hole_radius_mm, TEMPLATE_STEP_MM
+    parts = [
+        _disc(ri, ro, h, s),
+        _wall(ro, 0.0, h, s, 1.0),
+        _wall(ri, 0.0, h, s, -1.0),
+        _disc(0.0, ri, 0.0, s),
+    ]
+    pcd = o3d.geometry.PointCloud()
+    pcd.points = o3d.utility.Vector3dVector(np.vstack([p for p, _ in parts]))
+    pcd.normals = o3d.utility.Vector3dVector(np.vstack([n for _, n in parts]))
+    return pcd
+
+
+@dataclass(frozen=True)
+class Registration:
+    """ICP's answer: the ring-to-camera pose, and how well the cloud fits the template."""
+
+    pose: np.ndarray  # 4x4, ring frame -> camera frame
+    fitness: float  # fraction of source points with a correspondence within MAX_CORRESPONDENCE
+    rmse_mm: float  # RMS of those correspondences
+    points: int  # source points used
+
+
+def pose_matrix(entry: np.ndarray, normal: np.ndarray, e1: np.ndarray) -> np.ndarray:
+    """The 4x4 ring-to-camera pose with the ring's z along ``normal`` and x along ``e1``."""
+    t = np.eye(4)
+    t[:3, 0] = e1
+    t[:3, 1] = np.cross(normal, e1)
+    t[:3, 2] = normal
+    t[:3, 3] = entry
+    return t
+
+
+def register(cloud: np.ndarray, initial_pose: np.ndarray) -> Registration:
+    """Refine ``initial_pose`` (ring to camera) by Tukey point-to-plane ICP of ``cloud`` (N, 3)."""
+    # Open3D's multi-threaded reductions sum in a varying order, which changes the last bits of
+    # the pose from run to run. One thread makes ICP bit-reproducible; parallelism comes from
+    # running rings side by side instead (see locate.py).
+    o3d.utility.set_max_threads(1)
+    inv = np.linalg.inv(initial_pose)
+    local = cloud @ inv[:3, :3].T + inv[:3, 3]
+    near = np.hypot(local[:, 0], local[:, 1]) < SOURCE_RADIUS_MM
+    near &= np.abs(local[:, 2] - RING.height_mm / 2) < RING.height_mm + 3.0
+    source = o3d.geometry.PointCloud()
+    source.points = o3d.utility.Vector3dVector(np.ascontiguousarray(cloud[near]))
+    reg = o3d.pipelines.registration
+    result = reg.registration_icp(
+        source,
+        ring_template(),
+        MAX_CORRESPONDENCE_MM,
+        inv,
+        reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=TUKEY_K_MM)),
+        reg.ICPConvergenceCriteria(
+            relative_fitness=1e-7, relative_rmse=1e-7, max_iteration=MAX_ITERATIONS
+        ),
+    )
+    pose = np.linalg.inv(np.asarray(result.transformation))
+    return Registration(pose, float(result.fitness), float(result.inlier_rmse), int(near.sum()))

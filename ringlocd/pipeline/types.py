@@ -1,0 +1,74 @@
+"""Results of the localisation pipeline: small frozen dataclasses, JSON-ready via ``as_dict``."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+Vec3 = tuple[float, float, float]
+Box = tuple[int, int, int, int]  # x, y, w, h in pixels
+
+
+@dataclass(frozen=True)
+class Detection:
+    """A ring proposal: a box on the image, a score in 0..1 and where it came from."""
+
+    box: Box
+    score: float
+    source: str  # "original" or "enhanced" (or "fused")
+
+    @property
+    def centre(self) -> tuple[float, float]:
+        x, y, w, h = self.box
+        return (x + w / 2.0, y + h / 2.0)
+
+
+@dataclass(frozen=True)
+class Quality:
+    """How an estimate was obtained and how well it fits. Lengths in mm, edges in px."""
+
+    method: str
+    points: int  # ROI cloud points used by the registration
+    top_points: int
+    floor_points: int
+    fit_rms_mm: float  # top-face plane fit
+    edge_rms_mm: float  # edge points about the fitted circles, in the top plane
+    outer_radius_mm: float
+    hole_radius_mm: float
+    height_mm: float  # top face above the skin seen through the hole
+    icp_fitness: float
+    icp_rmse_mm: float
+    icp_shift_mm: float  # how far registration moved the fit's top plane along the normal
+    icp_slide_mm: float  # how far it moved the top centre in all (sliding is not trusted)
+
+
+@dataclass(frozen=True)
+class RingPose:
+    """One located ring in the camera frame (mm). ``normal`` points from the skin to the camera."""
+
+    entry_point_mm: Vec3
+    normal: Vec3 | None
+    top_centre_mm: Vec3 | None
+    quality: dict[str, Any]
+    roi: Box
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """A proposal that did not become a pose, and why."""
+
+    reason: str
+    roi: Box
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """Everything the pipeline says about one gray/depth pair."""
+
+    markers: tuple[RingPose, ...]
+    rejected: tuple[Rejection, ...]
+    latency_ms: dict[str, float] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        """A JSON-serialisable dict (tuples become lists)."""
+        return asdict(self)
