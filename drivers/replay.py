@@ -10,17 +10,20 @@ what was recorded whatever mode is asked for; each frame says the mode it was ta
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TypeVar
 
 from ringlocd.drivers.base import Camera
 
 from ringlocd.clock import Clock, SystemClock
-from ringlocd.errors import ConfigError, EndOfStream
+from ringlocd.errors import BadRecording, ConfigError, EndOfStream
 from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
 from ringlocd.modes import QualityMode
 from ringlocd.recording import Take
 
 log = logging.getLogger(__name__)
+_F = TypeVar("_F", GrayFrame, DepthFrame)
 
 
 @dataclass(frozen=True)
@@ -95,13 +98,20 @@ class ReplayCamera(Camera):
         # A looping take keeps its sequence numbers increasing across laps.
         return seq + self._lap * (self.take.entries[-1].index + 1)
 
+    def _read(self, read: Callable[[int], _F], i: int) -> _F:
+        try:
+            return read(i)
+        except BadRecording:
+            self._cursor = i + 1  # skip the broken frame, so the next capture moves on
+            raise
+
     def _gray_at(self, i: int) -> GrayFrame:
-        f = self.take.gray(i)
+        f = self._read(self.take.gray, i)
         self._pace(f.stamp_ns)
         return GrayFrame(f.image, self._relabel(f.seq), f.stamp_ns, f.mode, f.device_ns, f.truth)
 
     def _depth_at(self, i: int) -> DepthFrame:
-        f = self.take.depth(i)
+        f = self._read(self.take.depth, i)
         self._pace(f.stamp_ns)
         return DepthFrame(f.depth, self._relabel(f.seq), f.stamp_ns, f.mode, f.device_ns, f.truth)
 

@@ -51,7 +51,8 @@ def cmd_record(args: argparse.Namespace) -> int:
         camera_for_url(args.source) as cam,
         TakeWriter(args.out, cam.intrinsics, args.camera_id) as writer,
     ):
-        for i in Progress(range(args.frames), args.frames, "record", enabled=not args.json):
+        bar = Progress(args.frames, "record", enabled=not args.json)
+        for i in bar.iterate(range(args.frames)):
             gray, depth = cam.acquire(args.mode)
             writer.write(i, gray, depth)
     summary = {
@@ -64,6 +65,61 @@ def cmd_record(args: argparse.Namespace) -> int:
         print(json.dumps(summary))
     else:
         print(f"wrote {writer.count} frames from {args.source} ({args.mode}) to {args.out}")
+    return 0
+
+
+def cmd_locate(args: argparse.Namespace) -> int:
+    """Locate every ring in each frame of --source; print JSON lines or a table per frame."""
+    from ringlocd.drivers import camera_for_url
+    from ringlocd.errors import BadFrame, BadRecording, EndOfStream
+    from ringlocd.modes import get_mode
+    from ringlocd.pipeline import PipelineConfig, locate_frame
+    from ringlocd.present import frame_json, frame_table
+
+    config = PipelineConfig(method=args.method)
+    failed = 0
+    with camera_for_url(args.source) as cam:
+        intr = cam.intrinsics
+        count = 0
+        while args.frames is None or count < args.frames:
+            try:
+                gray, depth = cam.acquire(args.mode)
+                result = locate_frame(gray.image, depth.depth, intr, config,
+                                      speckle=get_mode(gray.mode).oneshot)
+            except EndOfStream:
+                break
+            except (BadFrame, BadRecording) as exc:  # one bad frame: say so and go on
+                print(f"ringlocd locate: frame {count}: {exc}", file=sys.stderr)
+                failed += 1
+                count += 1
+                continue
+            index = gray.seq if cam.scheme == "replay" else count
+            if args.format == "jsonl":
+                print(json.dumps(frame_json(index, result)), flush=True)
+            else:
+                print(frame_table(index, result), flush=True)
+            count += 1
+    return 1 if failed else 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    """Measure accuracy (repeatability, error against truth) or latency on the simulator."""
+    from ringlocd.bench import report
+
+    if args.bench == "accuracy":
+        from ringlocd.bench import accuracy
+
+        result = accuracy.run(args.frames_per_scene, args.out, progress=not args.json)
+        text = report.accuracy_text(result)
+    else:
+        from ringlocd.bench import latency
+
+        result = latency.run(args.frames, progress=not args.json)
+        text = report.latency_text(result)
+    if args.json:
+        print(json.dumps({k: v for k, v in result.items() if k != "conditions"}, indent=1))
+    else:
+        print(text)
     return 0
 
 
@@ -118,6 +174,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print a JSON summary instead of text")
     p.set_defaults(func=cmd_record)
 
+    p = sub.add_parser("locate", help="locate the rings in each frame of a source",
+                       description=cmd_locate.__doc__)
+    _add_source(p)
+    p.add_argument("--method", choices=["refined", "traditional"], default="refined",
+                   help="refined: the full pipeline with its quality gates (default); "
+                        "traditional: the paper's section 2.1 baseline (2D circle centre mapped "
+                        "through the depth map, no 3D gates), for comparison only")
+    p.add_argument("--format", choices=["jsonl", "table"], default="table",
+                   help="jsonl: one JSON object per frame; table: readable (default)")
+    p.add_argument("--frames", type=int, default=None,
+                   help="stop after N frames (default: until the source ends or Ctrl-C)")
+    p.set_defaults(func=cmd_locate)
+
+    p = sub.add_parser("bench", help="benchmarks: accuracy or latency",
+                       description=cmd_bench.__doc__)
+    bench = p.add_subparsers(dest="bench", required=True, metavar="BENCH")
+    b = bench.add_parser("accuracy", help="repeatability and error against truth, refined vs "
+                         "traditional, on a simulated suite (a few minutes)")
+    b.add_argument("--out", type=Path, default=None,
+                   help="directory for accuracy.json and PNG plots (default: none written)")
+    b.add_argument("--frames-per-scene", type=int, default=10,
+                   help="captures of each static scene (default: %(default)s)")
+    b.add_argument("--json", action="store_true", help="print the summary as JSON")
+    b.set_defaults(func=cmd_bench)
+    b = bench.add_parser("latency", help="per-stage p50/p95/p99 per 1280x800 frame, 1 and 4 rings")
+    b.add_argument("--frames", type=int, default=60, help="frames per scene (default: %(default)s)")
+    b.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    b.set_defaults(func=cmd_bench)
+
     p = sub.add_parser("modes", help="show the quality-mode table", description=cmd_modes.__doc__)
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.set_defaults(func=cmd_modes)
@@ -145,6 +230,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # `ringlocd locate | head`: the reader left; that is not an error
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":

@@ -8,55 +8,53 @@ from __future__ import annotations
 import sys
 import time
 from collections.abc import Iterable, Iterator
-from typing import Generic, TextIO, TypeVar
+from typing import TextIO, TypeVar
 
 T = TypeVar("T")
 
 
-class Progress(Generic[T]):
-    """``for x in Progress(items, total, "label"):`` shows done/total, rate and time left."""
+class Progress:
+    """``bar = Progress(total, "label")``, then ``bar.update()`` per item (or ``bar.iterate``)."""
 
-    def __init__(
-        self,
-        items: Iterable[T],
-        total: int,
-        label: str,
-        stream: TextIO | None = None,
-        enabled: bool = True,
-    ) -> None:
-        self.items = items
+    def __init__(self, total: int, label: str, stream: TextIO | None = None,
+                 enabled: bool = True) -> None:
         self.total = max(int(total), 1)
         self.label = label
         self.stream = stream or sys.stderr
         self.enabled = enabled
+        self.done = 0
         self._tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self._last_decile = -1
+        self._start = time.monotonic()
 
-    def _draw(self, done: int, start: float) -> None:
-        elapsed = time.monotonic() - start
-        rate = done / elapsed if elapsed > 0 else 0.0
-        left = (self.total - done) / rate if rate > 0 else 0.0
-        frac = done / self.total
+    def update(self, n: int = 1) -> None:
+        """Count ``n`` more items done and redraw."""
+        self.done += n
+        if self.enabled:
+            self._draw()
+
+    def iterate(self, items: Iterable[T]) -> Iterator[T]:
+        """Yield ``items``, counting each one once it has been processed."""
+        for item in items:
+            yield item
+            self.update()
+
+    def _draw(self) -> None:
+        elapsed = time.monotonic() - self._start
+        rate = self.done / elapsed if elapsed > 0 else 0.0
+        left = (self.total - self.done) / rate if rate > 0 else 0.0
+        frac = min(self.done / self.total, 1.0)
         if self._tty:
             bar = "#" * int(frac * 30)
-            self.stream.write(
-                f"\r{self.label} [{bar:<30}] {done}/{self.total} {rate:5.2f}/s {left:5.0f}s left "
-            )
-            if done >= self.total:
+            self.stream.write(f"\r{self.label} [{bar:<30}] {self.done}/{self.total} "
+                              f"{rate:5.2f}/s {left:5.0f}s left ")
+            if self.done >= self.total:
                 self.stream.write("\n")
         else:
             decile = int(frac * 10)
             if decile == self._last_decile:
                 return
             self._last_decile = decile
-            self.stream.write(
-                f"{self.label}: {done}/{self.total} ({frac:.0%}), {rate:.2f}/s, {left:.0f}s left\n"
-            )
+            self.stream.write(f"{self.label}: {self.done}/{self.total} ({frac:.0%}), "
+                              f"{rate:.2f}/s, {left:.0f}s left\n")
         self.stream.flush()
-
-    def __iter__(self) -> Iterator[T]:
-        start = time.monotonic()
-        for done, item in enumerate(self.items, start=1):
-            yield item
-            if self.enabled:
-                self._draw(done, start)

@@ -1,0 +1,44 @@
+"""``ringlocd bench latency``: per-stage time of the pipeline per 1280x800 frame."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from ringlocd.clock import VirtualClock
+from ringlocd.drivers import camera_for_url
+from ringlocd.pipeline import PipelineConfig, locate_frame
+from ringlocd.pipeline.detect import Detector
+from ringlocd.progress import Progress
+
+SCENES = {
+    "1 ring": "sim://?seed=11&rings=1&tilt_deg=15&clock=virtual",
+    "4 rings": "sim://?seed=12&rings=4&tilt_deg=15&clock=virtual",
+}
+CAPTURES = 4  # distinct captures per scene; the frames cycle through them
+
+
+def run(frames: int, detector: Detector | None = None, progress: bool = True) -> dict[str, Any]:
+    """Time ``frames`` pipeline runs per scene; report p50/p95/p99/max per stage."""
+    config = PipelineConfig() if detector is None else PipelineConfig(detector=detector)
+    bar = Progress(frames * len(SCENES), "bench latency", enabled=progress)
+    scenes: dict[str, Any] = {}
+    width = height = 0
+    for name, url in SCENES.items():
+        with camera_for_url(url, clock=VirtualClock()) as cam:
+            intr = cam.intrinsics
+            width, height = intr.width, intr.height
+            pairs = [cam.acquire("static_balance") for _ in range(CAPTURES)]
+        locate_frame(pairs[0][0].image, pairs[0][1].depth, intr, config)  # warm caches
+        laps: dict[str, list[float]] = {}
+        for i in range(frames):
+            gray, depth = pairs[i % CAPTURES]
+            res = locate_frame(gray.image, depth.depth, intr, config)
+            for stage, ms in res.latency_ms.items():
+                laps.setdefault(stage, []).append(ms)
+            bar.update()
+        scenes[name] = {s: {"p50": float(np.percentile(v, 50)), "p95": float(np.percentile(v, 95)),
+                            "p99": float(np.percentile(v, 99)), "max": float(np.max(v))}
+                        for s, v in laps.items()}
+    return {"frames": frames, "width": width, "height": height, "scenes": scenes}

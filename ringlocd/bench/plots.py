@@ -1,0 +1,64 @@
+"""PNG plots for the benches, in the spirit of the paper's Figure 4 (matplotlib, optional)."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+def _by(results: list[dict[str, Any]], group: str, key: str, method: str
+        ) -> tuple[list[float], list[float], list[float], list[float]]:
+    xs, means, p95s, devs = [], [], [], []
+    for r in results:
+        c = r["condition"]
+        if c["group"] != group:
+            continue
+        o = r["methods"][method]
+        errs = o["errors_mm"]
+        if not errs:
+            continue
+        d = [t["mean_dev_mm"] for t in o["tracks"] if t["mean_dev_mm"] is not None]
+        xs.append(float(c[key]))
+        means.append(float(np.mean(errs)))
+        p95s.append(float(np.percentile(errs, 95)))
+        devs.append(float(np.mean(d)) if d else float("nan"))
+    return xs, means, p95s, devs
+
+
+def accuracy_plots(results: list[dict[str, Any]], out_dir: Path) -> list[str]:
+    """Error and repeatability against distance and tilt; returns the files written."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        log.warning("matplotlib is not installed (pip install 'ringlocd[bench]'): no plots")
+        return []
+    written = []
+    for group, key, label in (("distance", "distance_mm", "working distance [mm]"),
+                              ("tilt", "tilt_deg", "tilt [deg]")):
+        fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+        for method, style in (("refined", "o-"), ("traditional", "s--")):
+            xs, means, p95s, devs = _by(results, group, key, method)
+            axes[0].plot(xs, means, style, label=f"{method} mean")
+            axes[0].plot(xs, p95s, style, alpha=0.5, label=f"{method} p95")
+            axes[1].plot(xs, devs, style, label=method)
+        axes[0].set(xlabel=label, ylabel="entry-point error vs truth [mm]", yscale="log",
+                    title=f"Error against ground truth by {group}")
+        axes[1].set(xlabel=label, ylabel="mean deviation from mean [mm]", yscale="log",
+                    title=f"Repeatability by {group}")
+        for ax in axes:
+            ax.grid(True, which="both", alpha=0.3)
+            ax.legend(fontsize=8)
+        fig.tight_layout()
+        path = out_dir / f"accuracy_vs_{group}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(str(path))
+    return written
