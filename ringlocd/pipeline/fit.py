@@ -41,7 +41,7 @@ def _mad_scale(r: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(r - np.median(r))))
 
 
-def fit_plane(points: np.ndarray, iterations: int = 6, floor_mm: float = 0.05) -> Plane:
+def fit_plane(points: np.ndarray, iterations: int = 6, floor_mm: float = 0.5) -> Plane:
     """Robust plane through (N >= 3) points; raises ValueError if they are degenerate."""
     if len(points) < 3:
         raise ValueError(f"a plane needs 3 points, got {len(points)}")
@@ -151,7 +151,7 @@ def fit_concentric(sets: list[np.ndarray], min_points: int = 12) -> Circles:
     return Circles(c, tuple(radii), float(np.sqrt(np.mean(res**2))), tuple(len(p) for p in sets))
 
 
-def robust_mean(values: np.ndarray, iterations: int = 5, floor: float = 0.05) -> float:
+def robust_mean(values: np.ndarray, iterations: int = 5, floor: float = 0.5) -> float:
     """Tukey-biweight location of ``values``: a mean that ignores gross outliers.
 
     Unlike the median it is not stuck on the 1 mm steps of quantised depth.

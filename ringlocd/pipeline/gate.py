@@ -20,13 +20,13 @@ class GateLimits:
     min_top_points: int = 60
     min_floor_points: int = 6
     min_edge_points: int = 24
-    max_plane_rms_mm: float = 0.9
-    max_edge_rms_mm: float = 0.12
+    max_plane_rms_mm: float = 2.0  # a gross check: noisy modes reach 1 mm on a good ring
+    max_edge_rms_px: float = 0.5
     radius_tolerance_mm: float = 0.6
     height_tolerance_mm: float = 0.7
     max_tilt_deg: float = 65.0
     min_icp_fitness: float = 0.6
-    max_icp_rmse_mm: float = 0.8
+    max_icp_rmse_ratio: float = 2.5  # ICP rmse over the top plane rms: both are mostly noise
     max_icp_shift_mm: float = 0.5
     duplicate_mm: float = 8.0  # two poses closer than this are one ring
 
@@ -53,13 +53,18 @@ def check_height(height_mm: float, limits: GateLimits) -> str | None:
 
 
 def check_registration(
-    fitness: float, rmse_mm: float, shift_mm: float, limits: GateLimits
+    fitness: float, rmse_mm: float, plane_rms_mm: float, shift_mm: float, limits: GateLimits
 ) -> str | None:
-    """A reason if ICP against the template fits badly or disagrees with the geometric fit."""
+    """A reason if ICP against the template fits badly or disagrees with the geometric fit.
+
+    Depth noise differs by mode and distance, so ICP's rmse is judged against the noise the same
+    frame shows on the ring's flat top face.
+    """
     if fitness < limits.min_icp_fitness:
         return f"ICP fitness {fitness:.2f} < {limits.min_icp_fitness:.2f}"
-    if rmse_mm > limits.max_icp_rmse_mm:
-        return f"ICP rmse {rmse_mm:.2f} mm > {limits.max_icp_rmse_mm:.2f}"
+    limit = max(1.2, limits.max_icp_rmse_ratio * plane_rms_mm)
+    if rmse_mm > limit:
+        return f"ICP rmse {rmse_mm:.2f} mm > {limit:.2f} ({limits.max_icp_rmse_ratio} x top rms)"
     if shift_mm > limits.max_icp_shift_mm:
         return f"ICP moved the top plane {shift_mm:.2f} mm > {limits.max_icp_shift_mm:.2f}"
     return None

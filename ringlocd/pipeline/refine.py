@@ -2,12 +2,25 @@
 
 Inputs are the BLOB analysis of the ROI and its masked depth pixels; the output is a RingPose or a
 Rejection whose reason names the gate that failed. No clock, camera or global state.
+
+Order of work, and why:
+
+1. A first plane through the top face, from pixels the blob's ellipses say are on it.
+2. A first height of that plane above the skin seen through the hole. A flat sticker or an
+   electrode fails here, on its 3D shape, before anything else can reject it for a lesser reason.
+3. Sub-pixel gray edges of the rim and the hole, back-projected onto the plane, and one centre
+   with two radii fitted to both (exact perspective correction; see fit.py). Where a wall moves
+   the outline seen (tilted rings), that stretch of the edge is left out.
+4. Depth reselected in 3D around that centre (radial bands stay clear of the walls at any tilt),
+   the plane refitted, the edges back-projected again, the height measured again.
+5. ICP against the template, started from the fit; it refines the plane, not the lateral centre.
+6. The gates.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -15,16 +28,33 @@ from ringlocd.frames import Intrinsics
 from ringlocd.geometry import RING
 from ringlocd.pipeline import edges
 from ringlocd.pipeline.cloud import back_project, pixel_rays
-from ringlocd.pipeline.fit import Plane, fit_concentric, fit_plane, plane_basis, robust_mean
+from ringlocd.pipeline.fit import (
+    Circles,
+    Plane,
+    fit_concentric,
+    fit_plane,
+    plane_basis,
+    robust_mean,
+)
 from ringlocd.pipeline.gate import GateLimits, check_height, check_radii, check_registration
 from ringlocd.pipeline.mask import Blob, Ellipse
 from ringlocd.pipeline.register import pose_matrix, register
 from ringlocd.pipeline.types import Quality, Rejection, RingPose
 
-WALL_TOLERANCE_MM = 0.1  # edge points where a wall shows wider than this are left out
+WALL_TOLERANCE_MM = 0.05  # edge points whose outline a wall moves more than this are left out
 EDGE_MARGIN_PX = 2.0  # depth pixels this close to an edge are mixed; keep them out of the fits
+# Radial bands (mm from the ring axis) for the top face and for the floor seen through the hole:
+# clear of the walls (at 5 and 12 mm) by more than the centre's uncertainty.
+TOP_BAND_MM = (RING.hole_radius_mm + 1.0, RING.outer_radius_mm - 1.0)
+FLOOR_RADIUS_MM = RING.hole_radius_mm - 1.2
+# The first height only has to tell a ring from flat or domed look-alikes; the final gate is tight.
+FIRST_HEIGHT_MM = (1.0, 2 * RING.height_mm)
 
-Timer = Callable[[str], None]
+Lap = Callable[[str], None]
+
+
+class _Reject(Exception):
+    """Raised inside this module to leave the ROI with a reason; never escapes refine_ring."""
 
 
 def _inside(e: Ellipse, u: np.ndarray, v: np.ndarray, margin_px: float) -> np.ndarray:
@@ -35,30 +65,15 @@ def _outside(e: Ellipse, u: np.ndarray, v: np.ndarray, margin_px: float) -> np.n
     return e.level(u, v) > 1.0 + margin_px / max(min(e.a, e.b), 1.0)
 
 
-def _visible_wall_filter(
-    plane_pts: np.ndarray, centre: np.ndarray, normal: np.ndarray, sign: float
-) -> np.ndarray:
-    """Keep edge points where the adjacent wall is hidden (or shows narrower than tolerance).
+@dataclass(frozen=True)
+class _Edges:
+    """Sub-pixel edge pixels of the rim and the hole (full-image coordinates, (N, 2))."""
 
-    Seen at a tilt, the outer wall shows on the side facing the camera and the inner wall on the
-    opposite side; there the visible white boundary is the wall's skin-side edge, not the top
-    face's. ``sign`` is +1 for the rim, -1 for the hole.
-    """
-    toward = -centre / np.linalg.norm(centre)
-    in_plane = toward - normal * (toward @ normal)
-    sin_tilt = float(np.linalg.norm(in_plane))
-    if sin_tilt * RING.height_mm <= WALL_TOLERANCE_MM:
-        return np.ones(len(plane_pts), dtype=bool)
-    radial = plane_pts - centre
-    radial /= np.maximum(np.linalg.norm(radial, axis=1, keepdims=True), 1e-9)
-    facing = sign * (radial @ (in_plane / sin_tilt))
-    return np.asarray(facing * sin_tilt * RING.height_mm <= WALL_TOLERANCE_MM)
+    rim: np.ndarray
+    hole: np.ndarray
 
 
-def _edges_on_plane(
-    gray: np.ndarray, blob: Blob, plane: Plane, intr: Intrinsics, speckle: bool
-) -> tuple[np.ndarray, np.ndarray] | str:
-    """Sub-pixel rim and hole edges, back-projected onto the top plane (3D, mm)."""
+def _find_edges(gray: np.ndarray, blob: Blob, speckle: bool) -> _Edges:
     assert blob.hole is not None
     patch = edges.prepare(gray, blob.roi, speckle)
     origin = (blob.roi[0], blob.roi[1])
@@ -67,74 +82,122 @@ def _edges_on_plane(
     rim, _ = edges.edge_points(patch, origin, blob.outer, -1, half_o)
     hole, _ = edges.edge_points(patch, origin, blob.hole, +1, half_h)
     if min(len(rim), len(hole)) < 12:
-        return f"too few gray edge points (rim {len(rim)}, hole {len(hole)})"
-    return (
-        plane.intersect(pixel_rays(rim[:, 0], rim[:, 1], intr)),
-        plane.intersect(pixel_rays(hole[:, 0], hole[:, 1], intr)),
-    )
+        raise _Reject(f"too few gray edge points (rim {len(rim)}, hole {len(hole)})")
+    return _Edges(rim, hole)
 
 
-def refine_ring(
-    gray: np.ndarray,
-    blob: Blob,
-    u: np.ndarray,
-    v: np.ndarray,
-    z: np.ndarray,
-    intr: Intrinsics,
-    speckle: bool,
-    limits: GateLimits,
-    lap: Timer,
-) -> RingPose | Rejection:
+def _hidden_wall(plane_pts: np.ndarray, centre: np.ndarray, normal: np.ndarray,
+                 radius: float, rim: bool) -> np.ndarray:
+    """Keep edge points where the boundary seen is the top face's own edge.
+
+    Seen at a tilt theta, a wall's skin-side circle appears, in the top plane, shifted by
+    s = height * tan(theta) toward the camera. The white blob's outline is the union of the top
+    rim and that shifted circle, and the dark hole seen is their intersection; so in direction d
+    (dot product with the in-plane direction toward the camera) the outline leaves the true edge
+    by max(0, r(d) - R) on the rim and max(0, R - r(d)) on the hole, where r(d) is the distance
+    to the shifted circle. Points where that exceeds WALL_TOLERANCE_MM are left out.
+    """
+    toward = -centre / np.linalg.norm(centre)
+    cos_t = float(toward @ normal)
+    in_plane = toward - normal * cos_t
+    sin_t = float(np.linalg.norm(in_plane))
+    shift = RING.height_mm * sin_t / max(cos_t, 1e-6)
+    if shift <= WALL_TOLERANCE_MM:
+        return np.ones(len(plane_pts), dtype=bool)
+    radial = plane_pts - centre
+    radial /= np.maximum(np.linalg.norm(radial, axis=1, keepdims=True), 1e-9)
+    d = radial @ (in_plane / sin_t)
+    r = shift * d + np.sqrt(np.maximum(radius**2 - shift**2 * (1 - d * d), 0.0))
+    off = (r - radius) if rim else (radius - r)
+    return np.asarray(off <= WALL_TOLERANCE_MM)
+
+
+def _circles_on(plane: Plane, found: _Edges, centre_hint: np.ndarray, intr: Intrinsics,
+                limits: GateLimits) -> tuple[np.ndarray, Circles]:
+    """Back-project the edges onto ``plane`` and fit the concentric circles; return the centre."""
+    rim = plane.intersect(pixel_rays(found.rim[:, 0], found.rim[:, 1], intr))
+    hole = plane.intersect(pixel_rays(found.hole[:, 0], found.hole[:, 1], intr))
+    hint = plane.intersect(centre_hint[None, :] / centre_hint[2])[0]
+    rim = rim[_hidden_wall(rim, hint, plane.normal, RING.outer_radius_mm, rim=True)]
+    hole = hole[_hidden_wall(hole, hint, plane.normal, RING.hole_radius_mm, rim=False)]
+    if min(len(rim), len(hole)) < limits.min_edge_points:
+        raise _Reject(f"too few usable gray edge points (rim {len(rim)}, hole {len(hole)})")
+    e1, e2 = plane_basis(plane.normal)
+    try:
+        circles = fit_concentric([np.column_stack([(p - hint) @ e1, (p - hint) @ e2])
+                                  for p in (rim, hole)])
+    except ValueError as exc:
+        raise _Reject(f"circle fit failed: {exc}") from None
+    return hint + circles.centre[0] * e1 + circles.centre[1] * e2, circles
+
+
+def _height(plane: Plane, floor: np.ndarray, limits: GateLimits) -> float:
+    if len(floor) < limits.min_floor_points:
+        raise _Reject(f"too few depth points through the hole ({len(floor)} < "
+                      f"{limits.min_floor_points})")
+    return -robust_mean(plane.signed_distance(floor))
+
+
+def _first_plane(blob: Blob, pts: np.ndarray, u: np.ndarray, v: np.ndarray,
+                 limits: GateLimits) -> tuple[Plane, float]:
+    """Plane and height from the pixels the blob's ellipses put on the top face and the floor."""
+    assert blob.hole is not None
+    top = _inside(blob.outer, u, v, EDGE_MARGIN_PX) & _outside(blob.hole, u, v, EDGE_MARGIN_PX)
+    if top.sum() < limits.min_top_points:
+        raise _Reject(f"too few depth points on the top face ({int(top.sum())} < "
+                      f"{limits.min_top_points})")
+    plane = fit_plane(pts[top])
+    height = _height(plane, pts[_inside(blob.hole, u, v, 1.5)], limits)
+    if not FIRST_HEIGHT_MM[0] <= height <= FIRST_HEIGHT_MM[1]:
+        raise _Reject(check_height(height, limits) or f"height {height:.2f} mm")
+    return plane, height
+
+
+def _reselect(pts: np.ndarray, plane: Plane, centre: np.ndarray, limits: GateLimits
+              ) -> tuple[Plane, np.ndarray, int]:
+    """Refit the plane on the top-face band around ``centre``; return it, the floor, top count."""
+    h = plane.signed_distance(pts)
+    rel = pts - centre
+    radial = np.linalg.norm(rel - np.outer(rel @ plane.normal, plane.normal), axis=1)
+    top = (radial > TOP_BAND_MM[0]) & (radial < TOP_BAND_MM[1]) & (np.abs(h) < 1.5)
+    if top.sum() < limits.min_top_points:
+        raise _Reject(f"too few depth points on the top face ({int(top.sum())} < "
+                      f"{limits.min_top_points})")
+    floor = (radial < FLOOR_RADIUS_MM) & (np.abs(h) < 2 * RING.height_mm + 2.0)
+    return fit_plane(pts[top]), pts[floor], int(top.sum())
+
+
+def refine_ring(gray: np.ndarray, blob: Blob, u: np.ndarray, v: np.ndarray, z: np.ndarray,
+                intr: Intrinsics, speckle: bool, limits: GateLimits,
+                lap: Lap) -> RingPose | Rejection:
     """Locate one ring from its blob and masked depth (pixels u, v with depth z in mm)."""
-    reject = lambda reason: Rejection(reason, blob.roi)  # noqa: E731 - one-line helper
     if blob.hole is None:
-        return reject("no hole in the blob")
+        return Rejection("no hole in the blob", blob.roi)
+    try:
+        return _refine(gray, blob, u, v, z, intr, speckle, limits, lap)
+    except _Reject as why:
+        return Rejection(str(why), blob.roi)
+
+
+def _refine(gray: np.ndarray, blob: Blob, u: np.ndarray, v: np.ndarray, z: np.ndarray,
+            intr: Intrinsics, speckle: bool, limits: GateLimits, lap: Lap) -> RingPose:
     pts = back_project(u, v, z, intr)
     lap("cloud")
-    top_sel = _inside(blob.outer, u, v, EDGE_MARGIN_PX) & _outside(blob.hole, u, v, EDGE_MARGIN_PX)
-    floor_sel = _inside(blob.hole, u, v, 1.5)
-    if top_sel.sum() < limits.min_top_points:
-        return reject(
-            f"too few depth points on the top face ({int(top_sel.sum())} < {limits.min_top_points})"
-        )
-    plane = fit_plane(pts[top_sel])
+    first, _ = _first_plane(blob, pts, u, v, limits)
+    found = _find_edges(gray, blob, speckle)
+    hint = np.array([(blob.outer.cx - intr.cx) / intr.fx, (blob.outer.cy - intr.cy) / intr.fy, 1.0])
+    centre, _ = _circles_on(first, found, hint, intr, limits)
+    plane, floor, top_points = _reselect(pts, first, centre, limits)
     if plane.rms_mm > limits.max_plane_rms_mm:
-        return reject(
-            f"top face not flat: plane rms {plane.rms_mm:.2f} mm > {limits.max_plane_rms_mm:.2f}"
-        )
-    # The 3D shape decides first: a flat sticker or an electrode must fail here, on geometry.
-    floor = pts[floor_sel]
-    if len(floor) < limits.min_floor_points:
-        return reject(
-            f"too few depth points through the hole ({len(floor)} < {limits.min_floor_points})"
-        )
-    height = -robust_mean(plane.signed_distance(floor))
+        raise _Reject(f"top face not flat: plane rms {plane.rms_mm:.2f} mm > "
+                      f"{limits.max_plane_rms_mm:.2f}")
+    height = _height(plane, floor, limits)
     reason = check_height(height, limits)
     if reason:
-        return reject(reason)
-    found = _edges_on_plane(gray, blob, plane, intr, speckle)
-    if isinstance(found, str):
-        return reject(found)
-    rim3, hole3 = found
-    centre0 = plane.intersect(
-        pixel_rays(np.array([blob.outer.cx]), np.array([blob.outer.cy]), intr)
-    )[0]
-    e1, e2 = plane_basis(plane.normal)
-
-    def to2d(p: np.ndarray) -> np.ndarray:
-        return np.column_stack([(p - centre0) @ e1, (p - centre0) @ e2])
-
-    rim3 = rim3[_visible_wall_filter(rim3, centre0, plane.normal, +1.0)]
-    hole3 = hole3[_visible_wall_filter(hole3, centre0, plane.normal, -1.0)]
-    if min(len(rim3), len(hole3)) < limits.min_edge_points:
-        return reject(f"too few usable gray edge points (rim {len(rim3)}, hole {len(hole3)})")
-    try:
-        circles = fit_concentric([to2d(rim3), to2d(hole3)])
-    except ValueError as exc:
-        return reject(f"circle fit failed: {exc}")
-    top_fit = centre0 + circles.centre[0] * e1 + circles.centre[1] * e2
-    r_outer, r_hole = circles.radii
+        raise _Reject(reason)
+    top_fit, circles = _circles_on(plane, found, centre, intr, limits)
     lap("fit")
+    e1, _ = plane_basis(plane.normal)
     reg = register(pts, pose_matrix(top_fit - RING.height_mm * plane.normal, plane.normal, e1))
     normal = reg.pose[:3, 2]
     top_icp = reg.pose[:3, 3] + RING.height_mm * normal
@@ -142,42 +205,35 @@ def refine_ring(
     ray = top_fit / np.linalg.norm(top_fit)
     top = ray * float((normal @ top_icp) / (normal @ ray))
     entry = top - RING.height_mm * normal
-    # ICP may slide along the annulus (reported), but it must agree on the height of the plane.
-    shift = float(abs(normal @ (top_icp - top_fit)))
-    slide = float(np.linalg.norm(top_icp - top_fit))
     lap("register")
-    quality = Quality(
-        method="refined",
-        points=reg.points,
-        top_points=int(top_sel.sum()),
-        floor_points=len(floor),
-        fit_rms_mm=plane.rms_mm,
-        edge_rms_mm=circles.rms_mm,
-        outer_radius_mm=r_outer,
-        hole_radius_mm=r_hole,
-        height_mm=height,
-        icp_fitness=reg.fitness,
-        icp_rmse_mm=reg.rmse_mm,
-        icp_shift_mm=shift,
-        icp_slide_mm=slide,
-    )
-    reason = _gate(quality, normal, top, limits)
+    quality = Quality(method="refined", points=reg.points, top_points=top_points,
+                      floor_points=len(floor), fit_rms_mm=plane.rms_mm,
+                      edge_rms_mm=circles.rms_mm, outer_radius_mm=circles.radii[0],
+                      hole_radius_mm=circles.radii[1], height_mm=height,
+                      icp_fitness=reg.fitness, icp_rmse_mm=reg.rmse_mm,
+                      # ICP may slide along the annulus (reported), but must agree on the height.
+                      icp_shift_mm=float(abs(normal @ (top_icp - top_fit))),
+                      icp_slide_mm=float(np.linalg.norm(top_icp - top_fit)))
+    reason = _gate(quality, normal, top, intr, limits)
     lap("gate")
     if reason is not None:
-        return reject(reason)
+        raise _Reject(reason)
     return RingPose(_vec(entry), _vec(normal), _vec(top), _rounded(asdict(quality)), blob.roi)
 
 
-def _gate(q: Quality, normal: np.ndarray, top: np.ndarray, limits: GateLimits) -> str | None:
-    if q.edge_rms_mm > limits.max_edge_rms_mm:
-        return f"edges off the circles: rms {q.edge_rms_mm:.3f} mm > {limits.max_edge_rms_mm}"
+def _gate(q: Quality, normal: np.ndarray, top: np.ndarray, intr: Intrinsics,
+          limits: GateLimits) -> str | None:
+    edge_px = q.edge_rms_mm * intr.fx / float(top[2])  # the edges' precision is a pixel matter
+    if edge_px > limits.max_edge_rms_px:
+        return (f"edges off the circles: rms {edge_px:.2f} px > {limits.max_edge_rms_px:.2f} "
+                f"({q.edge_rms_mm:.3f} mm)")
     reason = check_radii(q.outer_radius_mm, q.hole_radius_mm, limits)
     if reason:
         return reason
     tilt = float(np.degrees(np.arccos(np.clip(-normal @ top / np.linalg.norm(top), -1, 1))))
     if tilt > limits.max_tilt_deg:
         return f"tilted {tilt:.0f} deg from the line of sight > {limits.max_tilt_deg:.0f}"
-    return check_registration(q.icp_fitness, q.icp_rmse_mm, q.icp_shift_mm, limits)
+    return check_registration(q.icp_fitness, q.icp_rmse_mm, q.fit_rms_mm, q.icp_shift_mm, limits)
 
 
 def _vec(a: np.ndarray) -> tuple[float, float, float]:

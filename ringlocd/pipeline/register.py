@@ -5,9 +5,11 @@ seen through the hole (a disc at the entry point). It is the ICP *target*, so th
 residuals use its exact CAD normals rather than normals estimated from noisy depth. The ROI cloud is
 the source; ICP starts from the fitted pose.
 
-Why k = 1.0 mm for the Tukey loss: per-pixel depth noise is 0.2-0.5 mm at 300-500 mm, so true ring
-points keep almost full weight, while mixed pixels at occluding edges, the skin beyond the template
-and the black surround (errors of millimetres) get zero weight.
+Why k = 2.5 mm for the Tukey loss: depth arrives quantised to 1 mm and, on a ring facing the camera,
+most top-face pixels share two or three levels. Tukey's weight (1 - (r/k)^2)^2 must stay high for
+the neighbouring levels (0.70 at 1 mm), or ICP snaps the plane onto one level and keeps it there.
+Gross outliers (mixed pixels at occluding edges, skin beyond the template, the black surround)
+are further off than that and get zero weight.
 
 Point-to-plane on a flat annulus is free to slide sideways, so the lateral centre is not taken from
 ICP: the caller keeps the gray-edge centre and uses ICP for the plane (normal and height) and for
@@ -25,8 +27,8 @@ import open3d as o3d
 from ringlocd.geometry import RING
 
 TEMPLATE_STEP_MM = 0.5  # about a depth pixel at 300 mm; finer costs time, not accuracy
-TUKEY_K_MM = 1.0
-MAX_CORRESPONDENCE_MM = 2.0
+TUKEY_K_MM = 2.5
+MAX_CORRESPONDENCE_MM = 3.0
 MAX_ITERATIONS = 10  # it starts from the fit, so the normal settles within a few steps
 SOURCE_RADIUS_MM = RING.outer_radius_mm + 2.5  # ROI points further from the axis are not the ring
 
