@@ -84,8 +84,9 @@ def cmd_locate(args: argparse.Namespace) -> int:
         while args.frames is None or count < args.frames:
             try:
                 gray, depth = cam.acquire(args.mode)
-                result = locate_frame(gray.image, depth.depth, intr, config,
-                                      speckle=get_mode(gray.mode).oneshot)
+                result = locate_frame(
+                    gray.image, depth.depth, intr, config, speckle=get_mode(gray.mode).oneshot
+                )
             except EndOfStream:
                 break
             except (BadFrame, BadRecording) as exc:  # one bad frame: say so and go on
@@ -174,28 +175,53 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print a JSON summary instead of text")
     p.set_defaults(func=cmd_record)
 
-    p = sub.add_parser("locate", help="locate the rings in each frame of a source",
-                       description=cmd_locate.__doc__)
+    p = sub.add_parser(
+        "locate", help="locate the rings in each frame of a source", description=cmd_locate.__doc__
+    )
     _add_source(p)
-    p.add_argument("--method", choices=["refined", "traditional"], default="refined",
-                   help="refined: the full pipeline with its quality gates (default); "
-                        "traditional: the paper's section 2.1 baseline (2D circle centre mapped "
-                        "through the depth map, no 3D gates), for comparison only")
-    p.add_argument("--format", choices=["jsonl", "table"], default="table",
-                   help="jsonl: one JSON object per frame; table: readable (default)")
-    p.add_argument("--frames", type=int, default=None,
-                   help="stop after N frames (default: until the source ends or Ctrl-C)")
+    p.add_argument(
+        "--method",
+        choices=["refined", "traditional"],
+        default="refined",
+        help="refined: the full pipeline with its quality gates (default); "
+        "traditional: the paper's section 2.1 baseline (2D circle centre mapped "
+        "through the depth map, no 3D gates), for comparison only",
+    )
+    p.add_argument(
+        "--format",
+        choices=["jsonl", "table"],
+        default="table",
+        help="jsonl: one JSON object per frame; table: readable (default)",
+    )
+    p.add_argument(
+        "--frames",
+        type=int,
+        default=None,
+        help="stop after N frames (default: until the source ends or Ctrl-C)",
+    )
     p.set_defaults(func=cmd_locate)
 
-    p = sub.add_parser("bench", help="benchmarks: accuracy or latency",
-                       description=cmd_bench.__doc__)
+    p = sub.add_parser(
+        "bench", help="benchmarks: accuracy or latency", description=cmd_bench.__doc__
+    )
     bench = p.add_subparsers(dest="bench", required=True, metavar="BENCH")
-    b = bench.add_parser("accuracy", help="repeatability and error against truth, refined vs "
-                         "traditional, on a simulated suite (a few minutes)")
-    b.add_argument("--out", type=Path, default=None,
-                   help="directory for accuracy.json and PNG plots (default: none written)")
-    b.add_argument("--frames-per-scene", type=int, default=10,
-                   help="captures of each static scene (default: %(default)s)")
+    b = bench.add_parser(
+        "accuracy",
+        help="repeatability and error against truth, refined vs "
+        "traditional, on a simulated suite (a few minutes)",
+    )
+    b.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="directory for accuracy.json and PNG plots (default: none written)",
+    )
+    b.add_argument(
+        "--frames-per-scene",
+        type=int,
+        default=10,
+        help="captures of each static scene (default: %(default)s)",
+    )
     b.add_argument("--json", action="store_true", help="print the summary as JSON")
     b.set_defaults(func=cmd_bench)
     b = bench.add_parser("latency", help="per-stage p50/p95/p99 per 1280x800 frame, 1 and 4 rings")

@@ -16,8 +16,9 @@ T = TypeVar("T")
 class Progress:
     """``bar = Progress(total, "label")``, then ``bar.update()`` per item (or ``bar.iterate``)."""
 
-    def __init__(self, total: int, label: str, stream: TextIO | None = None,
-                 enabled: bool = True) -> None:
+    def __init__(
+        self, total: int, label: str, stream: TextIO | None = None, enabled: bool = True
+    ) -> None:
         self.total = max(int(total), 1)
         self.label = label
         self.stream = stream or sys.stderr
@@ -46,8 +47,10 @@ class Progress:
         frac = min(self.done / self.total, 1.0)
         if self._tty:
             bar = "#" * int(frac * 30)
-            self.stream.write(f"\r{self.label} [{bar:<30}] {self.done}/{self.total} "
-                              f"{rate:5.2f}/s {left:5.0f}s left ")
+            self.stream.write(
+                f"\r{self.label} [{bar:<30}] {self.done}/{self.total} "
+                f"{rate:5.2f}/s {left:5.0f}s left "
+            )
             if self.done >= self.total:
                 self.stream.write("\n")
         else:
@@ -55,6 +58,8 @@ class Progress:
             if decile == self._last_decile:
                 return
             self._last_decile = decile
-            self.stream.write(f"{self.label}: {self.done}/{self.total} ({frac:.0%}), "
-                              f"{rate:.2f}/s, {left:.0f}s left\n")
+            self.stream.write(
+                f"{self.label}: {self.done}/{self.total} ({frac:.0%}), "
+                f"{rate:.2f}/s, {left:.0f}s left\n"
+            )
         self.stream.flush()

@@ -44,13 +44,17 @@ class Condition:
     @property
     def name(self) -> str:
         s = "s" if self.surround else "n"
-        return (f"{self.group}: d{self.distance_mm:.0f} t{self.tilt_deg:.0f} l{self.lux:.0f} "
-                f"r{self.rings}{s} x{self.distractors} {self.mode}")
+        return (
+            f"{self.group}: d{self.distance_mm:.0f} t{self.tilt_deg:.0f} l{self.lux:.0f} "
+            f"r{self.rings}{s} x{self.distractors} {self.mode}"
+        )
 
     def url(self) -> str:
-        return (f"sim://?seed={self.seed}&rings={self.rings}&distance_mm={self.distance_mm}"
-                f"&tilt_deg={self.tilt_deg}&lux={self.lux}&surround={int(self.surround)}"
-                f"&distractors={self.distractors}&clock=virtual")
+        return (
+            f"sim://?seed={self.seed}&rings={self.rings}&distance_mm={self.distance_mm}"
+            f"&tilt_deg={self.tilt_deg}&lux={self.lux}&surround={int(self.surround)}"
+            f"&distractors={self.distractors}&clock=virtual"
+        )
 
 
 def suite() -> list[Condition]:
@@ -60,13 +64,17 @@ def suite() -> list[Condition]:
     c: list[Condition] = []
     c += [Condition("distance", distance_mm=d) for d in (300, 350, 400, 500, 600)]
     c += [Condition("tilt", tilt_deg=t) for t in (0, 10, 20, 30, 35)]
-    c += [Condition("tilt45", tilt_deg=45, rings=3), Condition("tilt45", tilt_deg=45,
-                                                              surround=False, rings=3)]
+    c += [
+        Condition("tilt45", tilt_deg=45, rings=3),
+        Condition("tilt45", tilt_deg=45, surround=False, rings=3),
+    ]
     c += [Condition("lux", lux=x) for x in (130, 750)]
     c += [Condition("rings", rings=1, distractors=0), Condition("rings", rings=4, distractors=2)]
     c += [Condition("surround", surround=False, tilt_deg=t) for t in (0, 20, 35)]
-    c += [Condition("distractors", rings=0, distractors=4),
-          Condition("distractors", rings=0, distractors=4, surround=False, tilt_deg=30)]
+    c += [
+        Condition("distractors", rings=0, distractors=4),
+        Condition("distractors", rings=0, distractors=4, surround=False, tilt_deg=30),
+    ]
     c += [Condition("oneshot", mode="oneshot", tilt_deg=t) for t in (0, 25)]
     c += [Condition("oneshot", mode="oneshot", distance_mm=550, tilt_deg=15)]
     c += [Condition("mode", mode=m) for m in ("static_quality", "dynamic_fast")]
@@ -74,16 +82,29 @@ def suite() -> list[Condition]:
 
 
 def _empty_method() -> dict[str, Any]:
-    return {"truth_instances": 0, "detected": 0, "false_positives": 0, "errors_mm": [],
-            "normal_errors_deg": [], "tracks": []}
+    return {
+        "truth_instances": 0,
+        "detected": 0,
+        "false_positives": 0,
+        "errors_mm": [],
+        "normal_errors_deg": [],
+        "tracks": [],
+    }
 
 
-def run_condition(cond: Condition, frames: int, detector: Detector | None,
-                  tick: Callable[[], None]) -> dict[str, Any]:
+def run_condition(
+    cond: Condition, frames: int, detector: Detector | None, tick: Callable[[], None]
+) -> dict[str, Any]:
     """Capture ``frames`` frames of one scene and locate them with both methods."""
     speckle = get_mode(cond.mode).oneshot
-    configs = {m: (PipelineConfig(method=m) if detector is None
-                   else PipelineConfig(method=m, detector=detector)) for m in METHODS}
+    configs = {
+        m: (
+            PipelineConfig(method=m)
+            if detector is None
+            else PipelineConfig(method=m, detector=detector)
+        )
+        for m in METHODS
+    }
     out = {m: _empty_method() for m in METHODS}
     positions: dict[str, list[list[list[float] | None]]] = {m: [] for m in METHODS}
     with camera_for_url(cond.url(), clock=VirtualClock()) as cam:
@@ -108,8 +129,9 @@ def run_condition(cond: Condition, frames: int, detector: Detector | None,
                     err = np.subtract(pose.entry_point_mm, truth[j].entry_point_mm)
                     o["errors_mm"].append(float(np.linalg.norm(err)))
                     if pose.normal is not None:
-                        o["normal_errors_deg"].append(normal_error_deg(pose.normal,
-                                                                       truth[j].normal))
+                        o["normal_errors_deg"].append(
+                            normal_error_deg(pose.normal, truth[j].normal)
+                        )
                     row.append([float(v) for v in pose.entry_point_mm])
                 positions[m].append(row)
             tick()
@@ -126,11 +148,18 @@ def _tracks(rows: list[list[list[float] | None]]) -> list[dict[str, Any]]:
         failures = sum(1 for r in rows if r[j] is None)
         if len(found) >= 2:
             sigma, mean_dev = repeatability(found)
-            tracks.append({"sigma_mm": [float(s) for s in sigma], "mean_dev_mm": mean_dev,
-                           "failures": failures, "captures": len(rows)})
+            tracks.append(
+                {
+                    "sigma_mm": [float(s) for s in sigma],
+                    "mean_dev_mm": mean_dev,
+                    "failures": failures,
+                    "captures": len(rows),
+                }
+            )
         else:
-            tracks.append({"sigma_mm": None, "mean_dev_mm": None, "failures": failures,
-                           "captures": len(rows)})
+            tracks.append(
+                {"sigma_mm": None, "mean_dev_mm": None, "failures": failures, "captures": len(rows)}
+            )
     return tracks
 
 
@@ -141,8 +170,9 @@ def _stats(values: list[float]) -> dict[str, float | None]:
     return {"mean": float(a.mean()), "p95": float(np.percentile(a, 95)), "max": float(a.max())}
 
 
-def summarise(results: list[dict[str, Any]], select: Callable[[dict[str, Any]], bool]
-              ) -> dict[str, Any]:
+def summarise(
+    results: list[dict[str, Any]], select: Callable[[dict[str, Any]], bool]
+) -> dict[str, Any]:
     """Pool the conditions ``select`` picks, per method."""
     out: dict[str, Any] = {}
     for m in METHODS:
@@ -168,14 +198,19 @@ def summarise(results: list[dict[str, Any]], select: Callable[[dict[str, Any]], 
                     devs.append(t["mean_dev_mm"])
         sig = np.array(sigmas) if sigmas else np.zeros((0, 3))
         out[m] = {
-            "truth_instances": truth, "detected": det, "false_positives": fp,
+            "truth_instances": truth,
+            "detected": det,
+            "false_positives": fp,
             "recall": det / truth if truth else None,
-            "failures": failures, "captures": captures,
+            "failures": failures,
+            "captures": captures,
             "sigma_mm_rms": [float(np.sqrt(np.mean(sig[:, k] ** 2))) for k in range(3)]
-            if len(sig) else None,
+            if len(sig)
+            else None,
             "sigma_mm_max": [float(sig[:, k].max()) for k in range(3)] if len(sig) else None,
             "mean_dev_mm": float(np.mean(devs)) if devs else None,
-            "error_mm": _stats(errs), "normal_error_deg": _stats(nerrs),
+            "error_mm": _stats(errs),
+            "normal_error_deg": _stats(nerrs),
         }
     return out
 
@@ -185,8 +220,13 @@ def in_targets(c: dict[str, Any]) -> bool:
     return bool(c["rings"] > 0 and c["tilt_deg"] <= TARGET_TILT_DEG)
 
 
-def run(frames: int, out_dir: Path | None, detector: Detector | None = None,
-        progress: bool = True, conditions: list[Condition] | None = None) -> dict[str, Any]:
+def run(
+    frames: int,
+    out_dir: Path | None,
+    detector: Detector | None = None,
+    progress: bool = True,
+    conditions: list[Condition] | None = None,
+) -> dict[str, Any]:
     """Run the whole suite; write results.json and plots into ``out_dir`` when given."""
     conds = conditions if conditions is not None else suite()
     bar = Progress(len(conds) * frames, "bench accuracy", enabled=progress)

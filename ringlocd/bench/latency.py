@@ -38,7 +38,13 @@ def run(frames: int, detector: Detector | None = None, progress: bool = True) ->
             for stage, ms in res.latency_ms.items():
                 laps.setdefault(stage, []).append(ms)
             bar.update()
-        scenes[name] = {s: {"p50": float(np.percentile(v, 50)), "p95": float(np.percentile(v, 95)),
-                            "p99": float(np.percentile(v, 99)), "max": float(np.max(v))}
-                        for s, v in laps.items()}
+        scenes[name] = {
+            s: {
+                "p50": float(np.percentile(v, 50)),
+                "p95": float(np.percentile(v, 95)),
+                "p99": float(np.percentile(v, 99)),
+                "max": float(np.max(v)),
+            }
+            for s, v in laps.items()
+        }
     return {"frames": frames, "width": width, "height": height, "scenes": scenes}

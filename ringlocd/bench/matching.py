@@ -24,7 +24,8 @@ def match(poses: tuple[RingPose, ...], truth: tuple[MarkerTruth, ...]) -> Match:
     """Greedy nearest matching within MATCH_MM, closest pairs first (deterministic)."""
     pairs = sorted(
         (float(np.linalg.norm(np.subtract(p.entry_point_mm, t.entry_point_mm))), i, j)
-        for i, p in enumerate(poses) for j, t in enumerate(truth)
+        for i, p in enumerate(poses)
+        for j, t in enumerate(truth)
     )
     of_truth: list[int | None] = [None] * len(truth)
     used: set[int] = set()
@@ -38,8 +39,9 @@ def match(poses: tuple[RingPose, ...], truth: tuple[MarkerTruth, ...]) -> Match:
     return Match(tuple(of_truth), tuple(i for i in range(len(poses)) if i not in used))
 
 
-def normal_error_deg(estimate: tuple[float, float, float], truth: tuple[float, float, float]
-                     ) -> float:
+def normal_error_deg(
+    estimate: tuple[float, float, float], truth: tuple[float, float, float]
+) -> float:
     """Angle between two unit normals in degrees."""
     c = float(np.clip(np.dot(estimate, truth), -1.0, 1.0))
     return float(np.degrees(np.arccos(c)))

@@ -11,8 +11,9 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 
-def _by(results: list[dict[str, Any]], group: str, key: str, method: str
-        ) -> tuple[list[float], list[float], list[float], list[float]]:
+def _by(
+    results: list[dict[str, Any]], group: str, key: str, method: str
+) -> tuple[list[float], list[float], list[float], list[float]]:
     xs, means, p95s, devs = [], [], [], []
     for r in results:
         c = r["condition"]
@@ -41,18 +42,28 @@ def accuracy_plots(results: list[dict[str, Any]], out_dir: Path) -> list[str]:
         log.warning("matplotlib is not installed (pip install 'ringlocd[bench]'): no plots")
         return []
     written = []
-    for group, key, label in (("distance", "distance_mm", "working distance [mm]"),
-                              ("tilt", "tilt_deg", "tilt [deg]")):
+    for group, key, label in (
+        ("distance", "distance_mm", "working distance [mm]"),
+        ("tilt", "tilt_deg", "tilt [deg]"),
+    ):
         fig, axes = plt.subplots(1, 2, figsize=(10, 4))
         for method, style in (("refined", "o-"), ("traditional", "s--")):
             xs, means, p95s, devs = _by(results, group, key, method)
             axes[0].plot(xs, means, style, label=f"{method} mean")
             axes[0].plot(xs, p95s, style, alpha=0.5, label=f"{method} p95")
             axes[1].plot(xs, devs, style, label=method)
-        axes[0].set(xlabel=label, ylabel="entry-point error vs truth [mm]", yscale="log",
-                    title=f"Error against ground truth by {group}")
-        axes[1].set(xlabel=label, ylabel="mean deviation from mean [mm]", yscale="log",
-                    title=f"Repeatability by {group}")
+        axes[0].set(
+            xlabel=label,
+            ylabel="entry-point error vs truth [mm]",
+            yscale="log",
+            title=f"Error against ground truth by {group}",
+        )
+        axes[1].set(
+            xlabel=label,
+            ylabel="mean deviation from mean [mm]",
+            yscale="log",
+            title=f"Repeatability by {group}",
+        )
         for ax in axes:
             ax.grid(True, which="both", alpha=0.3)
             ax.legend(fontsize=8)

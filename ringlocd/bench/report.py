@@ -12,9 +12,11 @@ def _f(v: float | None, fmt: str = ".3f") -> str:
 
 
 def _condition_rows(results: list[dict[str, Any]]) -> list[str]:
-    head = (f"{'condition':<48} {'method':<11} {'found':>7} {'FP':>3} {'fail':>4} "
-            f"{'σx':>6} {'σy':>6} {'σz':>6} {'dev':>6} {'err':>6} {'p95':>6} {'max':>6} "
-            f"{'n°p95':>6}")
+    head = (
+        f"{'condition':<48} {'method':<11} {'found':>7} {'FP':>3} {'fail':>4} "
+        f"{'σx':>6} {'σy':>6} {'σz':>6} {'dev':>6} {'err':>6} {'p95':>6} {'max':>6} "
+        f"{'n°p95':>6}"
+    )
     rows = [head, "-" * len(head)]
     for r in results:
         for m in METHODS:
@@ -29,10 +31,12 @@ def _condition_rows(results: list[dict[str, Any]]) -> list[str]:
             np95 = nerr[min(len(nerr) - 1, int(0.95 * len(nerr)))] if nerr else None
             mean = sum(errs) / len(errs) if errs else None
             name = r["condition"]["name"] if m == METHODS[0] else ""
-            rows.append(f"{name:<48} {m:<11} {o['detected']:>3}/{o['truth_instances']:<3} "
-                        f"{o['false_positives']:>3} {fails:>4} {_f(sig[0]):>6} {_f(sig[1]):>6} "
-                        f"{_f(sig[2]):>6} {_f(dev):>6} {_f(mean):>6} {_f(p95):>6} "
-                        f"{_f(errs[-1] if errs else None):>6} {_f(np95, '.2f'):>6}")
+            rows.append(
+                f"{name:<48} {m:<11} {o['detected']:>3}/{o['truth_instances']:<3} "
+                f"{o['false_positives']:>3} {fails:>4} {_f(sig[0]):>6} {_f(sig[1]):>6} "
+                f"{_f(sig[2]):>6} {_f(dev):>6} {_f(mean):>6} {_f(p95):>6} "
+                f"{_f(errs[-1] if errs else None):>6} {_f(np95, '.2f'):>6}"
+            )
     return rows
 
 
@@ -42,13 +46,15 @@ def _check(ok: bool | None) -> str:
 
 def accuracy_text(report: dict[str, Any]) -> str:
     """Per-condition rows for both methods, then the pooled figures against the targets."""
-    lines = [f"bench accuracy: {report['frames_per_scene']} captures per scene; per condition "
-             "the worst ring's σ and mean deviation from the mean (the paper's metric), error "
-             "against truth (mm), normal error p95 (deg)", ""]
+    lines = [
+        f"bench accuracy: {report['frames_per_scene']} captures per scene; per condition "
+        "the worst ring's σ and mean deviation from the mean (the paper's metric), error "
+        "against truth (mm), normal error p95 (deg)",
+        "",
+    ]
     lines += _condition_rows(report["conditions"])
     s = report["summary"]
-    t, r45, dis, one = (s["targets (tilt <= 35)"], s["tilt 45"], s["distractor-only"],
-                        s["oneshot"])
+    t, r45, dis, one = (s["targets (tilt <= 35)"], s["tilt 45"], s["distractor-only"], s["oneshot"])
     ref, tra = t["refined"], t["traditional"]
     lines += ["", "summary (pooled)".ljust(40) + f"{'refined':>14} {'traditional':>14}  target"]
 
@@ -60,39 +66,88 @@ def accuracy_text(report: dict[str, Any]) -> str:
 
     for k, axis in enumerate("xyz"):
         v = ref["sigma_mm_rms"][k] if ref["sigma_mm_rms"] else None
-        row(f"σ{axis} (rms over rings), tilt<=35", sig(ref, k), sig(tra, k), "<= 0.05 mm",
-            None if v is None else v <= 0.05)
-    row("mean deviation from mean", _f(ref["mean_dev_mm"]), _f(tra["mean_dev_mm"]),
+        row(
+            f"σ{axis} (rms over rings), tilt<=35",
+            sig(ref, k),
+            sig(tra, k),
+            "<= 0.05 mm",
+            None if v is None else v <= 0.05,
+        )
+    row(
+        "mean deviation from mean",
+        _f(ref["mean_dev_mm"]),
+        _f(tra["mean_dev_mm"]),
         "<= 0.07 mm (paper 0.134)",
-        None if ref["mean_dev_mm"] is None else ref["mean_dev_mm"] <= 0.07)
-    ratio_ok = (None if not (ref["mean_dev_mm"] and tra["mean_dev_mm"])
-                else ref["mean_dev_mm"] <= tra["mean_dev_mm"] / 5)
+        None if ref["mean_dev_mm"] is None else ref["mean_dev_mm"] <= 0.07,
+    )
+    ratio_ok = (
+        None
+        if not (ref["mean_dev_mm"] and tra["mean_dev_mm"])
+        else ref["mean_dev_mm"] <= tra["mean_dev_mm"] / 5
+    )
     row("  refined / traditional", "", "", "<= 1/5", ratio_ok)
-    row("entry-point error p95", _f(ref["error_mm"]["p95"]), _f(tra["error_mm"]["p95"]),
-        "<= 0.5 mm", None if ref["error_mm"]["p95"] is None else ref["error_mm"]["p95"] <= 0.5)
-    row("entry-point error mean / max",
+    row(
+        "entry-point error p95",
+        _f(ref["error_mm"]["p95"]),
+        _f(tra["error_mm"]["p95"]),
+        "<= 0.5 mm",
+        None if ref["error_mm"]["p95"] is None else ref["error_mm"]["p95"] <= 0.5,
+    )
+    row(
+        "entry-point error mean / max",
         f"{_f(ref['error_mm']['mean'])}/{_f(ref['error_mm']['max'])}",
-        f"{_f(tra['error_mm']['mean'])}/{_f(tra['error_mm']['max'])}", "", None)
+        f"{_f(tra['error_mm']['mean'])}/{_f(tra['error_mm']['max'])}",
+        "",
+        None,
+    )
     nr = ref["normal_error_deg"]["p95"]
     row("normal error p95 (deg)", _f(nr, ".2f"), "-", "<= 2", None if nr is None else nr <= 2)
-    row("recall", _f(ref["recall"], ".4f"), _f(tra["recall"], ".4f"), ">= 0.995",
-        None if ref["recall"] is None else ref["recall"] >= 0.995)
-    row("failures (ring captures not located)", f"{ref['failures']}/{ref['captures']}",
-        f"{tra['failures']}/{tra['captures']}", "(paper: 3/17 traditional)", None)
-    row("false positives, scenes with rings", str(ref["false_positives"]),
-        str(tra["false_positives"]), "", None)
+    row(
+        "recall",
+        _f(ref["recall"], ".4f"),
+        _f(tra["recall"], ".4f"),
+        ">= 0.995",
+        None if ref["recall"] is None else ref["recall"] >= 0.995,
+    )
+    row(
+        "failures (ring captures not located)",
+        f"{ref['failures']}/{ref['captures']}",
+        f"{tra['failures']}/{tra['captures']}",
+        "(paper: 3/17 traditional)",
+        None,
+    )
+    row(
+        "false positives, scenes with rings",
+        str(ref["false_positives"]),
+        str(tra["false_positives"]),
+        "",
+        None,
+    )
     dref, dtra = dis["refined"], dis["traditional"]
-    row("false positives, distractor-only", str(dref["false_positives"]),
-        str(dtra["false_positives"]), "0", dref["false_positives"] == 0)
+    row(
+        "false positives, distractor-only",
+        str(dref["false_positives"]),
+        str(dtra["false_positives"]),
+        "0",
+        dref["false_positives"] == 0,
+    )
     r45r, r45t = r45["refined"], r45["traditional"]
-    row("recall at 45 deg", _f(r45r["recall"], ".4f"), _f(r45t["recall"], ".4f"), ">= 0.95",
-        None if r45r["recall"] is None else r45r["recall"] >= 0.95)
-    row("error p95 at 45 deg", _f(r45r["error_mm"]["p95"]), _f(r45t["error_mm"]["p95"]), "",
-        None)
+    row(
+        "recall at 45 deg",
+        _f(r45r["recall"], ".4f"),
+        _f(r45t["recall"], ".4f"),
+        ">= 0.95",
+        None if r45r["recall"] is None else r45r["recall"] >= 0.95,
+    )
+    row("error p95 at 45 deg", _f(r45r["error_mm"]["p95"]), _f(r45t["error_mm"]["p95"]), "", None)
     oref, otra = one["refined"], one["traditional"]
-    row("oneshot: recall / error p95",
+    row(
+        "oneshot: recall / error p95",
         f"{_f(oref['recall'], '.3f')}/{_f(oref['error_mm']['p95'])}",
-        f"{_f(otra['recall'], '.3f')}/{_f(otra['error_mm']['p95'])}", "", None)
+        f"{_f(otra['recall'], '.3f')}/{_f(otra['error_mm']['p95'])}",
+        "",
+        None,
+    )
     if report.get("plots"):
         lines += ["", "plots: " + ", ".join(report["plots"])]
     return "\n".join(lines)
@@ -105,10 +160,13 @@ def latency_text(report: dict[str, Any]) -> str:
         lines.append(f"{scene} ({report['frames']} frames, {report['width']}x{report['height']})")
         lines.append(f"  {'stage':<10} {'p50':>8} {'p95':>8} {'p99':>8} {'max':>8}   ms")
         for stage, q in stages.items():
-            lines.append(f"  {stage:<10} {q['p50']:>8.2f} {q['p95']:>8.2f} {q['p99']:>8.2f} "
-                         f"{q['max']:>8.2f}")
+            lines.append(
+                f"  {stage:<10} {q['p50']:>8.2f} {q['p95']:>8.2f} {q['p99']:>8.2f} {q['max']:>8.2f}"
+            )
     target = report["scenes"].get("4 rings", {}).get("total", {}).get("p50")
     if target is not None:
-        lines.append(f"\n4 rings total p50 {target:.1f} ms (target <= 40 ms) "
-                     f"{'ok' if target <= 40 else 'NO'}")
+        lines.append(
+            f"\n4 rings total p50 {target:.1f} ms (target <= 40 ms) "
+            f"{'ok' if target <= 40 else 'NO'}"
+        )
     return "\n".join(lines)

@@ -30,15 +30,17 @@ class Detector(Protocol):
 
 @dataclass(frozen=True)
 class ClassicalParams:
-    """Thresholds of the classical detector. Areas are pixels of the white blob (with its hole)."""
+    """Thresholds of the classical detector, in pixels of the detection image (half resolution:
+    a ring at 400 mm is about 26 px across). Areas are of the white blob with its hole.
+    """
 
-    blur_px: int = 5
+    blur_px: int = 3
     open_px: int = 3
-    block_px: int = 151  # adaptive-threshold window: wider than the largest ring we expect
+    block_px: int = 75  # adaptive-threshold window: wider than the largest ring we expect
     offset: float = 12.0  # how much brighter than the local mean a ring pixel is
     enhanced_level: int = 150  # threshold on the enhanced image (128 = no band-pass response)
-    min_area_px: int = 150
-    max_area_px: int = 40000
+    min_area_px: int = 40
+    max_area_px: int = 10000
     min_circularity: float = 0.55  # 4 pi A / P^2 of the filled outer contour
     min_axis_ratio: float = 0.35  # minor/major of the fitted ellipse: tilt up to about 70 degrees
 
@@ -72,7 +74,7 @@ class ClassicalDetector:
         out: list[Detection] = []
         for k in range(1, n):
             x, y, w, h, area = (int(v) for v in stats[k])
-            if not p.min_area_px <= area <= p.max_area_px or min(w, h) < 8:
+            if not p.min_area_px <= area <= p.max_area_px or min(w, h) < 4:
                 continue
             blob = (labels[y : y + h, x : x + w] == k).astype(np.uint8)
             contours, _ = cv2.findContours(blob, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
@@ -138,7 +140,21 @@ def nms(detections: list[Detection], threshold: float = 0.3) -> list[Detection]:
     return sorted(unique.values(), key=lambda d: (d.box[1], d.box[0]))
 
 
-def propose(detector: Detector, original: np.ndarray, enhanced: np.ndarray) -> list[Detection]:
-    """Run ``detector`` on both images and fuse the proposals with NMS."""
-    both = detector.detect(original, "original") + detector.detect(enhanced, "enhanced")
-    return nms(both)
+# Detection runs on the image downscaled by this factor: proposals only need to find the ring,
+# the later stages measure it at full resolution. It quarters the cost of enhance and detect.
+DETECT_SCALE = 2
+
+
+def detection_image(gray: np.ndarray) -> np.ndarray:
+    """The full-resolution gray image downscaled by DETECT_SCALE (area averaging)."""
+    h, w = gray.shape
+    return cv2.resize(gray, (w // DETECT_SCALE, h // DETECT_SCALE), interpolation=cv2.INTER_AREA)
+
+
+def to_full_resolution(detections: list[Detection]) -> list[Detection]:
+    """Boxes from the detection image back in full-resolution pixels."""
+    s = DETECT_SCALE
+    return [
+        Detection((d.box[0] * s, d.box[1] * s, d.box[2] * s, d.box[3] * s), d.score, d.source)
+        for d in detections
+    ]

@@ -6,6 +6,10 @@ keeps ring-scale detail (a rim is a few pixels wide) while sigma 15 removes the 
 illumination (flood fall-off, skin shading), so the band between them is where the ring's edges
 live. The result is centred at 128, as the paper's ``sub_image(..., 1, 128)``, and scaled so the
 strongest 0.1 % of responses reach the ends of the 8-bit range.
+
+The sigmas are in pixels of the full-resolution 1280x800 image; ``scale`` says how much smaller
+the image given is (the detector works at half resolution), and the sigmas shrink with it so the
+same spatial band is kept.
 """
 
 from __future__ import annotations
@@ -33,15 +37,13 @@ def _dog_transfer(shape: tuple[int, int], s_small: float, s_large: float) -> np.
     return both
 
 
-def enhance(
-    gray: np.ndarray, s_small: float = SIGMA_DETAIL_PX, s_large: float = SIGMA_BACKGROUND_PX
-) -> np.ndarray:
+def enhance(gray: np.ndarray, scale: float = 1.0) -> np.ndarray:
     """The Fourier-enhanced 8-bit copy of ``gray`` (uint8 HxW in, uint8 HxW out)."""
     if gray.ndim != 2 or gray.dtype != np.uint8:
         raise ValueError(f"enhance needs a uint8 HxW image, got {gray.dtype} {gray.shape}")
     spectrum = cv2.dft(gray.astype(np.float32), flags=cv2.DFT_COMPLEX_OUTPUT)
     band = cv2.idft(
-        spectrum * _dog_transfer(gray.shape, s_small, s_large),
+        spectrum * _dog_transfer(gray.shape, SIGMA_DETAIL_PX / scale, SIGMA_BACKGROUND_PX / scale),
         flags=cv2.DFT_REAL_OUTPUT | cv2.DFT_SCALE,
     )
     scale = float(np.percentile(np.abs(band[::4, ::4]), 99.9))

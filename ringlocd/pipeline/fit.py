@@ -41,14 +41,19 @@ def _mad_scale(r: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(r - np.median(r))))
 
 
-def fit_plane(points: np.ndarray, iterations: int = 6, floor_mm: float = 0.5) -> Plane:
-    """Robust plane through (N >= 3) points; raises ValueError if they are degenerate."""
+def fit_plane(points: np.ndarray, iterations: int = 4, floor_mm: float = 0.5) -> Plane:
+    """Robust plane through (N >= 3) points; raises ValueError if they are degenerate.
+
+    The robust scale is taken once, from the residuals of the plain least-squares plane, and
+    kept: re-estimating it every iteration costs two medians and changes nothing that matters.
+    """
     if len(points) < 3:
         raise ValueError(f"a plane needs 3 points, got {len(points)}")
     w = np.ones(len(points))
     normal = np.zeros(3)
     centroid = points.mean(axis=0)
-    for _ in range(iterations):
+    cutoff = 0.0
+    for it in range(iterations):
         centroid = (w[:, None] * points).sum(axis=0) / w.sum()
         q = points - centroid
         cov = (w[:, None] * q).T @ q
@@ -57,8 +62,9 @@ def fit_plane(points: np.ndarray, iterations: int = 6, floor_mm: float = 0.5) ->
             raise ValueError("points are collinear")
         normal = evecs[:, 0]
         r = q @ normal
-        scale = max(_mad_scale(r), floor_mm)
-        u = r / (TUKEY_C * scale)
+        if it == 0:
+            cutoff = TUKEY_C * max(_mad_scale(r), floor_mm)
+        u = r / cutoff
         w = np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
         if w.sum() < 3:
             w = np.ones(len(points))
@@ -105,7 +111,7 @@ def _algebraic(sets: list[np.ndarray]) -> tuple[np.ndarray, list[float]]:
 
 
 def _geometric(
-    sets: list[np.ndarray], c: np.ndarray, radii: list[float], iterations: int = 4
+    sets: list[np.ndarray], c: np.ndarray, radii: list[float], iterations: int = 3
 ) -> tuple[np.ndarray, list[float]]:
     params = np.concatenate([c, radii])
     for _ in range(iterations):
@@ -151,7 +157,7 @@ def fit_concentric(sets: list[np.ndarray], min_points: int = 12) -> Circles:
     return Circles(c, tuple(radii), float(np.sqrt(np.mean(res**2))), tuple(len(p) for p in sets))
 
 
-def robust_mean(values: np.ndarray, iterations: int = 5, floor: float = 0.5) -> float:
+def robust_mean(values: np.ndarray, iterations: int = 4, floor: float = 0.5) -> float:
     """Tukey-biweight location of ``values``: a mean that ignores gross outliers.
 
     Unlike the median it is not stuck on the 1 mm steps of quantised depth.
@@ -159,9 +165,9 @@ def robust_mean(values: np.ndarray, iterations: int = 5, floor: float = 0.5) -> 
     if len(values) == 0:
         raise ValueError("no values")
     m = float(np.median(values))
+    cutoff = TUKEY_C * max(_mad_scale(values), floor)
     for _ in range(iterations):
-        r = values - m
-        u = r / (TUKEY_C * max(_mad_scale(values), floor))
+        u = (values - m) / cutoff
         w = np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
         if w.sum() <= 0:
             break

@@ -17,7 +17,7 @@ from ringlocd.geometry import RING
 class GateLimits:
     """Thresholds of every gate (mm, degrees, counts)."""
 
-    min_top_points: int = 60
+    min_top_points: int = 40
     min_floor_points: int = 6
     min_edge_points: int = 24
     max_plane_rms_mm: float = 2.0  # a gross check: noisy modes reach 1 mm on a good ring
@@ -46,8 +46,7 @@ def check_height(height_mm: float, limits: GateLimits) -> str | None:
     tol = limits.height_tolerance_mm
     if abs(height_mm - RING.height_mm) > tol:
         return (
-            f"height {height_mm:.2f} mm above the skin, "
-            f"expected {RING.height_mm:.1f} ± {tol:.1f}"
+            f"height {height_mm:.2f} mm above the skin, expected {RING.height_mm:.1f} ± {tol:.1f}"
         )
     return None
 

@@ -1,23 +1,34 @@
 """The pipeline for one gray/depth pair: enhance, detect, mask, then per ROI refine or baseline.
 
 ``locate_frame`` is a pure function of its inputs (the timer only measures, it never changes a
-result), so the same frame always gives the same output bits.
+result), so the same frame always gives the same output bits. Given an executor it runs the
+enhanced-image branch beside the original one and the rings side by side; results are gathered
+in a fixed order, so threads change the timings only.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field
+from typing import Any, TypeVar
 
 import numpy as np
 
 from ringlocd.errors import BadFrame
 from ringlocd.frames import Intrinsics
-from ringlocd.pipeline.detect import ClassicalDetector, Detector, propose
+from ringlocd.pipeline.detect import (
+    DETECT_SCALE,
+    ClassicalDetector,
+    Detector,
+    detection_image,
+    nms,
+    to_full_resolution,
+)
 from ringlocd.pipeline.enhance import enhance
 from ringlocd.pipeline.gate import GateLimits
-from ringlocd.pipeline.mask import analyse_blob, label_mask, masked_depth, touches_border
+from ringlocd.pipeline.mask import Blob, analyse_blob, label_mask, masked_depth, touches_border
 from ringlocd.pipeline.refine import refine_ring
 from ringlocd.pipeline.traditional import locate_traditional
 from ringlocd.pipeline.types import FrameResult, Rejection, RingPose
@@ -35,6 +46,9 @@ class PipelineConfig:
     limits: GateLimits = field(default_factory=GateLimits)
 
 
+T = TypeVar("T")
+
+
 class _Laps:
     """Adds the time since the previous lap to a stage's total."""
 
@@ -48,10 +62,24 @@ class _Laps:
         self.totals[stage] += now - self.last
         self.last = now
 
+    def add(self, other: _Laps) -> None:
+        for k, v in other.totals.items():
+            self.totals[k] += v
+
     def ms(self) -> dict[str, float]:
+        """Per-stage work (summed over rings, which may overlap in time) and total wall time."""
         out = {k: round(v * 1e3, 3) for k, v in self.totals.items()}
-        out["total"] = round((self.last - self.start) * 1e3, 3)
+        out["total"] = round((self.clock() - self.start) * 1e3, 3)
         return out
+
+
+class _Inline:
+    """A stand-in for an executor that runs each call at once, in the caller's thread."""
+
+    def submit(self, fn: Callable[..., T], *args: Any) -> Future[T]:
+        f: Future[T] = Future()
+        f.set_result(fn(*args))
+        return f
 
 
 def check_inputs(gray: np.ndarray, depth: np.ndarray, intr: Intrinsics) -> None:
@@ -76,6 +104,46 @@ def _dedupe(poses: list[RingPose], limit_mm: float) -> tuple[list[RingPose], lis
     return kept, dropped
 
 
+def _enhanced_branch(
+    detector: Detector, small: np.ndarray, clock: Callable[[], float]
+) -> tuple[list[Any], _Laps]:
+    laps = _Laps(clock)
+    enhanced = enhance(small, scale=DETECT_SCALE)
+    laps("enhance")
+    found = detector.detect(enhanced, "enhanced")
+    laps("detect")
+    return found, laps
+
+
+def _one_roi(
+    k: int,
+    blob: Blob,
+    gray: np.ndarray,
+    depth: np.ndarray,
+    mask: np.ndarray,
+    intr: Intrinsics,
+    cfg: PipelineConfig,
+    speckle: bool,
+    clock: Callable[[], float],
+) -> tuple[RingPose | Rejection, _Laps]:
+    laps = _Laps(clock)
+    if cfg.method == "traditional":
+        result: RingPose | Rejection = locate_traditional(blob, depth, intr)
+        laps("fit")
+        return result, laps
+    u, v, z = masked_depth(depth, mask, k + 1, blob.roi, intr.mm_per_unit())
+    laps("mask")
+    try:
+        result = refine_ring(
+            gray, blob, u.astype(float), v.astype(float), z, intr, speckle, cfg.limits, laps
+        )
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+        # A numerical failure on one ROI (degenerate points, a singular fit) is that ROI's
+        # rejection; it must not take the other rings of the frame down with it.
+        result = Rejection(f"numerical failure: {exc}", blob.roi)
+    return result, laps
+
+
 def locate_frame(
     gray: np.ndarray,
     depth: np.ndarray,
@@ -84,6 +152,7 @@ def locate_frame(
     *,
     speckle: bool = False,
     clock: Callable[[], float] = time.perf_counter,
+    executor: Executor | None = None,
 ) -> FrameResult:
     """Locate every ring in one registered gray/depth pair.
 
@@ -95,11 +164,16 @@ def locate_frame(
     if cfg.method not in METHODS:
         raise ValueError(f"unknown method {cfg.method!r}; expected one of {', '.join(METHODS)}")
     check_inputs(gray, depth, intr)
+    pool: Executor | _Inline = executor or _Inline()
     laps = _Laps(clock)
-    enhanced = enhance(gray)
-    laps("enhance")
-    detections = propose(cfg.detector, gray, enhanced)
+    small = detection_image(gray)
+    branch = pool.submit(_enhanced_branch, cfg.detector, small, clock)
+    original = cfg.detector.detect(small, "original")
     laps("detect")
+    enhanced, branch_laps = branch.result()
+    laps.add(branch_laps)
+    laps.last = clock()
+    detections = to_full_resolution(nms(original + enhanced))
     rejected: list[Rejection] = []
     blobs = []
     for det in detections:
@@ -112,17 +186,19 @@ def locate_frame(
             blobs.append(blob)
     mask = label_mask(gray.shape, blobs)
     laps("mask")
+    futures = [
+        pool.submit(_one_roi, k, b, gray, depth, mask, intr, cfg, speckle, clock)
+        for k, b in enumerate(blobs)
+    ]
     poses: list[RingPose] = []
-    for k, blob in enumerate(blobs):
-        if cfg.method == "traditional":
-            result: RingPose | Rejection = locate_traditional(blob, depth, intr)
+    for f in futures:
+        result, roi_laps = f.result()
+        laps.add(roi_laps)
+        if isinstance(result, RingPose):
+            poses.append(result)
         else:
-            u, v, z = masked_depth(depth, mask, k + 1, blob.roi, intr.mm_per_unit())
-            laps("mask")
-            result = refine_ring(
-                gray, blob, u.astype(float), v.astype(float), z, intr, speckle, cfg.limits, laps
-            )
-        (poses if isinstance(result, RingPose) else rejected).append(result)  # type: ignore[arg-type]
+            rejected.append(result)
+    laps.last = clock()
     poses, dupes = _dedupe(poses, cfg.limits.duplicate_mm)
     laps("gate")
     return FrameResult(tuple(poses), tuple(rejected + dupes), laps.ms())

@@ -141,7 +141,7 @@ def label_mask(shape: tuple[int, int], blobs: list[Blob]) -> np.ndarray:
 def masked_depth(
     depth: np.ndarray, mask: np.ndarray, label: int, roi: Box, mm_per_unit: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(u, v, z_mm) of the pixels of ``label`` with valid depth: mask x depth in float, zeros out."""
+    """(u, v, z_mm) of the pixels of ``label`` with valid depth: mask x depth in float, no zeros."""
     x, y, w, h = roi
     window = (slice(y, y + h), slice(x, x + w))
     product = (mask[window] == label).astype(np.float64) * depth[window].astype(np.float64)

@@ -47,6 +47,9 @@ EDGE_MARGIN_PX = 2.0  # depth pixels this close to an edge are mixed; keep them 
 # clear of the walls (at 5 and 12 mm) by more than the centre's uncertainty.
 TOP_BAND_MM = (RING.hole_radius_mm + 1.0, RING.outer_radius_mm - 1.0)
 FLOOR_RADIUS_MM = RING.hole_radius_mm - 1.2
+# At steep tilts the stereo pair cannot see into the hole; then the skin just outside the ring is
+# the reference instead (the ring is pressed flat onto it).
+SKIN_BAND_MM = (RING.outer_radius_mm + 1.0, RING.outer_radius_mm + 5.0)
 # The first height only has to tell a ring from flat or domed look-alikes; the final gate is tight.
 FIRST_HEIGHT_MM = (1.0, 2 * RING.height_mm)
 
@@ -86,8 +89,9 @@ def _find_edges(gray: np.ndarray, blob: Blob, speckle: bool) -> _Edges:
     return _Edges(rim, hole)
 
 
-def _hidden_wall(plane_pts: np.ndarray, centre: np.ndarray, normal: np.ndarray,
-                 radius: float, rim: bool) -> np.ndarray:
+def _hidden_wall(
+    plane_pts: np.ndarray, centre: np.ndarray, normal: np.ndarray, radius: float, rim: bool
+) -> np.ndarray:
     """Keep edge points where the boundary seen is the top face's own edge.
 
     Seen at a tilt theta, a wall's skin-side circle appears, in the top plane, shifted by
@@ -112,8 +116,9 @@ def _hidden_wall(plane_pts: np.ndarray, centre: np.ndarray, normal: np.ndarray,
     return np.asarray(off <= WALL_TOLERANCE_MM)
 
 
-def _circles_on(plane: Plane, found: _Edges, centre_hint: np.ndarray, intr: Intrinsics,
-                limits: GateLimits) -> tuple[np.ndarray, Circles]:
+def _circles_on(
+    plane: Plane, found: _Edges, centre_hint: np.ndarray, intr: Intrinsics, limits: GateLimits
+) -> tuple[np.ndarray, Circles]:
     """Back-project the edges onto ``plane`` and fit the concentric circles; return the centre."""
     rim = plane.intersect(pixel_rays(found.rim[:, 0], found.rim[:, 1], intr))
     hole = plane.intersect(pixel_rays(found.hole[:, 0], found.hole[:, 1], intr))
@@ -124,52 +129,83 @@ def _circles_on(plane: Plane, found: _Edges, centre_hint: np.ndarray, intr: Intr
         raise _Reject(f"too few usable gray edge points (rim {len(rim)}, hole {len(hole)})")
     e1, e2 = plane_basis(plane.normal)
     try:
-        circles = fit_concentric([np.column_stack([(p - hint) @ e1, (p - hint) @ e2])
-                                  for p in (rim, hole)])
+        circles = fit_concentric(
+            [np.column_stack([(p - hint) @ e1, (p - hint) @ e2]) for p in (rim, hole)]
+        )
     except ValueError as exc:
         raise _Reject(f"circle fit failed: {exc}") from None
     return hint + circles.centre[0] * e1 + circles.centre[1] * e2, circles
 
 
-def _height(plane: Plane, floor: np.ndarray, limits: GateLimits) -> float:
+def _radial(pts: np.ndarray, plane: Plane, centre: np.ndarray) -> np.ndarray:
+    """Distance of each point from the axis through ``centre`` along the plane's normal."""
+    rel = pts - centre
+    return np.asarray(np.linalg.norm(rel - np.outer(rel @ plane.normal, plane.normal), axis=1))
+
+
+def _height(
+    plane: Plane, floor: np.ndarray, pts: np.ndarray, centre: np.ndarray, limits: GateLimits
+) -> tuple[float, str, int]:
+    """Height of the top plane above the skin: through the hole, else just outside the ring."""
+    source = "hole"
     if len(floor) < limits.min_floor_points:
-        raise _Reject(f"too few depth points through the hole ({len(floor)} < "
-                      f"{limits.min_floor_points})")
-    return -robust_mean(plane.signed_distance(floor))
+        radial = _radial(pts, plane, centre)
+        h = plane.signed_distance(pts)
+        band = (radial > SKIN_BAND_MM[0]) & (radial < SKIN_BAND_MM[1])
+        floor = pts[band & (np.abs(h) < 2 * RING.height_mm + 2.0)]
+        source = "skin"
+    if len(floor) < limits.min_floor_points:
+        raise _Reject(
+            f"too few depth points on the skin, through the hole or around the ring "
+            f"({len(floor)} < {limits.min_floor_points})"
+        )
+    return -robust_mean(plane.signed_distance(floor)), source, len(floor)
 
 
-def _first_plane(blob: Blob, pts: np.ndarray, u: np.ndarray, v: np.ndarray,
-                 limits: GateLimits) -> tuple[Plane, float]:
+def _first_plane(
+    blob: Blob, pts: np.ndarray, u: np.ndarray, v: np.ndarray, hint: np.ndarray, limits: GateLimits
+) -> Plane:
     """Plane and height from the pixels the blob's ellipses put on the top face and the floor."""
     assert blob.hole is not None
     top = _inside(blob.outer, u, v, EDGE_MARGIN_PX) & _outside(blob.hole, u, v, EDGE_MARGIN_PX)
     if top.sum() < limits.min_top_points:
-        raise _Reject(f"too few depth points on the top face ({int(top.sum())} < "
-                      f"{limits.min_top_points})")
+        raise _Reject(
+            f"too few depth points on the top face ({int(top.sum())} < {limits.min_top_points})"
+        )
     plane = fit_plane(pts[top])
-    height = _height(plane, pts[_inside(blob.hole, u, v, 1.5)], limits)
+    centre = plane.intersect(hint[None, :])[0]
+    height, _, _ = _height(plane, pts[_inside(blob.hole, u, v, 1.5)], pts, centre, limits)
     if not FIRST_HEIGHT_MM[0] <= height <= FIRST_HEIGHT_MM[1]:
         raise _Reject(check_height(height, limits) or f"height {height:.2f} mm")
-    return plane, height
+    return plane
 
 
-def _reselect(pts: np.ndarray, plane: Plane, centre: np.ndarray, limits: GateLimits
-              ) -> tuple[Plane, np.ndarray, int]:
+def _reselect(
+    pts: np.ndarray, plane: Plane, centre: np.ndarray, limits: GateLimits
+) -> tuple[Plane, np.ndarray, int]:
     """Refit the plane on the top-face band around ``centre``; return it, the floor, top count."""
     h = plane.signed_distance(pts)
-    rel = pts - centre
-    radial = np.linalg.norm(rel - np.outer(rel @ plane.normal, plane.normal), axis=1)
+    radial = _radial(pts, plane, centre)
     top = (radial > TOP_BAND_MM[0]) & (radial < TOP_BAND_MM[1]) & (np.abs(h) < 1.5)
     if top.sum() < limits.min_top_points:
-        raise _Reject(f"too few depth points on the top face ({int(top.sum())} < "
-                      f"{limits.min_top_points})")
+        raise _Reject(
+            f"too few depth points on the top face ({int(top.sum())} < {limits.min_top_points})"
+        )
     floor = (radial < FLOOR_RADIUS_MM) & (np.abs(h) < 2 * RING.height_mm + 2.0)
     return fit_plane(pts[top]), pts[floor], int(top.sum())
 
 
-def refine_ring(gray: np.ndarray, blob: Blob, u: np.ndarray, v: np.ndarray, z: np.ndarray,
-                intr: Intrinsics, speckle: bool, limits: GateLimits,
-                lap: Lap) -> RingPose | Rejection:
+def refine_ring(
+    gray: np.ndarray,
+    blob: Blob,
+    u: np.ndarray,
+    v: np.ndarray,
+    z: np.ndarray,
+    intr: Intrinsics,
+    speckle: bool,
+    limits: GateLimits,
+    lap: Lap,
+) -> RingPose | Rejection:
     """Locate one ring from its blob and masked depth (pixels u, v with depth z in mm)."""
     if blob.hole is None:
         return Rejection("no hole in the blob", blob.roi)
@@ -179,19 +215,29 @@ def refine_ring(gray: np.ndarray, blob: Blob, u: np.ndarray, v: np.ndarray, z: n
         return Rejection(str(why), blob.roi)
 
 
-def _refine(gray: np.ndarray, blob: Blob, u: np.ndarray, v: np.ndarray, z: np.ndarray,
-            intr: Intrinsics, speckle: bool, limits: GateLimits, lap: Lap) -> RingPose:
+def _refine(
+    gray: np.ndarray,
+    blob: Blob,
+    u: np.ndarray,
+    v: np.ndarray,
+    z: np.ndarray,
+    intr: Intrinsics,
+    speckle: bool,
+    limits: GateLimits,
+    lap: Lap,
+) -> RingPose:
     pts = back_project(u, v, z, intr)
     lap("cloud")
-    first, _ = _first_plane(blob, pts, u, v, limits)
-    found = _find_edges(gray, blob, speckle)
     hint = np.array([(blob.outer.cx - intr.cx) / intr.fx, (blob.outer.cy - intr.cy) / intr.fy, 1.0])
+    first = _first_plane(blob, pts, u, v, hint, limits)
+    found = _find_edges(gray, blob, speckle)
     centre, _ = _circles_on(first, found, hint, intr, limits)
     plane, floor, top_points = _reselect(pts, first, centre, limits)
     if plane.rms_mm > limits.max_plane_rms_mm:
-        raise _Reject(f"top face not flat: plane rms {plane.rms_mm:.2f} mm > "
-                      f"{limits.max_plane_rms_mm:.2f}")
-    height = _height(plane, floor, limits)
+        raise _Reject(
+            f"top face not flat: plane rms {plane.rms_mm:.2f} mm > {limits.max_plane_rms_mm:.2f}"
+        )
+    height, height_from, floor_points = _height(plane, floor, pts, centre, limits)
     reason = check_height(height, limits)
     if reason:
         raise _Reject(reason)
@@ -206,14 +252,23 @@ def _refine(gray: np.ndarray, blob: Blob, u: np.ndarray, v: np.ndarray, z: np.nd
     top = ray * float((normal @ top_icp) / (normal @ ray))
     entry = top - RING.height_mm * normal
     lap("register")
-    quality = Quality(method="refined", points=reg.points, top_points=top_points,
-                      floor_points=len(floor), fit_rms_mm=plane.rms_mm,
-                      edge_rms_mm=circles.rms_mm, outer_radius_mm=circles.radii[0],
-                      hole_radius_mm=circles.radii[1], height_mm=height,
-                      icp_fitness=reg.fitness, icp_rmse_mm=reg.rmse_mm,
-                      # ICP may slide along the annulus (reported), but must agree on the height.
-                      icp_shift_mm=float(abs(normal @ (top_icp - top_fit))),
-                      icp_slide_mm=float(np.linalg.norm(top_icp - top_fit)))
+    quality = Quality(
+        method="refined",
+        points=reg.points,
+        top_points=top_points,
+        floor_points=floor_points,
+        height_from=height_from,
+        fit_rms_mm=plane.rms_mm,
+        edge_rms_mm=circles.rms_mm,
+        outer_radius_mm=circles.radii[0],
+        hole_radius_mm=circles.radii[1],
+        height_mm=height,
+        icp_fitness=reg.fitness,
+        icp_rmse_mm=reg.rmse_mm,
+        # ICP may slide along the annulus (reported), but must agree on the height.
+        icp_shift_mm=float(abs(normal @ (top_icp - top_fit))),
+        icp_slide_mm=float(np.linalg.norm(top_icp - top_fit)),
+    )
     reason = _gate(quality, normal, top, intr, limits)
     lap("gate")
     if reason is not None:
@@ -221,12 +276,15 @@ def _refine(gray: np.ndarray, blob: Blob, u: np.ndarray, v: np.ndarray, z: np.nd
     return RingPose(_vec(entry), _vec(normal), _vec(top), _rounded(asdict(quality)), blob.roi)
 
 
-def _gate(q: Quality, normal: np.ndarray, top: np.ndarray, intr: Intrinsics,
-          limits: GateLimits) -> str | None:
+def _gate(
+    q: Quality, normal: np.ndarray, top: np.ndarray, intr: Intrinsics, limits: GateLimits
+) -> str | None:
     edge_px = q.edge_rms_mm * intr.fx / float(top[2])  # the edges' precision is a pixel matter
     if edge_px > limits.max_edge_rms_px:
-        return (f"edges off the circles: rms {edge_px:.2f} px > {limits.max_edge_rms_px:.2f} "
-                f"({q.edge_rms_mm:.3f} mm)")
+        return (
+            f"edges off the circles: rms {edge_px:.2f} px > {limits.max_edge_rms_px:.2f} "
+            f"({q.edge_rms_mm:.3f} mm)"
+        )
     reason = check_radii(q.outer_radius_mm, q.hole_radius_mm, limits)
     if reason:
         return reason

@@ -26,10 +26,15 @@ import open3d as o3d
 
 from ringlocd.geometry import RING
 
-TEMPLATE_STEP_MM = 0.5  # about a depth pixel at 300 mm; finer costs time, not accuracy
+# Point-to-plane residuals use the template's normals, so its flat faces need not be sampled
+# finely; 0.7 mm and 0.5 mm gave the same bench figures, 0.7 mm is faster.
+TEMPLATE_STEP_MM = 0.7
 TUKEY_K_MM = 2.5
 MAX_CORRESPONDENCE_MM = 3.0
-MAX_ITERATIONS = 10  # it starts from the fit, so the normal settles within a few steps
+MAX_ITERATIONS = 5  # it starts from the fit, so the normal settles within a few steps
+# The source is thinned to one point per voxel: neighbouring depth pixels carry correlated noise,
+# so they add time more than information.
+SOURCE_VOXEL_MM = 0.8
 SOURCE_RADIUS_MM = RING.outer_radius_mm + 2.5  # ROI points further from the axis are not the ring
 
 
@@ -107,6 +112,7 @@ def register(cloud: np.ndarray, initial_pose: np.ndarray) -> Registration:
     near &= np.abs(local[:, 2] - RING.height_mm / 2) < RING.height_mm + 3.0
     source = o3d.geometry.PointCloud()
     source.points = o3d.utility.Vector3dVector(np.ascontiguousarray(cloud[near]))
+    source = source.voxel_down_sample(SOURCE_VOXEL_MM)
     reg = o3d.pipelines.registration
     result = reg.registration_icp(
         source,

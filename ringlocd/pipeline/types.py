@@ -30,7 +30,8 @@ class Quality:
     method: str
     points: int  # ROI cloud points used by the registration
     top_points: int
-    floor_points: int
+    floor_points: int  # depth points the height was measured on
+    height_from: str  # "hole" (skin seen through it) or "skin" (around the ring, steep tilts)
     fit_rms_mm: float  # top-face plane fit
     edge_rms_mm: float  # edge points about the fitted circles, in the top plane
     outer_radius_mm: float
