@@ -1,0 +1,98 @@
+"""Stage-level checks with known answers: enhancement, fits, and the perspective correction."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from ringlocd.frames import Intrinsics
+from ringlocd.pipeline.cloud import pixel_rays
+from ringlocd.pipeline.detect import Detection, nms
+from ringlocd.pipeline.enhance import enhance
+from ringlocd.pipeline.fit import fit_concentric, fit_plane, plane_basis, robust_mean
+
+INTR = Intrinsics(1280, 800, 880.0, 880.0, 639.5, 399.5)
+
+
+def test_enhance_removes_illumination_and_keeps_rims() -> None:
+    v, u = np.mgrid[0:400, 0:640]
+    ramp = (60 + 0.2 * u + 0.1 * v).astype(np.uint8)  # flood fall-off: a slow gradient only
+    ring = ramp.copy()
+    cv2.circle(ring, (320, 200), 25, 230, thickness=14)
+    flat = enhance(ramp)
+    lit = enhance(ring)
+    assert flat.dtype == np.uint8 and flat.shape == ramp.shape
+    inner = (slice(40, -40), slice(40, -40))  # away from the FFT's wrap-around at the border
+    assert np.ptp(flat[inner].astype(int)) < 60  # the gradient is gone ...
+    assert lit[200, 320 + 25] > 200 and lit[200, 320] < 128  # ... the rim stands out, hole dips
+    assert np.all(enhance(np.full((64, 64), 77, np.uint8)) == 128)
+
+
+def test_plane_fit_is_robust_and_deterministic() -> None:
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(-10, 10, size=(500, 2))
+    n_true = np.array([0.2, -0.1, -1.0]) / np.linalg.norm([0.2, -0.1, -1.0])
+    z = 400 - (n_true[0] * xy[:, 0] + n_true[1] * xy[:, 1]) / n_true[2]
+    pts = np.column_stack([xy, z + rng.normal(0, 0.2, 500)])
+    pts[:40, 2] += 6.0  # wall pixels and mixed edges
+    plane = fit_plane(pts)
+    assert np.degrees(np.arccos(plane.normal @ n_true)) < 0.5
+    assert plane.normal[2] < 0  # toward the camera
+    assert abs(plane.signed_distance(np.array([[0.0, 0.0, 400.0]]))[0]) < 0.05
+    again = fit_plane(pts)
+    assert again.normal.tobytes() == plane.normal.tobytes() and again.d == plane.d
+
+
+def test_robust_mean_sees_through_one_mm_steps() -> None:
+    rng = np.random.default_rng(1)
+    values = np.rint(3.3 + rng.normal(0, 0.45, 4000))  # quantised to whole millimetres
+    assert robust_mean(values) == pytest.approx(3.3, abs=0.05)
+    assert np.median(values) == 3.0  # which the median cannot do
+
+
+def test_concentric_fit_recovers_centre_and_radii() -> None:
+    rng = np.random.default_rng(2)
+    a = rng.uniform(0, 2 * np.pi, 150)
+    b = rng.uniform(0, np.pi, 80)  # the hole only on one side, as on a tilted ring
+    c = np.array([0.3, -0.2])
+    rim = c + 12.0 * np.column_stack([np.cos(a), np.sin(a)]) + rng.normal(0, 0.03, (150, 2))
+    hole = c + 5.0 * np.column_stack([np.cos(b), np.sin(b)]) + rng.normal(0, 0.03, (80, 2))
+    hole[:5] += 2.0  # outliers
+    fit = fit_concentric([rim, hole])
+    assert np.linalg.norm(fit.centre - c) < 0.01
+    assert fit.radii == pytest.approx((12.0, 5.0), abs=0.01)
+    with pytest.raises(ValueError, match="edge set 1 has 3 points"):
+        fit_concentric([rim, hole[:3]])
+
+
+def test_back_projection_onto_the_plane_removes_the_ellipse_centre_bias() -> None:
+    # A ring's top face tilted 30 degrees, 80 mm off axis at 400 mm.
+    tilt = np.radians(30)
+    normal = np.array([0.0, np.sin(tilt), -np.cos(tilt)])
+    centre = np.array([80.0, 20.0, 400.0])
+    e1, e2 = plane_basis(normal)
+    a = np.linspace(0, 2 * np.pi, 360, endpoint=False)
+    circle = centre + 12.0 * (np.outer(np.cos(a), e1) + np.outer(np.sin(a), e2))
+    uv = np.column_stack(
+        [
+            INTR.fx * circle[:, 0] / circle[:, 2] + INTR.cx,
+            INTR.fy * circle[:, 1] / circle[:, 2] + INTR.cy,
+        ]
+    )
+    (ecx, ecy), _, _ = cv2.fitEllipse(uv.astype(np.float32))
+    ray = pixel_rays(np.array([ecx]), np.array([ecy]), INTR)[0]
+    naive = ray * (normal @ centre) / (normal @ ray)  # the ellipse centre put on the plane
+    assert np.linalg.norm(naive - centre) > 0.1  # the bias the issue speaks of (~0.15 mm)
+    rays = pixel_rays(uv[:, 0], uv[:, 1], INTR)
+    on_plane = rays * ((normal @ centre) / (rays @ normal))[:, None]
+    fit = fit_concentric([np.column_stack([(on_plane - centre) @ e1, (on_plane - centre) @ e2])])
+    assert np.linalg.norm(fit.centre) < 1e-6 and fit.radii[0] == pytest.approx(12.0, abs=1e-6)
+
+
+def test_nms_keeps_the_ring_inside_a_halo() -> None:
+    ring = Detection((100, 100, 50, 50), 0.80, "original")
+    halo = Detection((80, 80, 90, 90), 0.90, "enhanced")  # skin around a black surround
+    other = Detection((300, 100, 50, 50), 0.7, "original")
+    kept = nms([halo, ring, other, Detection((102, 101, 50, 49), 0.75, "enhanced")])
+    assert [d.box for d in kept] == [(100, 100, 50, 50), (300, 100, 50, 50)]
