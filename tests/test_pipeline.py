@@ -124,7 +124,7 @@ def test_wrong_shapes_and_dtypes_are_bad_frames(
         d = depth.depth[:-2]
     else:
         d = depth.depth.tolist()
-    with pytest.raises(BadFrame, match="gray|depth"):
+    with pytest.raises(BadFrame, match=r"^(gray|depth) is "):
         locate_frame(g, d, intr)  # type: ignore[arg-type]
 
 

@@ -23,7 +23,7 @@ class GateLimits:
     max_plane_rms_mm: float = 2.0  # a gross check: noisy modes reach 1 mm on a good ring
     max_edge_rms_px: float = 0.5
     radius_tolerance_mm: float = 0.6
-    height_tolerance_mm: float = 0.7
+    height_tolerance_mm: float = 1.0  # 400P smooths the hole floor up by ~0.3 mm; noise adds
     max_tilt_deg: float = 65.0
     min_icp_fitness: float = 0.6
     max_icp_rmse_ratio: float = 2.5  # ICP rmse over the top plane rms: both are mostly noise
@@ -46,7 +46,8 @@ def check_height(height_mm: float, limits: GateLimits) -> str | None:
     tol = limits.height_tolerance_mm
     if abs(height_mm - RING.height_mm) > tol:
         return (
-            f"height {height_mm:.2f} mm above the skin, expected {RING.height_mm:.1f} ± {tol:.1f}"
+            f"height {height_mm:.2f} mm from skin to top face, "
+            f"expected {RING.height_mm:.1f} ± {tol:.1f}"
         )
     return None
 
