@@ -82,6 +82,13 @@ class Camera(abc.ABC):
         """True while the camera is open and delivering frames."""
         return self._online
 
+    @property
+    def realtime(self) -> bool:
+        """True if a capture takes the mode's real time (a device, the sim on the wall clock,
+        a take at its recorded pace); False for sources that deliver as fast as they are asked.
+        """
+        return True
+
     def __enter__(self) -> Camera:
         self.open()
         return self

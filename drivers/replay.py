@@ -62,6 +62,10 @@ class ReplayCamera(Camera):
         assert self._take is not None
         return self._take
 
+    @property
+    def realtime(self) -> bool:
+        return self.params.pace == "recorded"
+
     def _open(self) -> None:
         self._take = Take(self.path)  # raises BadRecording naming the file
         self._cursor = 0

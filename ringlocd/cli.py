@@ -8,6 +8,7 @@ import logging
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from ringlocd import __version__
 from ringlocd.errors import RinglocError
@@ -16,6 +17,7 @@ from ringlocd.modes import DEFAULT_MODE, MODES
 log = logging.getLogger(__name__)
 
 DEFAULT_SOURCE = "sim://"
+DEFAULT_CONNECT = ["tcp/127.0.0.1:7447"]
 
 
 def _source(value: str) -> str:
@@ -124,6 +126,63 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_run(args: argparse.Namespace) -> int:
+    """Run the daemon: acquire, locate, publish ring poses on ringloc/<camera-id>/poses."""
+    from ringlocd.service.config import load_config
+    from ringlocd.service.daemon import Daemon
+
+    logging.getLogger().setLevel(logging.DEBUG if args.verbose else logging.INFO)
+    cfg = load_config(
+        args.config,
+        source=args.source,
+        mode=args.mode,
+        camera_id=args.camera_id,
+        **{"zenoh.listen": args.listen, "zenoh.connect": args.connect},
+        preview=True if args.preview else None,
+    )
+    return Daemon(cfg).run()
+
+
+def _ops(args: argparse.Namespace, leaf: str, parameters: str = "") -> dict[str, Any]:
+    from ringlocd.service.ops import fetch
+
+    return fetch(leaf, args.camera_id, args.connect or DEFAULT_CONNECT, args.timeout, parameters)
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    """Ask a running daemon for its health."""
+    from ringlocd.service.ops import health_text
+
+    doc = _ops(args, "health")
+    print(json.dumps(doc, indent=1) if args.json else health_text(doc))
+    return 0 if doc["state"] in ("ok", "starting") else 1
+
+
+def cmd_latency(args: argparse.Namespace) -> int:
+    """Ask a running daemon for its per-stage and end-to-end latency."""
+    from ringlocd.service.ops import latency_text
+
+    doc = _ops(args, "latency")
+    print(json.dumps(doc, indent=1) if args.json else latency_text(doc))
+    return 0
+
+
+def cmd_mode(args: argparse.Namespace) -> int:
+    """Show the daemon's quality mode, or change it."""
+    doc = _ops(args, "mode", f"set={args.set_mode}" if args.set_mode else "")
+    print(json.dumps(doc) if args.json else f"{doc['camera_id']}: mode {doc['mode']}")
+    return 0
+
+
+def cmd_watch(args: argparse.Namespace) -> int:
+    """Print poses as they arrive (a live view) until Ctrl-C or --count messages."""
+    from ringlocd.service.ops import poses_text, watch
+
+    for msg in watch(args.camera_id, args.connect or DEFAULT_CONNECT, args.timeout, args.count):
+        print(json.dumps(msg) if args.json else poses_text(msg), flush=True)
+    return 0
+
+
 def cmd_modes(args: argparse.Namespace) -> int:
     """Print the quality-mode table."""
     from dataclasses import asdict
@@ -228,6 +287,81 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--frames", type=int, default=60, help="frames per scene (default: %(default)s)")
     b.add_argument("--json", action="store_true", help="print JSON instead of a table")
     b.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser(
+        "run", help="run the daemon (what systemd starts)", description=cmd_run.__doc__
+    )
+    p.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="TOML config (see systemd/ringlocd.example.toml); options below override",
+    )
+    p.add_argument(
+        "--source", type=_source, default=None, help=f"camera URL (default {DEFAULT_SOURCE})"
+    )
+    p.add_argument(
+        "--mode",
+        choices=list(MODES),
+        default=None,
+        help=f"start-up quality mode (default {DEFAULT_MODE})",
+    )
+    p.add_argument("--camera-id", default=None, help="camera id, ringloc/<id>/... (default cam0)")
+    p.add_argument(
+        "--listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to listen on, repeatable (default tcp/127.0.0.1:7447)",
+    )
+    p.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to connect to (a router or peer), repeatable",
+    )
+    p.add_argument("--preview", action="store_true", help="publish JPEG previews")
+    p.set_defaults(func=cmd_run)
+
+    for name, func, text in (
+        ("status", cmd_status, "health of a running daemon"),
+        ("latency", cmd_latency, "latency of a running daemon"),
+        ("mode", cmd_mode, "get or set a running daemon's mode"),
+        ("watch", cmd_watch, "live view of a daemon's poses"),
+    ):
+        p = sub.add_parser(name, help=text, description=func.__doc__)
+        p.add_argument(
+            "--camera-id",
+            default="*" if name == "watch" else "cam0",
+            help="which daemon (default: %(default)s)",
+        )
+        p.add_argument(
+            "--connect",
+            action="append",
+            default=None,
+            metavar="ENDPOINT",
+            help="Zenoh endpoint of the daemon or a router (default "
+            "tcp/127.0.0.1:7447), repeatable",
+        )
+        p.add_argument(
+            "--timeout",
+            type=float,
+            default=3.0 if name != "watch" else 10.0,
+            help="seconds to wait for an answer (default: %(default)s)",
+        )
+        p.add_argument("--json", action="store_true", help="print JSON")
+        if name == "mode":
+            p.add_argument(
+                "set_mode",
+                nargs="?",
+                choices=list(MODES),
+                metavar="MODE",
+                help=f"the mode to switch to: {', '.join(MODES)}",
+            )
+        if name == "watch":
+            p.add_argument("--count", type=int, default=None, help="stop after N messages")
+        p.set_defaults(func=func)
 
     p = sub.add_parser("modes", help="show the quality-mode table", description=cmd_modes.__doc__)
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")

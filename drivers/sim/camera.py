@@ -29,13 +29,17 @@ class SimCamera(Camera):
     def __init__(self, url: str, params: SimParams, clock: Clock | None = None) -> None:
         super().__init__(url)
         self.params = params
-        if clock is None:
-            clock = VirtualClock() if params.clock == "virtual" else SystemClock()
-        self._clock = clock
+        if params.clock == "virtual":
+            clock = clock if isinstance(clock, VirtualClock) else VirtualClock()
+        self._clock = clock or SystemClock()
         self._scene: Scene | None = None
         self._renderer: Renderer | None = None
         self._seq = 0
         self._t_open = 0.0
+
+    @property
+    def realtime(self) -> bool:
+        return not isinstance(self._clock, VirtualClock)
 
     def _open(self) -> None:
         if self._renderer is None:  # the scene is fixed for a seed: build it once per camera

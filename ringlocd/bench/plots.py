@@ -48,19 +48,29 @@ def accuracy_plots(results: list[dict[str, Any]], out_dir: Path) -> list[str]:
         ("tilt", "tilt_deg", "tilt [deg]"),
     ):
         fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-        for method, style, colour in (("refined", "o-", "tab:blue"),
-                                      ("traditional", "s--", "tab:orange")):
+        for method, style, colour in (
+            ("refined", "o-", "tab:blue"),
+            ("traditional", "s--", "tab:orange"),
+        ):
             xs, means, p95s, devs = _by(results, group, key, method)
             axes[0].plot(xs, means, style, color=colour, label=f"{method} mean")
             axes[0].plot(xs, p95s, style, color=colour, alpha=0.45, label=f"{method} p95")
             # The baseline often answers the very same pixel every capture (deviation 0, as in
             # the paper's Table 1); a log axis cannot show 0, so such points sit at the floor.
             axes[1].plot(xs, np.maximum(devs, FLOOR_MM), style, color=colour, label=method)
-        axes[0].set(xlabel=label, ylabel="entry-point error vs truth [mm]", yscale="log",
-                    title=f"Error against ground truth by {group}")
-        axes[1].set(xlabel=label, ylabel="mean deviation from mean [mm]", yscale="log",
-                    ylim=(FLOOR_MM * 0.8, None),
-                    title=f"Repeatability by {group} (0 drawn at {FLOOR_MM} mm)")
+        axes[0].set(
+            xlabel=label,
+            ylabel="entry-point error vs truth [mm]",
+            yscale="log",
+            title=f"Error against ground truth by {group}",
+        )
+        axes[1].set(
+            xlabel=label,
+            ylabel="mean deviation from mean [mm]",
+            yscale="log",
+            ylim=(FLOOR_MM * 0.8, None),
+            title=f"Repeatability by {group} (0 drawn at {FLOOR_MM} mm)",
+        )
         for ax in axes:
             ax.grid(True, which="both", alpha=0.3)
             ax.legend(fontsize=8)

@@ -1,0 +1,70 @@
+"""Zenoh key expressions and message schemas: the one place that names them.
+
+Every key lives under ``ringloc/<camera_id>/``. The navigation UI subscribes to
+``ringloc/*/poses``; ops tooling queries ``health``, ``latency`` and ``mode``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from ringlocd.pipeline.types import FrameResult
+
+ROOT = "ringloc"
+POSES_SCHEMA = "ringloc.poses/1"
+HEALTH_SCHEMA = "ringloc.health/1"
+LATENCY_SCHEMA = "ringloc.latency/1"
+MODE_SCHEMA = "ringloc.mode/1"
+STATES = ("starting", "ok", "degraded", "camera_offline", "stopping")
+
+
+def key(camera_id: str, leaf: str) -> str:
+    """``ringloc/<camera_id>/<leaf>``; ``camera_id`` may be ``*`` in subscriptions."""
+    return f"{ROOT}/{camera_id}/{leaf}"
+
+
+def poses_message(
+    *,
+    camera_id: str,
+    seq: int,
+    mode: str,
+    gray_ns: int,
+    depth_ns: int,
+    ready_ns: int,
+    published_ns: int,
+    result: FrameResult,
+    ids: list[int],
+    latency_ms: dict[str, float],
+) -> dict[str, Any]:
+    """The ``poses`` message for one processed frame (schema ringloc.poses/1).
+
+    ``ready_ns`` is when the depth frame reached the daemon (CLOCK_REALTIME), so a subscriber on
+    the same clock can measure end-to-end latency; ``gray``/``depth`` are the frames' own stamps.
+    """
+    d = result.as_dict()
+    markers = [
+        {
+            "id": i,
+            "entry_point_mm": m["entry_point_mm"],
+            "normal": m["normal"],
+            "top_centre_mm": m["top_centre_mm"],
+            "quality": m["quality"],
+        }
+        for i, m in zip(ids, d["markers"], strict=True)
+    ]
+    return {
+        "schema": POSES_SCHEMA,
+        "camera_id": camera_id,
+        "seq": seq,
+        "mode": mode,
+        "stamps_ns": {
+            "gray": gray_ns,
+            "depth": depth_ns,
+            "ready": ready_ns,
+            "published": published_ns,
+        },
+        "frame_id": f"{camera_id}_optical",
+        "markers": markers,
+        "rejected": d["rejected"],
+        "latency_ms": latency_ms,
+    }

@@ -1,0 +1,473 @@
+"""The ringlocd daemon: the thin shell around the pure pipeline.
+
+It owns the camera, the threads, time, Zenoh and signals:
+
+- an acquisition thread runs the two-step acquisition (or oneshot) in the current mode and hands
+  each pair to a latest-wins slot, so a slow frame never builds a backlog (a newer pair replaces
+  an unprocessed one and counts as dropped);
+- a processing thread locates the rings, tracks their ids and publishes ``poses``;
+- a query thread answers ``health``, ``latency`` and ``mode`` from channel queryables, so no user
+  code runs on Zenoh's own threads;
+- the main thread waits for SIGTERM/SIGINT, then stops everything within about a second.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import signal
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict
+from typing import Any
+
+import cv2
+import numpy as np
+import zenoh
+from ringlocd.drivers import Camera, camera_for_url
+from ringlocd.service.config import DaemonConfig
+from ringlocd.service.stats import Counters, LatencyStats
+from ringlocd.service.zenoh_io import daemon_config, query_parameters
+
+from ringlocd import __version__
+from ringlocd.errors import (
+    BadFrame,
+    BadRecording,
+    CameraError,
+    CameraUnavailable,
+    CaptureTimeout,
+    ConfigError,
+    EndOfStream,
+)
+from ringlocd.frames import DepthFrame, GrayFrame
+from ringlocd.modes import MODES, get_mode
+from ringlocd.pipeline import FrameResult, PipelineConfig, locate_frame
+from ringlocd.schema import HEALTH_SCHEMA, LATENCY_SCHEMA, MODE_SCHEMA, key, poses_message
+from ringlocd.tracking import RingTracker
+
+log = logging.getLogger(__name__)
+
+DEGRADED_FOR_S = 10.0  # a frame error keeps health "degraded" this long
+JSON = zenoh.Encoding.APPLICATION_JSON
+
+
+class StopClock:
+    """The wall clock, with sleeps that end early when the daemon stops (fast, clean shutdown)."""
+
+    def __init__(self, stop: threading.Event) -> None:
+        self._stop = stop
+
+    def now_ns(self) -> int:
+        return time.time_ns()
+
+    def monotonic(self) -> float:
+        return time.monotonic()
+
+    def sleep(self, seconds: float) -> None:
+        if seconds > 0:
+            self._stop.wait(seconds)
+
+
+class LatestSlot:
+    """A one-item queue where a new item replaces an unconsumed one (latest wins)."""
+
+    def __init__(self) -> None:
+        self._item: Any = None
+        self._cond = threading.Condition()
+
+    def put(self, item: Any) -> bool:
+        """Store ``item``; True if it replaced one that was never taken (a dropped frame)."""
+        with self._cond:
+            dropped = self._item is not None
+            self._item = item
+            self._cond.notify_all()
+            return dropped
+
+    def take(self, timeout: float) -> Any:
+        """The item, or None after ``timeout`` seconds."""
+        with self._cond:
+            if self._item is None:
+                self._cond.wait(timeout)
+            item, self._item = self._item, None
+            self._cond.notify_all()
+            return item
+
+    def wait_empty(self, timeout: float) -> None:
+        """Block until the item has been taken (backpressure for sources that do not pace)."""
+        with self._cond:
+            if self._item is not None:
+                self._cond.wait(timeout)
+
+
+class Daemon:
+    """One camera, one Zenoh session, under ``ringloc/<camera_id>/``."""
+
+    def __init__(
+        self, cfg: DaemonConfig, camera_factory: Callable[..., Camera] = camera_for_url
+    ) -> None:
+        self.cfg = cfg
+        self._stop = threading.Event()
+        self._camera_factory = camera_factory
+        self._mode = cfg.mode
+        self._state = "starting"
+        self._state_reason = ""
+        self._started = time.monotonic()
+        self._counters = Counters()
+        self._latency = LatencyStats(window=cfg.latency_window)
+        self._last_error: dict[str, Any] | None = None
+        self._last_error_mono = -1e9
+        self._lock = threading.Lock()
+        self._slot = LatestSlot()
+        self._tracker = RingTracker()
+        self._camera: Camera | None = None
+        self._ended = False  # a take ran out: stay offline, do not replay it again
+
+    # --- lifecycle -------------------------------------------------------------------------------
+    def stop(self, *_: object) -> None:
+        """Ask every loop to finish (safe from signal handlers and other threads)."""
+        self._stop.set()
+
+    def run(self, install_signals: bool = True) -> int:
+        """Run until stopped; return the exit status (0 on a clean stop)."""
+        if install_signals:
+            signal.signal(signal.SIGTERM, self.stop)
+            signal.signal(signal.SIGINT, self.stop)
+        camera = self._camera_factory(self.cfg.source, clock=StopClock(self._stop))
+        self._camera = camera
+        with contextlib.ExitStack() as stack:
+            try:
+                session = zenoh.open(daemon_config(self.cfg.zenoh))
+            except Exception as exc:
+                raise ConfigError(
+                    f"cannot open the Zenoh session (listen "
+                    f"{', '.join(self.cfg.zenoh.listen) or '-'}, connect "
+                    f"{', '.join(self.cfg.zenoh.connect) or '-'}): {exc}"
+                ) from None
+            stack.callback(session.close)  # zenoh-python can hang at exit unless closed
+            stack.callback(camera.close)
+            pubs = self._declare(session, stack)
+            pool = stack.enter_context(
+                ThreadPoolExecutor(self.cfg.workers, thread_name_prefix="pipeline")
+            )
+            log.info(
+                "ringlocd %s: camera %s (%s) on %s, mode %s, listening on %s",
+                __version__,
+                self.cfg.camera_id,
+                self.cfg.source,
+                key(self.cfg.camera_id, "*"),
+                self._mode,
+                ", ".join(self.cfg.zenoh.listen) or "-",
+            )
+            threads = [
+                threading.Thread(target=self._acquire_loop, args=(camera,), name="acquire"),
+                threading.Thread(
+                    target=self._process_loop, args=(camera, pubs, pool), name="process"
+                ),
+                threading.Thread(
+                    target=self._query_loop, args=(pubs["queryables"],), name="queries"
+                ),
+                threading.Thread(target=self._stats_loop, name="stats"),
+            ]
+            for t in threads:
+                t.start()
+            self._stop.wait()
+            self._set_state("stopping", "signal")
+            log.info("stopping")
+            for t in threads:
+                t.join(timeout=3.0)
+        log.info("stopped")
+        return 0
+
+    def _declare(self, session: zenoh.Session, stack: contextlib.ExitStack) -> dict[str, Any]:
+        cid = self.cfg.camera_id
+        poses = session.declare_publisher(key(cid, "poses"), encoding=JSON)
+        stack.callback(poses.undeclare)
+        preview = None
+        if self.cfg.preview:
+            preview = session.declare_publisher(
+                key(cid, "preview"), encoding=zenoh.Encoding.IMAGE_JPEG
+            )
+            stack.callback(preview.undeclare)
+        queryables = {}
+        for leaf in ("health", "latency", "mode"):
+            q = session.declare_queryable(key(cid, leaf))
+            stack.callback(q.undeclare)
+            queryables[leaf] = q
+        token = session.liveliness().declare_token(key(cid, "alive"))
+        stack.callback(token.undeclare)
+        return {"poses": poses, "preview": preview, "queryables": queryables}
+
+    # --- state -----------------------------------------------------------------------------------
+    def _set_state(self, state: str, reason: str = "") -> None:
+        with self._lock:
+            if self._state == "stopping":
+                return
+            if state != self._state or reason != self._state_reason:
+                log.info("state %s%s", state, f": {reason}" if reason else "")
+            self._state, self._state_reason = state, reason
+
+    def _error(self, what: str, exc: BaseException) -> None:
+        with self._lock:
+            self._counters.errors += 1
+            self._last_error = {"message": f"{what}: {exc}", "time_ns": time.time_ns()}
+            self._last_error_mono = time.monotonic()
+        log.warning("%s: %s", what, exc)
+
+    def _healthy_state(self) -> None:
+        recent = time.monotonic() - self._last_error_mono < DEGRADED_FOR_S
+        self._set_state(
+            "degraded" if recent else "ok",
+            self._last_error["message"] if recent and self._last_error else "",
+        )
+
+    # --- acquisition -----------------------------------------------------------------------------
+    def _reopen(self, camera: Camera, backoff: float) -> float:
+        """Try to open the camera; on failure wait out ``backoff`` and return the next one."""
+        try:
+            camera.open()
+            return self.cfg.backoff_initial_s
+        except (CameraUnavailable, BadRecording, ConfigError) as exc:
+            self._error("camera unavailable", exc)
+            self._set_state("camera_offline", str(exc))
+            self._stop.wait(backoff)  # a wall-clock wait, not a loop counter
+            return min(backoff * 2, self.cfg.backoff_max_s)
+
+    def _acquire_loop(self, camera: Camera) -> None:
+        backoff = self.cfg.backoff_initial_s
+        while not self._stop.is_set():
+            if self._ended:
+                self._stop.wait(0.5)
+                continue
+            if not camera.online:
+                backoff = self._reopen(camera, backoff)
+                continue
+            mode = self._mode
+            try:
+                gray, depth = camera.acquire(mode)
+            except EndOfStream as exc:
+                self._ended = True
+                self._set_state("camera_offline", str(exc))
+                continue
+            except (BadFrame, CaptureTimeout, BadRecording) as exc:
+                self._error("bad capture", exc)
+                self._healthy_state()
+                continue
+            except CameraError as exc:
+                self._error("camera lost", exc)
+                camera.close()
+                self._set_state("camera_offline", str(exc))
+                continue
+            if self._stop.is_set():
+                break  # the frame in flight is dropped: we are stopping
+            with self._lock:
+                self._counters.captured += 1
+            if self._slot.put((gray, depth, time.time_ns(), mode)):
+                with self._lock:
+                    self._counters.dropped += 1
+            if not camera.realtime:
+                self._slot.wait_empty(1.0)  # as fast as processing, without dropping
+
+    # --- processing ------------------------------------------------------------------------------
+    def _process_loop(self, camera: Camera, pubs: dict[str, Any], pool: ThreadPoolExecutor) -> None:
+        config = PipelineConfig()
+        last_preview = 0.0
+        while not self._stop.is_set():
+            item = self._slot.take(timeout=0.2)
+            if item is None:
+                continue
+            gray, depth, ready_ns, mode = item
+            try:
+                result = locate_frame(
+                    gray.image,
+                    depth.depth,
+                    camera.intrinsics,
+                    config,
+                    speckle=get_mode(mode).oneshot,
+                    executor=pool,
+                )
+            except (BadFrame, CameraError) as exc:
+                self._error("bad frame", exc)
+                self._healthy_state()
+                continue
+            except Exception as exc:
+                log.exception("pipeline failed on frame %s", gray.seq)
+                self._error("pipeline failure", exc)
+                self._healthy_state()
+                continue
+            self._publish(pubs["poses"], gray, depth, ready_ns, mode, result)
+            if (
+                pubs["preview"] is not None
+                and time.monotonic() - last_preview >= 1.0 / self.cfg.preview_hz
+            ):
+                last_preview = time.monotonic()
+                pubs["preview"].put(preview_jpeg(gray.image, result))
+            self._healthy_state()
+
+    def _publish(
+        self,
+        publisher: zenoh.Publisher,
+        gray: GrayFrame,
+        depth: DepthFrame,
+        ready_ns: int,
+        mode: str,
+        result: FrameResult,
+    ) -> None:
+        ids = self._tracker.update(result.markers)
+        published_ns = time.time_ns()
+        latency = dict(result.latency_ms)
+        latency["end_to_end"] = round((published_ns - ready_ns) / 1e6, 3)
+        msg = poses_message(
+            camera_id=self.cfg.camera_id,
+            seq=depth.seq,
+            mode=mode,
+            gray_ns=gray.stamp_ns,
+            depth_ns=depth.stamp_ns,
+            ready_ns=ready_ns,
+            published_ns=published_ns,
+            result=result,
+            ids=ids,
+            latency_ms=latency,
+        )
+        publisher.put(json.dumps(msg).encode())
+        self._latency.add(latency)
+        with self._lock:
+            self._counters.processed += 1
+            self._counters.rejected += len(result.rejected)
+
+    # --- queries ---------------------------------------------------------------------------------
+    def _query_loop(self, queryables: dict[str, zenoh.Queryable]) -> None:
+        handlers = {"health": self._on_health, "latency": self._on_latency, "mode": self._on_mode}
+        while not self._stop.is_set():
+            served = False
+            for leaf, q in queryables.items():
+                query = q.try_recv()
+                if query is None:
+                    continue
+                served = True
+                try:
+                    handlers[leaf](query)
+                except Exception as exc:
+                    log.exception("query on %s failed", leaf)
+                    query.reply_err(json.dumps({"error": f"internal error: {exc}"}).encode())
+                finally:
+                    query.drop()
+            if not served:
+                self._stop.wait(0.005)
+
+    @staticmethod
+    def _reply(query: zenoh.Query, doc: dict[str, Any]) -> None:
+        query.reply(query.key_expr, json.dumps(doc).encode(), encoding=JSON)
+
+    @staticmethod
+    def _refuse(query: zenoh.Query, message: str) -> None:
+        query.reply_err(json.dumps({"error": message}).encode(), encoding=JSON)
+
+    def _no_parameters(self, query: zenoh.Query) -> bool:
+        params = query_parameters(query)
+        if params:
+            self._refuse(
+                query, f"{query.key_expr} takes no parameters, got {', '.join(sorted(params))}"
+            )
+            return False
+        return True
+
+    def health(self) -> dict[str, Any]:
+        """The ``health`` document."""
+        cam = self._camera
+        camera: dict[str, Any] = {
+            "id": self.cfg.camera_id,
+            "source": self.cfg.source,
+            "online": bool(cam and cam.online),
+        }
+        if cam is not None and cam.online:
+            with contextlib.suppress(CameraError):
+                camera["intrinsics"] = asdict(cam.intrinsics)
+        with self._lock:
+            return {
+                "schema": HEALTH_SCHEMA,
+                "state": self._state,
+                "reason": self._state_reason,
+                "camera": camera,
+                "uptime_s": round(time.monotonic() - self._started, 3),
+                "frames": asdict(self._counters),
+                "last_error": self._last_error,
+                "mode": self._mode,
+                "version": __version__,
+            }
+
+    def _on_health(self, query: zenoh.Query) -> None:
+        if self._no_parameters(query):
+            self._reply(query, self.health())
+
+    def _on_latency(self, query: zenoh.Query) -> None:
+        if self._no_parameters(query):
+            self._reply(
+                query,
+                {
+                    "schema": LATENCY_SCHEMA,
+                    "camera_id": self.cfg.camera_id,
+                    "window": self.cfg.latency_window,
+                    **self._latency.report(),
+                },
+            )
+
+    def _on_mode(self, query: zenoh.Query) -> None:
+        params = query_parameters(query)
+        extra = sorted(set(params) - {"set"})
+        if extra:
+            self._refuse(query, f"unknown parameter {extra[0]!r}; mode takes only set=<mode>")
+            return
+        if "set" in params:
+            wanted = params["set"]
+            if wanted not in MODES:
+                self._refuse(
+                    query, f"unknown quality mode {wanted!r}; expected one of {', '.join(MODES)}"
+                )
+                return
+            if wanted != self._mode:
+                log.info("mode %s -> %s (by query)", self._mode, wanted)
+            self._mode = wanted
+        self._reply(
+            query,
+            {
+                "schema": MODE_SCHEMA,
+                "camera_id": self.cfg.camera_id,
+                "mode": self._mode,
+                "modes": list(MODES),
+            },
+        )
+
+    # --- stats -----------------------------------------------------------------------------------
+    def _stats_loop(self) -> None:
+        while not self._stop.wait(self.cfg.stats_interval_s):
+            h = self.health()
+            e2e = self._latency.report()["recent"].get("end_to_end", {})
+            log.info(
+                "stats: state=%s mode=%s captured=%d processed=%d dropped=%d rejected=%d "
+                "errors=%d e2e_p50=%.1fms e2e_p99=%.1fms",
+                h["state"],
+                h["mode"],
+                h["frames"]["captured"],
+                h["frames"]["processed"],
+                h["frames"]["dropped"],
+                h["frames"]["rejected"],
+                h["frames"]["errors"],
+                e2e.get("p50", float("nan")),
+                e2e.get("p99", float("nan")),
+            )
+
+
+def preview_jpeg(gray: np.ndarray, result: FrameResult) -> bytes:
+    """The gray image with located rings (green) and rejected ROIs (red), as JPEG."""
+    img = cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)
+    for m in result.markers:
+        x, y, w, h = m.roi
+        cv2.rectangle(img, (x, y), (x + w, y + h), (0, 200, 0), 2)
+    for r in result.rejected:
+        x, y, w, h = r.roi
+        cv2.rectangle(img, (x, y), (x + w, y + h), (0, 0, 230), 1)
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 80])
+    return buf.tobytes() if ok else b""

@@ -1,0 +1,47 @@
+"""Zenoh configuration for the daemon and the ops clients (eclipse-zenoh 1.x)."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable
+from typing import Any
+
+import zenoh
+from ringlocd.service.config import ZenohSettings
+
+from ringlocd.errors import ConfigError
+
+
+def _insert(conf: zenoh.Config, path: str, value: object) -> None:
+    try:
+        conf.insert_json5(path, json.dumps(value))
+    except Exception as exc:
+        raise ConfigError(f"[zenoh] {path}: {exc}") from None
+
+
+def daemon_config(z: ZenohSettings) -> zenoh.Config:
+    """The Zenoh config of a daemon: the optional file, then the settings on top of it."""
+    try:
+        conf = zenoh.Config.from_file(z.config_file) if z.config_file else zenoh.Config()
+    except Exception as exc:
+        raise ConfigError(f"[zenoh] config_file {z.config_file}: {exc}") from None
+    _insert(conf, "mode", z.mode)
+    _insert(conf, "listen/endpoints", list(z.listen))
+    _insert(conf, "connect/endpoints", list(z.connect))
+    _insert(conf, "scouting/multicast/enabled", z.multicast_scouting)
+    for path, value in z.config.items():
+        _insert(conf, path, value)
+    return conf
+
+
+def client_config(connect: Iterable[str], config_file: str = "") -> zenoh.Config:
+    """An ops client: client mode, connecting to the given endpoints only."""
+    return daemon_config(
+        ZenohSettings(mode="client", listen=(), connect=tuple(connect), config_file=config_file)
+    )
+
+
+def query_parameters(query: zenoh.Query) -> dict[str, str]:
+    """The selector's parameters (Zenoh separates them with ';')."""
+    params: Any = query.parameters  # zenoh.Parameters iterates as (key, value) pairs
+    return {str(k): str(v) for k, v in dict(params).items()}
