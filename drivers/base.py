@@ -73,7 +73,7 @@ class Camera(abc.ABC):
         self._online = False
         try:
             self._close()
-        except Exception:
+        except Exception:  # close() must never raise; the fault is logged instead
             log.exception("camera %s: error while closing", self.url)
         log.info("camera %s closed", self.url)
 

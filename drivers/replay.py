@@ -109,14 +109,16 @@ class ReplayCamera(Camera):
             self._cursor = i + 1  # skip the broken frame, so the next capture moves on
             raise
 
+    # Pacing comes before reading: a camera's frame exists only once its time has come, so the
+    # decoding of the next frame must not overlap the processing of this one.
     def _gray_at(self, i: int) -> GrayFrame:
+        self._pace(self.take.entries[i].gray_stamp_ns)
         f = self._read(self.take.gray, i)
-        self._pace(f.stamp_ns)
         return GrayFrame(f.image, self._relabel(f.seq), f.stamp_ns, f.mode, f.device_ns, f.truth)
 
     def _depth_at(self, i: int) -> DepthFrame:
+        self._pace(self.take.entries[i].depth_stamp_ns)
         f = self._read(self.take.depth, i)
-        self._pace(f.stamp_ns)
         return DepthFrame(f.depth, self._relabel(f.seq), f.stamp_ns, f.mode, f.device_ns, f.truth)
 
     def _capture_gray(self, mode: QualityMode) -> GrayFrame:

@@ -114,6 +114,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         result = accuracy.run(args.frames_per_scene, args.out, progress=not args.json)
         text = report.accuracy_text(result)
+    elif args.bench == "daemon":
+        from ringlocd.bench import daemon
+
+        result = daemon.run(args.frames, args.out, progress=not args.json)
+        result.pop("rss_series", None) if args.json else None
+        text = daemon.text(result)
     else:
         from ringlocd.bench import latency
 
@@ -282,6 +288,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="captures of each static scene (default: %(default)s)",
     )
     b.add_argument("--json", action="store_true", help="print the summary as JSON")
+    b.set_defaults(func=cmd_bench)
+    b = bench.add_parser(
+        "daemon",
+        help="end-to-end latency to a Zenoh subscriber and the "
+        "daemon's RSS over many frames (a subprocess on a looped sim take)",
+    )
+    b.add_argument("--frames", type=int, default=10000, help="frames (default: %(default)s)")
+    b.add_argument("--out", type=Path, default=None, help="directory for daemon.json and a plot")
+    b.add_argument("--json", action="store_true", help="print JSON")
     b.set_defaults(func=cmd_bench)
     b = bench.add_parser("latency", help="per-stage p50/p95/p99 per 1280x800 frame, 1 and 4 rings")
     b.add_argument("--frames", type=int, default=60, help="frames per scene (default: %(default)s)")

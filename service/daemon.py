@@ -140,7 +140,7 @@ class Daemon:
         with contextlib.ExitStack() as stack:
             try:
                 session = zenoh.open(daemon_config(self.cfg.zenoh))
-            except Exception as exc:
+            except zenoh.ZError as exc:
                 raise ConfigError(
                     f"cannot open the Zenoh session (listen "
                     f"{', '.join(self.cfg.zenoh.listen) or '-'}, connect "
@@ -292,7 +292,7 @@ class Daemon:
                 self._error("bad frame", exc)
                 self._healthy_state()
                 continue
-            except Exception as exc:
+            except Exception as exc:  # a pipeline bug must not stop the daemon
                 log.exception("pipeline failed on frame %s", gray.seq)
                 self._error("pipeline failure", exc)
                 self._healthy_state()
@@ -349,7 +349,7 @@ class Daemon:
                 served = True
                 try:
                     handlers[leaf](query)
-                except Exception as exc:
+                except Exception as exc:  # one bad query must not stop the loop
                     log.exception("query on %s failed", leaf)
                     query.reply_err(json.dumps({"error": f"internal error: {exc}"}).encode())
                 finally:

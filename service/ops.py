@@ -33,7 +33,7 @@ def client_session(connect: Sequence[str]) -> Iterator[zenoh.Session]:
     """A Zenoh client session, closed on exit."""
     try:
         session = zenoh.open(client_config(connect))
-    except Exception as exc:
+    except zenoh.ZError as exc:
         raise NoAnswer(f"cannot reach a Zenoh peer at {', '.join(connect)}: {exc}") from None
     try:
         yield session

@@ -15,7 +15,7 @@ from ringlocd.errors import ConfigError
 def _insert(conf: zenoh.Config, path: str, value: object) -> None:
     try:
         conf.insert_json5(path, json.dumps(value))
-    except Exception as exc:
+    except zenoh.ZError as exc:
         raise ConfigError(f"[zenoh] {path}: {exc}") from None
 
 
@@ -23,7 +23,7 @@ def daemon_config(z: ZenohSettings) -> zenoh.Config:
     """The Zenoh config of a daemon: the optional file, then the settings on top of it."""
     try:
         conf = zenoh.Config.from_file(z.config_file) if z.config_file else zenoh.Config()
-    except Exception as exc:
+    except zenoh.ZError as exc:
         raise ConfigError(f"[zenoh] config_file {z.config_file}: {exc}") from None
     _insert(conf, "mode", z.mode)
     _insert(conf, "listen/endpoints", list(z.listen))

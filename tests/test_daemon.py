@@ -9,6 +9,7 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import zenoh
@@ -28,7 +29,7 @@ SIM = "sim://?seed=31&rings=2&distractors=1&tilt_deg=15&clock=virtual"
 
 @pytest.fixture(scope="module")
 def daemon() -> Iterator[DaemonProcess]:
-    d = DaemonProcess(SIM, camera_id="cam0")
+    d = DaemonProcess(SIM, camera_id="cam0", extra=("--preview",))
     try:
         d.wait_ready()
         yield d
@@ -81,6 +82,22 @@ def test_health_latency_and_mode_answer(daemon: DaemonProcess) -> None:
     assert latency is not None and latency["recent"]["end_to_end"]["p99"] > 0
     assert {"enhance", "detect", "fit", "register", "total"} <= set(latency["recent"])
     assert mode is not None and mode["mode"] == "static_balance"
+
+
+def test_preview_is_a_jpeg_of_the_gray_image(daemon: DaemonProcess) -> None:
+    inbox: queue.Queue[bytes] = queue.Queue()
+    with client(daemon.port) as s:
+        sub = s.declare_subscriber(
+            "ringloc/cam0/preview", lambda sample: inbox.put(sample.payload.to_bytes())
+        )
+        try:
+            jpeg = inbox.get(timeout=20)
+        finally:
+            sub.undeclare()
+    image = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    assert image is not None and image.shape == (800, 1280, 3)
+    green = (image[..., 1] > 150) & (image[..., 0] < 80) & (image[..., 2] < 80)
+    assert green.sum() > 100  # the located rings are boxed in green
 
 
 def test_mode_switch_and_bad_mode(daemon: DaemonProcess) -> None:

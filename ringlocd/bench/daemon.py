@@ -1,0 +1,229 @@
+"""``ringlocd bench daemon``: end-to-end latency to a subscriber, and the daemon's memory over time.
+
+The daemon runs as a subprocess on recorded simulator takes replayed in a loop (rendering 10 000
+fresh sim frames would take over an hour): first at the take's recorded pace, one frame at a time
+as in service, for the latency figure; then as fast as it can process, for memory over many frames
+(and latency under full load, where replay's PNG decoding competes for the two cores). A Zenoh
+subscriber in this process measures, for every ``poses`` message, the time from the depth frame
+reaching the daemon (``stamps_ns.ready``) to the message arriving here; both read the same
+CLOCK_REALTIME. The daemon's RSS is read from /proc every second.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ringlocd.clock import VirtualClock
+from ringlocd.drivers import camera_for_url
+from ringlocd.progress import Progress
+from ringlocd.recording import TakeWriter
+
+TAKE_URL = "sim://?seed=41&rings=2&distractors=1&tilt_deg=15&clock=virtual"
+TAKE_FRAMES = 12
+WARMUP_FRAMES = 200  # RSS before this counts as start-up, not growth
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def _record(root: Path, mode: str, frames: int) -> None:
+    with (
+        camera_for_url(TAKE_URL, clock=VirtualClock()) as cam,
+        TakeWriter(root, cam.intrinsics, "bench") as writer,
+    ):
+        for i in range(frames):
+            gray, depth = cam.acquire(mode)
+            writer.write(i, gray, depth)
+
+
+def _open_client(port: int, proc: subprocess.Popen[str]) -> Any:
+    import zenoh
+
+    from ringlocd.service.zenoh_io import client_config
+
+    deadline = time.monotonic() + 60
+    while True:
+        try:
+            return zenoh.open(client_config([f"tcp/127.0.0.1:{port}"]))
+        except zenoh.ZError:  # the daemon is not listening yet
+            if time.monotonic() > deadline or proc.poll() is not None:
+                raise
+            time.sleep(0.3)
+
+
+def _measure(
+    take: Path, pace: str, frames: int, label: str, progress: bool, timeout_s: float
+) -> dict[str, Any]:
+    """Run a daemon on ``take`` and collect ``frames`` end-to-end latencies and RSS samples."""
+    port = _free_port()
+    cmd = [
+        sys.executable,
+        "-m",
+        "ringlocd",
+        "run",
+        "--camera-id",
+        "bench",
+        "--source",
+        f"replay://{take}?loop=1&pace={pace}",
+        "--listen",
+        f"tcp/127.0.0.1:{port}",
+    ]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, text=True)
+    latencies: list[float] = []
+    done = threading.Event()
+    lock = threading.Lock()
+
+    def on_sample(sample: Any) -> None:  # a Zenoh thread: record and return
+        now = time.time_ns()
+        ready = json.loads(sample.payload.to_bytes())["stamps_ns"]["ready"]
+        with lock:
+            latencies.append((now - ready) / 1e6)
+            if len(latencies) >= frames:
+                done.set()
+
+    rss: list[tuple[int, float]] = []
+    bar = Progress(frames, label, enabled=progress)
+    session = None
+    try:
+        session = _open_client(port, proc)
+        sub = session.declare_subscriber("ringloc/bench/poses", on_sample)
+        t_end = time.monotonic() + timeout_s
+        while True:
+            finished = done.wait(1.0)
+            with lock:
+                n = len(latencies)
+            rss.append((n, _rss_mb(proc.pid)))
+            bar.update(n - bar.done)
+            if finished or time.monotonic() > t_end or proc.poll() is not None:
+                break
+        sub.undeclare()
+    finally:
+        if session is not None:
+            session.close()
+        t0 = time.monotonic()
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        stop_s = time.monotonic() - t0
+    lat = np.array(latencies[:frames]) if latencies else np.array([np.nan])
+    return {
+        "frames": len(latencies[:frames]),
+        "exit_code": proc.returncode,
+        "stop_s": round(stop_s, 3),
+        "end_to_end_ms": {
+            "p50": float(np.percentile(lat, 50)),
+            "p95": float(np.percentile(lat, 95)),
+            "p99": float(np.percentile(lat, 99)),
+            "max": float(np.max(lat)),
+        },
+        "rss_series": rss,
+    }
+
+
+def run(
+    frames: int,
+    out_dir: Path | None = None,
+    progress: bool = True,
+    paced_frames: int = 240,
+    timeout_s: float = 3600.0,
+) -> dict[str, Any]:
+    """Two runs: a take at its recorded pace (latency as deployed: one frame at a time), then
+    the same daemon flat out for ``frames`` frames (memory, and latency under full load).
+    """
+    with tempfile.TemporaryDirectory() as tmp:
+        paced_take, fast_take = Path(tmp) / "oneshot", Path(tmp) / "static"
+        _record(paced_take, "oneshot", TAKE_FRAMES)  # 0.25 s apart: 4 frames a second
+        _record(fast_take, "static_balance", TAKE_FRAMES)
+        paced = _measure(
+            paced_take, "recorded", paced_frames, "bench daemon (paced)", progress, timeout_s
+        )
+        fast = _measure(fast_take, "fast", frames, "bench daemon (flat out)", progress, timeout_s)
+    rss = fast["rss_series"]
+    steady = [(n, m) for n, m in rss if n >= WARMUP_FRAMES] or rss
+    ns, mbs = np.array([n for n, _ in steady], float), np.array([m for _, m in steady])
+    slope = float(np.polyfit(ns, mbs, 1)[0] * 1000) if len(ns) > 2 and np.ptp(ns) > 0 else 0.0
+    report = {
+        "paced": {k: v for k, v in paced.items() if k != "rss_series"},
+        "flat_out": {k: v for k, v in fast.items() if k != "rss_series"},
+        "rss_mb": {
+            "after_warmup": float(mbs[0]) if len(mbs) else None,
+            "end": float(mbs[-1]) if len(mbs) else None,
+            "max": float(max(m for _, m in rss)) if rss else None,
+            "slope_mb_per_1000_frames": slope,
+        },
+        "rss_series": rss,
+    }
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "daemon.json").write_text(json.dumps(report, indent=1))
+        report["plots"] = _plot(rss, out_dir)
+    return report
+
+
+def _plot(rss: list[tuple[int, float]], out_dir: Path) -> list[str]:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return []
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    ax.plot([n for n, _ in rss], [m for _, m in rss])
+    ax.set(xlabel="frames published", ylabel="daemon RSS [MB]", title="ringlocd memory over time")
+    ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    path = out_dir / "daemon_rss.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return [str(path)]
+
+
+def text(report: dict[str, Any]) -> str:
+    """Readable summary with the issue's targets."""
+    lines = []
+    for name, part in (
+        ("paced (recorded pace, 4 fps)", report["paced"]),
+        ("flat out (as fast as it can)", report["flat_out"]),
+    ):
+        e = part["end_to_end_ms"]
+        lines.append(
+            f"  {name:<30} {part['frames']:>6} frames  end-to-end p50 {e['p50']:5.1f}  "
+            f"p95 {e['p95']:5.1f}  p99 {e['p99']:5.1f}  max {e['max']:5.1f} ms   "
+            f"SIGTERM -> exit {part['exit_code']} in {part['stop_s']:.2f} s"
+        )
+    p99 = report["paced"]["end_to_end_ms"]["p99"]
+    r = report["rss_mb"]
+    lines.insert(0, "bench daemon: depth frame ready in the daemon -> poses message received")
+    lines.append(f"  target p99 <= 50 ms (paced): {'ok' if p99 <= 50 else 'NO'}")
+    lines.append(
+        f"  RSS after warm-up {r['after_warmup']:.0f} MB, end {r['end']:.0f} MB, max "
+        f"{r['max']:.0f} MB, slope {r['slope_mb_per_1000_frames']:+.2f} MB per 1000 "
+        f"frames (target <= 400 MB and flat): {'ok' if (r['max'] or 0) <= 400 else 'NO'}"
+    )
+    if report.get("plots"):
+        lines.append("  plot: " + ", ".join(report["plots"]))
+    return "\n".join(lines)
