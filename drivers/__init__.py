@@ -10,7 +10,7 @@ from ringlocd.drivers.base import Camera
 from ringlocd.drivers.urls import parse_source_url, typed_params
 
 from ringlocd.clock import Clock
-from ringlocd.errors import CameraUnavailable, ConfigError
+from ringlocd.errors import ConfigError
 
 __all__ = ["SCHEMES", "Camera", "camera_for_url"]
 
@@ -35,10 +35,14 @@ def camera_for_url(url: str, *, clock: Clock | None = None) -> Camera:
 
         return ReplayCamera(url, source.location, typed_params(source, ReplayParams), clock)
     if source.scheme == "oak":
-        raise CameraUnavailable(
-            f"source {url!r}: the OAK-D Pro driver is not available in this build yet "
-            "(it lands with the real-camera issue); use sim:// or replay:// meanwhile"
-        )
+        from ringlocd.drivers.oak.camera import OakCamera
+
+        if source.params:
+            raise ConfigError(
+                f"source {url!r}: oak:// takes no parameters, got "
+                f"{', '.join(sorted(source.params))}"
+            )
+        return OakCamera(url, source.location)
     raise ConfigError(
         f"source {url!r}: unknown scheme {source.scheme!r}; expected one of "
         f"{', '.join(s + '://' for s in SCHEMES)}"

@@ -155,6 +155,16 @@ class Camera(abc.ABC):
     @abc.abstractmethod
     def _capture_oneshot(self, mode: QualityMode) -> tuple[GrayFrame, DepthFrame]: ...
 
+    def _lost(self, reason: str) -> CameraUnavailable:
+        """Mark the camera gone (a fault, not a close()) and return the error to raise."""
+        self._online = False
+        try:
+            self._close()
+        except Exception:  # the device is already gone; releasing it must not raise again
+            log.exception("camera %s: error while releasing a lost device", self.url)
+        log.warning("camera %s lost: %s", self.url, reason)
+        return CameraUnavailable(f"camera {self.url} lost: {reason}")
+
     # --- the checks that keep garbage out ---------------------------------------------------
     def _require_online(self) -> None:
         if not self._online:

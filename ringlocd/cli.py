@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import sys
@@ -11,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from ringlocd import __version__
-from ringlocd.errors import RinglocError
+from ringlocd.errors import ConfigError, RinglocError
 from ringlocd.modes import DEFAULT_MODE, MODES
 
 log = logging.getLogger(__name__)
@@ -186,6 +187,37 @@ def cmd_watch(args: argparse.Namespace) -> int:
 
     for msg in watch(args.camera_id, args.connect or DEFAULT_CONNECT, args.timeout, args.count):
         print(json.dumps(msg) if args.json else poses_text(msg), flush=True)
+    return 0
+
+
+def cmd_devices(args: argparse.Namespace) -> int:
+    """List OAK cameras on the USB bus: state, speed, permissions, and depthai's device ids."""
+    import usb.core
+
+    from ringlocd.drivers.oak.usb import list_cameras
+
+    try:
+        cams = [c.as_dict() for c in list_cameras()]
+    except usb.core.NoBackendError:
+        raise ConfigError("pyusb found no libusb backend: apt-get install libusb-1.0-0") from None
+    ids: dict[str, str] = {}
+    if cams:  # depthai takes seconds to search, so only ask it when there is something to name
+        from ringlocd.drivers.oak.camera import default_backend
+
+        with contextlib.suppress(Exception):  # depthai's view is extra; the USB list stands alone
+            ids = {d.name: d.device_id for d in default_backend().list_devices()}
+    for c in cams:
+        c["device_id"] = ids.get(c["port_path"], "")
+    if args.json:
+        print(json.dumps(cams, indent=1))
+        return 0
+    if not cams:
+        print("no OAK devices on the USB bus")
+    for c in cams:
+        print(
+            f"{c['port_path']:<10} {c['state']:<10} USB {c['speed']:<10} "
+            f"{c['device_id'] or '-':<20} {c['problem'] or 'ok'}"
+        )
     return 0
 
 
@@ -377,6 +409,14 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "watch":
             p.add_argument("--count", type=int, default=None, help="stop after N messages")
         p.set_defaults(func=func)
+
+    p = sub.add_parser(
+        "devices",
+        help="list OAK cameras on USB (speed, permissions, ids)",
+        description=cmd_devices.__doc__,
+    )
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=cmd_devices)
 
     p = sub.add_parser("modes", help="show the quality-mode table", description=cmd_modes.__doc__)
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")

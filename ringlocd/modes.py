@@ -12,6 +12,10 @@ costs a fixed illumination switch (flood on, projector off, in-flight frames dis
 4, 2 and 1 averaged depth frames the two known end points put static fast at 1.2 s and dynamic
 balance at 0.8 s, which keeps the steps between neighbours roughly even (0.4, 0.5, 0.4, 0.3 s).
 
+On the OAK-D Pro every illumination switch (flood on for gray, projector on for depth) costs about
+two stereo frame periods (~67 ms at 30 fps): frames already in flight were exposed under the old
+light and are discarded by timestamp (drivers/oak/camera.py). The gray_s budgets include it.
+
 Resolution: every mode delivers gray and depth on the same 1280x800 pixel grid (the contract).
 ``depth_resolution`` is the grid stereo matching runs on. 800P needs extended disparity at 400 mm
 (without it the minimum depth is about 700 mm); 400P halves the focal length in pixels and so

@@ -9,20 +9,25 @@ from pathlib import Path
 import numpy as np
 import pytest
 from ringlocd.drivers import Camera, camera_for_url
+from ringlocd.drivers.oak.camera import OakCamera
 
 from ringlocd.clock import VirtualClock
 from ringlocd.errors import CameraUnavailable, ConfigError
 from ringlocd.modes import MODES
 
 from .conftest import SIM_URL
+from .fakes.fake_depthai import FakeBackend
 
 
-@pytest.fixture(params=["sim", "replay"])
+@pytest.fixture(params=["sim", "replay", "oak-fake"])
 def camera(request: pytest.FixtureRequest, sim_take: Path) -> Iterator[Camera]:
+    cam: Camera
     if request.param == "sim":
         cam = camera_for_url(SIM_URL, clock=VirtualClock())
-    else:
+    elif request.param == "replay":
         cam = camera_for_url(f"replay://{sim_take}?loop=1", clock=VirtualClock())
+    else:  # the real OAK driver, with a fake at the depthai boundary
+        cam = OakCamera("oak://", backend=FakeBackend())
     yield cam
     cam.close()
 

@@ -41,6 +41,8 @@ def test_bad_urls_name_the_problem(url: str, message: str) -> None:
         camera_for_url(url)
 
 
-def test_oak_is_not_available_yet_and_says_so() -> None:
-    with pytest.raises(CameraUnavailable, match="not available"):
-        camera_for_url("oak://14442C10D13EABCE00")
+def test_oak_builds_without_a_device_and_open_says_none_is_there() -> None:
+    cam = camera_for_url("oak://14442C10D13EABCE00")  # construction never touches hardware
+    assert not cam.online
+    with pytest.raises(CameraUnavailable, match="no OAK device found"):
+        cam.open()  # the real depthai backend, on a machine with no camera

@@ -1,0 +1,98 @@
+"""The boundary between the OAK driver and depthai: what the driver needs, nothing more.
+
+The real implementation (depthai_backend.py) and the test fake implement these protocols and
+raise :class:`DeviceLost` for every fault that means the device is gone (a closed queue, an
+X_LINK_ERROR, a pipeline that stopped), so the driver's logic is the same for both.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+
+class DeviceLost(Exception):
+    """The device went away (unplugged, crashed, queue closed). The message says how."""
+
+
+@dataclass(frozen=True)
+class DeviceRecord:
+    """One device as discovery reports it. ``name`` is the USB port path (``"1.3"``)."""
+
+    name: str
+    device_id: str
+    state: str  # booted, unbooted, bootloader, flash_booted, ...
+
+
+@dataclass(frozen=True)
+class RawFrame:
+    """A frame as the device delivers it; times are seconds."""
+
+    data: np.ndarray
+    sequence: int  # the device's own frame counter
+    host_s: float  # host-synced time of the exposure (time.monotonic() clock)
+    device_s: float  # the device's own clock
+
+
+@dataclass(frozen=True)
+class StreamSettings:
+    """Everything that needs a pipeline (re)build when it changes."""
+
+    width: int  # output grid: the rectified left mono image
+    height: int
+    stereo_width: int  # grid stereo matching runs on (400P or 800P)
+    stereo_height: int
+    extended_disparity: bool
+    preset: str  # dai.node.StereoDepth.PresetMode name
+    subpixel_bits: int
+    median: str  # MEDIAN_OFF, KERNEL_3x3, KERNEL_5x5, KERNEL_7x7
+    spatial_filter: bool
+    temporal_filter: bool
+    confidence: int  # 0..255, lower keeps fewer pixels
+    exposure_us: int
+    iso: int
+    fps: float
+
+
+class OakLink(Protocol):
+    """A running pipeline on one device."""
+
+    settings: StreamSettings
+
+    def intrinsics(self) -> tuple[float, float, float, float]:
+        """fx, fy, cx, cy of the rectified left image at the output size."""
+        ...
+
+    def set_illumination(self, projector: float, flood: float) -> None:
+        """Dot projector and flood light intensities, 0..1."""
+        ...
+
+    def next_gray(self, timeout_s: float) -> RawFrame | None:
+        """The next rectified-left frame (uint8), or None after ``timeout_s``."""
+        ...
+
+    def next_depth(self, timeout_s: float) -> RawFrame | None:
+        """The next depth frame (uint16 mm, aligned to rectified left), or None."""
+        ...
+
+    def usb_speed(self) -> str:
+        """``super``, ``high`` (USB2), ... as depthai reports it."""
+        ...
+
+    def close(self) -> None:
+        """Stop the pipeline and release the device (idempotent, never raises)."""
+        ...
+
+
+class OakBackend(Protocol):
+    """Discovery and connection."""
+
+    def list_devices(self) -> list[DeviceRecord]:
+        """Devices that can be connected to now."""
+        ...
+
+    def connect(self, device: DeviceRecord, settings: StreamSettings) -> OakLink:
+        """Build and start a pipeline; raises DeviceLost or RuntimeError when it cannot."""
+        ...

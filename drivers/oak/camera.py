@@ -1,0 +1,250 @@
+"""``oak://[device-id]``: the Luxonis OAK-D Pro behind the camera contract.
+
+Two-step acquisition with the IR emitters: the gray image is the rectified left mono with the
+flood light on and the dot projector off; depth is StereoDepth aligned to rectified left, in mm,
+with the projector on and the flood off. Frames already in flight when the illumination changes
+were exposed under the old light, so after each switch the driver discards every frame whose
+host-synced timestamp is earlier than SETTLE_FRAMES frame periods after the switch (chosen over
+strobing per frame with a Script node: simpler, and the cost, two frame periods per switch, is in
+the mode table's times). Depth of a mode that averages N frames is the per-pixel mean of N clean
+frames, over the frames where the pixel is valid; a pixel valid in fewer than half stays 0.
+
+Faults (DeviceLost from the backend) close the link and raise CameraUnavailable; the next open()
+rediscovers the device and rebuilds the pipeline. Construction never touches the device.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+
+import numpy as np
+from ringlocd.drivers.base import Camera
+from ringlocd.drivers.oak.backend import DeviceLost, DeviceRecord, OakBackend, OakLink, RawFrame
+from ringlocd.drivers.oak.settings import SETTLE_FRAMES, stream_settings
+
+from ringlocd.errors import CameraUnavailable, CaptureTimeout
+from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
+from ringlocd.modes import DEFAULT_MODE, QualityMode, get_mode
+
+log = logging.getLogger(__name__)
+
+TIMEOUT_MARGIN_S = 1.0  # beyond a step's expected time before a capture counts as stalled
+
+
+def default_backend() -> OakBackend:
+    """The real depthai backend (imports depthai, so only when an oak:// camera opens)."""
+    from ringlocd.drivers.oak.depthai_backend import DepthaiBackend
+
+    return DepthaiBackend()
+
+
+class OakCamera(Camera):
+    """The OAK-D Pro. ``device_id`` is a device id or a USB port path; empty picks the first."""
+
+    scheme = "oak"
+
+    def __init__(
+        self,
+        url: str,
+        device_id: str = "",
+        *,
+        backend: OakBackend | Callable[[], OakBackend] | None = None,
+    ) -> None:
+        super().__init__(url)
+        self.device_id = device_id
+        self._backend_arg = backend
+        self._backend: OakBackend | None = None
+        self._link: OakLink | None = None
+        self._intr: Intrinsics | None = None
+        self._seq = 0
+        self.device: DeviceRecord | None = None
+        self.discarded = 0  # frames dropped because they carried the previous illumination
+        self._last_mode = get_mode(DEFAULT_MODE)
+
+    # --- lifecycle -------------------------------------------------------------------------------
+    def _get_backend(self) -> OakBackend:
+        if self._backend is None:
+            b = self._backend_arg
+            self._backend = b() if callable(b) else (b or default_backend())
+        return self._backend
+
+    def _pick(self, devices: list[DeviceRecord]) -> DeviceRecord:
+        if not devices:
+            raise CameraUnavailable(
+                f"{self.url}: no OAK device found (check the USB cable, and "
+                "`ringlocd devices` for permissions)"
+            )
+        if not self.device_id:
+            return devices[0]
+        for d in devices:
+            if (
+                self.device_id in (d.device_id, d.name)
+                or d.name.split(".", 1)[-1] == self.device_id.split(".", 1)[-1]
+            ):  # the bus may change when it boots
+                return d
+        seen = ", ".join(f"{d.device_id or '?'} at {d.name}" for d in devices)
+        raise CameraUnavailable(f"{self.url}: device {self.device_id} not found; present: {seen}")
+
+    def _connect(self, mode: QualityMode) -> None:
+        try:
+            devices = self._get_backend().list_devices()
+            device = self._pick(devices)
+            link = self._get_backend().connect(device, stream_settings(mode))
+        except (DeviceLost, RuntimeError) as exc:
+            raise CameraUnavailable(f"{self.url}: cannot start the device: {exc}") from None
+        self._link, self.device, self._last_mode = link, device, mode
+        fx, fy, cx, cy = link.intrinsics()
+        s = link.settings
+        self._intr = Intrinsics(s.width, s.height, fx, fy, cx, cy, 1000.0)
+        if link.usb_speed() not in ("super", "super_plus"):
+            log.warning(
+                "%s: running at USB %s speed; use a USB3 port and cable", self.url, link.usb_speed()
+            )
+
+    def _open(self) -> None:
+        self._connect(self._last_mode)  # after a fault, rebuild for the mode in use
+
+    def _close(self) -> None:
+        link, self._link = self._link, None
+        if link is not None:
+            link.close()
+
+    def _intrinsics(self) -> Intrinsics:
+        assert self._intr is not None
+        return self._intr
+
+    # --- helpers ---------------------------------------------------------------------------------
+    def _ready(self, mode: QualityMode) -> OakLink:
+        """The link, rebuilt if ``mode`` needs other pipeline settings."""
+        assert self._link is not None
+        if self._link.settings != stream_settings(mode):
+            log.info("%s: rebuilding the pipeline for %s", self.url, mode.name)
+            self._close()
+            try:
+                self._connect(mode)
+            except CameraUnavailable as exc:
+                raise self._lost(str(exc)) from None
+        assert self._link is not None
+        return self._link
+
+    def _clean_frames(
+        self,
+        read: Callable[[float], RawFrame | None],
+        after_s: float,
+        count: int,
+        deadline_s: float,
+        what: str,
+    ) -> list[RawFrame]:
+        """``count`` frames exposed after ``after_s``, discarding older ones in flight."""
+        frames: list[RawFrame] = []
+        while len(frames) < count:
+            left = deadline_s - time.monotonic()
+            if left <= 0:
+                raise CaptureTimeout(
+                    f"{self.url}: no {what} frame within the deadline "
+                    f"({len(frames)}/{count} received)"
+                )
+            frame = read(min(left, 0.5))
+            if frame is None:
+                continue
+            if frame.host_s < after_s:
+                self.discarded += 1
+                continue
+            frames.append(frame)
+        return frames
+
+    def _switch(self, link: OakLink, projector: float, flood: float) -> float:
+        """Set the emitters; return the host time after which frames carry the new light."""
+        link.set_illumination(projector, flood)
+        return time.monotonic() + SETTLE_FRAMES / link.settings.fps
+
+    def _stamp(self, frame: RawFrame) -> tuple[int, int]:
+        """CLOCK_REALTIME ns of a host-synced monotonic time, and the device time in ns."""
+        age_ns = round((time.monotonic() - frame.host_s) * 1e9)
+        return time.time_ns() - age_ns, round(frame.device_s * 1e9)
+
+    def _next_seq(self) -> int:
+        self._seq += 1  # our own count: the device's restarts when the pipeline is rebuilt
+        return self._seq
+
+    def _guard(
+        self, step: Callable[[], GrayFrame | DepthFrame | tuple[GrayFrame, DepthFrame]]
+    ) -> GrayFrame | DepthFrame | tuple[GrayFrame, DepthFrame]:
+        try:
+            return step()
+        except DeviceLost as exc:
+            raise self._lost(str(exc)) from None
+
+    # --- captures --------------------------------------------------------------------------------
+    def _gray(self, mode: QualityMode) -> GrayFrame:
+        link = self._ready(mode)
+        after = self._switch(link, 0.0, mode.flood)
+        deadline = time.monotonic() + mode.gray_s + TIMEOUT_MARGIN_S
+        (frame,) = self._clean_frames(link.next_gray, after, 1, deadline, "gray")
+        stamp, dev = self._stamp(frame)
+        return GrayFrame(
+            np.ascontiguousarray(frame.data, np.uint8), self._next_seq(), stamp, mode.name, dev
+        )
+
+    def _depth(self, mode: QualityMode) -> DepthFrame:
+        link = self._ready(mode)
+        after = self._switch(link, mode.projector, 0.0)
+        deadline = time.monotonic() + mode.depth_s + TIMEOUT_MARGIN_S
+        frames = self._clean_frames(link.next_depth, after, mode.depth_frames, deadline, "depth")
+        depth = self._to_grid(average_depth([f.data for f in frames]))
+        stamp, dev = self._stamp(frames[-1])
+        return DepthFrame(depth, self._next_seq(), stamp, mode.name, dev)
+
+    def _oneshot(self, mode: QualityMode) -> tuple[GrayFrame, DepthFrame]:
+        link = self._ready(mode)
+        after = self._switch(link, mode.projector, mode.flood)
+        deadline = time.monotonic() + mode.acquisition_s + TIMEOUT_MARGIN_S
+        (depth,) = self._clean_frames(link.next_depth, after, 1, deadline, "depth")
+        gray = None
+        while gray is None or gray.sequence < depth.sequence:  # the same exposure as the depth
+            (gray,) = self._clean_frames(link.next_gray, after, 1, deadline, "gray")
+        if gray.sequence != depth.sequence:
+            raise CaptureTimeout(
+                f"{self.url}: gray {gray.sequence} and depth {depth.sequence} "
+                "are not from one exposure"
+            )
+        stamp, dev = self._stamp(depth)
+        seq = self._next_seq()
+        return (
+            GrayFrame(np.ascontiguousarray(gray.data, np.uint8), seq, stamp, mode.name, dev),
+            DepthFrame(self._to_grid(depth.data), seq, stamp, mode.name, dev),
+        )
+
+    def _to_grid(self, depth: np.ndarray) -> np.ndarray:
+        """Depth on the output grid: 400P depth is repeated 2x2 (it is aligned already)."""
+        h, w = self._intrinsics().shape
+        if depth.shape != (h, w) and h % depth.shape[0] == 0 and w % depth.shape[1] == 0:
+            depth = np.repeat(np.repeat(depth, h // depth.shape[0], 0), w // depth.shape[1], 1)
+        return np.ascontiguousarray(depth, np.uint16)
+
+    def _capture_gray(self, mode: QualityMode) -> GrayFrame:
+        out = self._guard(lambda: self._gray(mode))
+        assert isinstance(out, GrayFrame)
+        return out
+
+    def _capture_depth(self, mode: QualityMode) -> DepthFrame:
+        out = self._guard(lambda: self._depth(mode))
+        assert isinstance(out, DepthFrame)
+        return out
+
+    def _capture_oneshot(self, mode: QualityMode) -> tuple[GrayFrame, DepthFrame]:
+        out = self._guard(lambda: self._oneshot(mode))
+        assert isinstance(out, tuple)
+        return out
+
+
+def average_depth(frames: list[np.ndarray]) -> np.ndarray:
+    """Per-pixel mean of valid (non-zero) samples; pixels valid in under half the frames are 0."""
+    stack = np.stack([f.astype(np.float64) for f in frames])
+    valid = stack > 0
+    n = valid.sum(axis=0)
+    mean = np.where(n > 0, stack.sum(axis=0) / np.maximum(n, 1), 0.0)
+    mean[n * 2 < len(frames)] = 0.0
+    return np.clip(np.rint(mean), 0, 65535).astype(np.uint16)

@@ -1,0 +1,176 @@
+"""The OAK-D Pro driver's logic through two fakes: one at the depthai boundary, one under pyusb."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import zenoh
+from ringlocd.drivers import camera_for_url
+from ringlocd.drivers.oak.camera import OakCamera, average_depth
+from ringlocd.drivers.oak.settings import stream_settings
+from ringlocd.drivers.oak.usb import list_cameras, port_path, reset
+
+from ringlocd.cli import main as cli_main
+from ringlocd.errors import CameraUnavailable, ConfigError
+from ringlocd.modes import MODES
+
+from .daemon_util import client, endpoint, free_port, get_json
+from .fakes.fake_depthai import FakeBackend
+from .fakes.fake_usb import FakeUsbBackend, FakeUsbDevice
+
+
+def test_gray_and_depth_get_only_frames_exposed_under_their_own_light() -> None:
+    backend = FakeBackend()
+    with OakCamera("oak://", backend=backend) as cam:
+        for name in ("static_fast", "dynamic_fast"):
+            mode = MODES[name]
+            gray = cam.capture_gray(mode)
+            assert gray.image[0, 0] == 0  # projector off for the gray image ...
+            assert gray.image[0, 1] == round(100 * mode.flood)  # ... and the flood on
+            depth = cam.capture_depth(mode)
+            assert depth.depth.shape == (800, 1280)
+            assert (depth.depth[100:] > 0).mean() > 0.95  # projector-lit frames only
+        one_gray, one_depth = cam.capture_oneshot("oneshot")
+        assert one_gray.image[0, 0] == 255  # oneshot: the dots are on the gray image
+        assert one_gray.seq == one_depth.seq and one_gray.stamp_ns == one_depth.stamp_ns
+        assert cam.discarded > 0  # frames in flight at a switch were dropped, not used
+    calls = [c for link in backend.links for c in link.illumination_calls]
+    assert calls[:2] == [(0.0, 1.0), (1.0, 0.0)]  # gray: flood only; depth: projector only
+
+
+def test_depth_averaging_needs_a_majority_of_valid_samples() -> None:
+    frames = [
+        np.array([[400, 0, 0]], np.uint16),
+        np.array([[402, 0, 300]], np.uint16),
+        np.array([[404, 500, 302]], np.uint16),
+        np.array([[0, 0, 0]], np.uint16),
+    ]
+    assert average_depth(frames).tolist() == [[402, 0, 301]]
+
+
+def test_each_mode_maps_to_device_settings_and_a_mode_change_rebuilds() -> None:
+    assert stream_settings(MODES["dynamic_fast"]).stereo_width == 640
+    assert stream_settings(MODES["static_quality"]).extended_disparity
+    assert stream_settings(MODES["static_quality"]).preset == "HIGH_DETAIL"
+    assert stream_settings(MODES["dynamic_balance"]).median == "KERNEL_5x5"
+    backend = FakeBackend()
+    with OakCamera("oak://", backend=backend) as cam:
+        cam.acquire("static_balance")
+        cam.acquire("static_balance")
+        assert backend.connects == 1
+        cam.acquire("dynamic_fast")
+        assert backend.connects == 2
+
+
+def test_unplug_raises_camera_unavailable_and_reopen_rebuilds() -> None:
+    backend = FakeBackend()
+    cam = OakCamera("oak://", backend=backend)
+    cam.open()
+    cam.acquire("dynamic_fast")
+    backend.unplug()
+    with pytest.raises(CameraUnavailable, match="X_LINK_ERROR"):
+        cam.acquire("dynamic_fast")
+    assert not cam.online
+    with pytest.raises(CameraUnavailable, match="no OAK device found"):
+        cam.open()
+    backend.plug()
+    cam.open()
+    gray, _ = cam.acquire("dynamic_fast")
+    assert cam.online and backend.connects == 3  # open, rebuild for the mode, reopen in it
+    assert gray.seq > 2  # our sequence keeps counting across the rebuild
+    cam.close()
+
+
+def test_device_selection_by_id_or_port_path() -> None:
+    for wanted in ("14442C10D13EABCE00", "1.3", "2.3"):  # the bus may change when it boots
+        with OakCamera(f"oak://{wanted}", wanted, backend=FakeBackend()) as cam:
+            assert cam.device is not None and cam.device.name == "1.3"
+    with pytest.raises(CameraUnavailable, match=r"device NOPE not found; present: 14442C"):
+        OakCamera("oak://NOPE", "NOPE", backend=FakeBackend()).open()
+    with pytest.raises(ConfigError, match="oak:// takes no parameters"):
+        camera_for_url("oak://?fps=60")
+
+
+def _bus() -> FakeUsbBackend:
+    return FakeUsbBackend(
+        [
+            FakeUsbDevice(bus=2, port_numbers=(3,), idProduct=0xF63B, speed=4),
+            FakeUsbDevice(bus=1, port_numbers=(1, 4), idProduct=0xF63B, speed=3),  # USB2
+            FakeUsbDevice(bus=1, port_numbers=(2,), idProduct=0x2485, speed=3, denied=True),
+            FakeUsbDevice(bus=1, port_numbers=(5,), idProduct=0x1234, speed=3),  # not an OAK
+        ]
+    )
+
+
+def test_usb_listing_reports_speed_state_and_permissions() -> None:
+    cams = {c.port_path: c for c in list_cameras(backend=_bus())}
+    assert set(cams) == {"2.3", "1.1.4", "1.2"}
+    assert cams["2.3"].state == "booted" and cams["2.3"].speed == "super"
+    assert cams["2.3"].problem is None and not cams["2.3"].usb2
+    assert cams["1.1.4"].usb2 and "USB2" in (cams["1.1.4"].problem or "")
+    denied = cams["1.2"]
+    assert denied.state == "unbooted" and not denied.accessible
+    assert "80-ringlocd-oak.rules" in (denied.problem or "")
+
+
+def test_usb_reset_finds_the_device_by_port_path() -> None:
+    bus = _bus()
+    assert reset("2.3", backend=bus)
+    assert bus.devices[0].resets == [1]
+    assert not reset("9.9", backend=bus)
+    assert port_path(bus.devices[1]) == "1.1.4"
+
+
+def test_devices_cli_prints_an_empty_list_without_cameras(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    assert cli_main(["devices", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out) == []
+    assert cli_main(["devices"]) == 0
+    assert "no OAK devices" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_daemon_without_camera_stays_up_and_recovers_when_one_appears() -> None:
+    port = free_port()
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tests.fake_oak_daemon",
+            "--listen",
+            endpoint(port),
+            "--appear-after",
+            "4",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        states = []
+        deadline = time.monotonic() + 40
+        while time.monotonic() < deadline:
+            try:
+                with client(port) as s:
+                    h, _ = get_json(s, "ringloc/cam0/health", timeout=1.0)
+            except zenoh.ZError:  # not listening yet
+                h = None
+            if h is not None:
+                states.append((h["state"], h["reason"]))
+                if h["state"] == "ok" and h["frames"]["processed"] > 0:
+                    break
+            time.sleep(0.3)
+        offline = [r for s, r in states if s == "camera_offline"]
+        assert offline and "no OAK device found" in offline[0]
+        assert states[-1][0] == "ok"
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0
+    assert "Traceback" not in err

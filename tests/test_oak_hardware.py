@@ -1,0 +1,42 @@
+"""Acceptance tests on the CT-room workstation with a real OAK-D Pro: run with --hardware."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from ringlocd.drivers import camera_for_url
+from ringlocd.drivers.oak.usb import list_cameras
+
+from ringlocd.pipeline import locate_frame
+
+pytestmark = pytest.mark.hardware
+
+
+def test_the_camera_is_on_usb3_with_permissions() -> None:
+    cams = list_cameras()
+    assert cams, "no OAK device on the USB bus"
+    assert all(c.accessible for c in cams), [c.problem for c in cams]
+    assert any(c.speed in ("super", "super_plus") for c in cams), [c.speed for c in cams]
+
+
+def test_two_step_frames_keep_the_contract_and_the_lights_apart() -> None:
+    with camera_for_url("oak://") as cam:
+        intr = cam.intrinsics
+        assert (intr.width, intr.height) == (1280, 800) and 700 < intr.fx < 1100
+        gray, depth = cam.acquire("static_balance")
+        speckled, _ = cam.capture_oneshot("oneshot")
+    assert gray.image.shape == depth.depth.shape == intr.shape
+    assert (depth.depth > 0).mean() > 0.3
+
+    def high_freq(img: np.ndarray) -> float:
+        return float(np.mean(np.abs(np.diff(img.astype(float), axis=0))))
+
+    # With the projector off, the gray image has no dots: far less pixel-to-pixel variation.
+    assert high_freq(speckled.image) > 1.5 * high_freq(gray.image)
+
+
+def test_a_ring_in_view_is_located() -> None:
+    with camera_for_url("oak://") as cam:
+        gray, depth = cam.acquire("static_quality")
+        result = locate_frame(gray.image, depth.depth, cam.intrinsics)
+    assert result.markers, [r.reason for r in result.rejected]
