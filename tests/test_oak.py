@@ -86,6 +86,17 @@ def test_unplug_raises_camera_unavailable_and_reopen_rebuilds() -> None:
     cam.close()
 
 
+def test_a_device_stuck_on_usb_gets_a_usb_reset() -> None:
+    bus = FakeUsbBackend([FakeUsbDevice(bus=2, port_numbers=(3,), idProduct=0xF63B, speed=4)])
+    cam = OakCamera("oak://", backend=FakeBackend(present=False), usb_backend=bus)
+    with pytest.raises(CameraUnavailable, match=r"USB 2\.3 .* USB reset issued"):
+        cam.open()
+    assert bus.devices[0].resets == [1]
+    empty = OakCamera("oak://", backend=FakeBackend(present=False), usb_backend=FakeUsbBackend([]))
+    with pytest.raises(CameraUnavailable, match="no OAK device found"):
+        empty.open()
+
+
 def test_device_selection_by_id_or_port_path() -> None:
     for wanted in ("14442C10D13EABCE00", "1.3", "2.3"):  # the bus may change when it boots
         with OakCamera(f"oak://{wanted}", wanted, backend=FakeBackend()) as cam:

@@ -18,9 +18,11 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from ringlocd.drivers.base import Camera
+from ringlocd.drivers.oak import usb
 from ringlocd.drivers.oak.backend import DeviceLost, DeviceRecord, OakBackend, OakLink, RawFrame
 from ringlocd.drivers.oak.settings import SETTLE_FRAMES, stream_settings
 
@@ -51,8 +53,10 @@ class OakCamera(Camera):
         device_id: str = "",
         *,
         backend: OakBackend | Callable[[], OakBackend] | None = None,
+        usb_backend: Any = None,
     ) -> None:
         super().__init__(url)
+        self._usb_backend = usb_backend  # pyusb backend (None: libusb); tests pass a fake
         self.device_id = device_id
         self._backend_arg = backend
         self._backend: OakBackend | None = None
@@ -70,12 +74,28 @@ class OakCamera(Camera):
             self._backend = b() if callable(b) else (b or default_backend())
         return self._backend
 
+    def _unreachable(self) -> CameraUnavailable:
+        """No device for depthai: if USB still sees one, it is stuck; reset it (recovery step)."""
+        try:
+            stuck = [c for c in usb.list_cameras(self._usb_backend) if c.accessible]
+        except (ValueError, OSError) as exc:  # no libusb backend, or the bus cannot be read
+            log.debug("USB listing failed: %s", exc)
+            stuck = []
+        if stuck:
+            path = stuck[0].port_path
+            usb.reset(path, self._usb_backend)
+            return CameraUnavailable(
+                f"{self.url}: the device at USB {path} is on the bus but "
+                "does not answer; USB reset issued"
+            )
+        return CameraUnavailable(
+            f"{self.url}: no OAK device found (check the USB cable, and "
+            "`ringlocd devices` for permissions)"
+        )
+
     def _pick(self, devices: list[DeviceRecord]) -> DeviceRecord:
         if not devices:
-            raise CameraUnavailable(
-                f"{self.url}: no OAK device found (check the USB cable, and "
-                "`ringlocd devices` for permissions)"
-            )
+            raise self._unreachable()
         if not self.device_id:
             return devices[0]
         for d in devices:
