@@ -191,10 +191,15 @@ class Camera(abc.ABC):
 
     def _check_gray(self, frame: GrayFrame) -> GrayFrame:
         self._check_image("gray", frame.image, np.uint8, frame.seq)
+        lo, hi = int(frame.image.min()), int(frame.image.max())
+        if lo == hi:  # saturated, black or stuck: no scene has one grey level everywhere
+            raise BadFrame(f"{self.url}: gray frame {frame.seq} is flat (every pixel {lo})")
         self._check_seq("gray", frame.seq)
         return frame
 
     def _check_depth(self, frame: DepthFrame) -> DepthFrame:
         self._check_image("depth", frame.depth, np.uint16, frame.seq)
+        if not frame.depth.any():
+            raise BadFrame(f"{self.url}: depth frame {frame.seq} has no valid pixel")
         self._check_seq("depth", frame.seq)
         return frame

@@ -29,6 +29,8 @@ import numpy as np
 import zenoh
 from ringlocd.drivers import Camera, camera_for_url
 from ringlocd.service.config import DaemonConfig
+from ringlocd.service.notify import Notifier
+from ringlocd.service.queries import QueryRefused, mode_request, no_parameters
 from ringlocd.service.stats import Counters, LatencyStats
 from ringlocd.service.zenoh_io import daemon_config, query_parameters
 
@@ -51,6 +53,7 @@ from ringlocd.tracking import RingTracker
 log = logging.getLogger(__name__)
 
 DEGRADED_FOR_S = 10.0  # a frame error keeps health "degraded" this long
+STALL_MIN_S = 5.0  # a loop silent this long (or 3 cycles) is reported as stalled
 JSON = zenoh.Encoding.APPLICATION_JSON
 
 
@@ -116,6 +119,10 @@ class Daemon:
         self._state_reason = ""
         self._started = time.monotonic()
         self._counters = Counters()
+        self._faults: dict[str, int] = {}  # errors by kind, for health
+        self._notify = Notifier()
+        self._beats = {"acquire": time.monotonic(), "process": time.monotonic()}
+        self._first_open = threading.Event()
         self._latency = LatencyStats(window=cfg.latency_window)
         self._last_error: dict[str, Any] | None = None
         self._last_error_mono = -1e9
@@ -170,15 +177,22 @@ class Daemon:
                     target=self._query_loop, args=(pubs["queryables"],), name="queries"
                 ),
                 threading.Thread(target=self._stats_loop, name="stats"),
+                threading.Thread(target=self._watchdog_loop, name="watchdog"),
             ]
             for t in threads:
                 t.start()
+            # READY once Zenoh is up and the camera has opened or been declared offline.
+            self._first_open.wait(timeout=60.0)
+            if not self._stop.is_set():
+                self._notify.ready(self._status_line())
             self._stop.wait()
             self._set_state("stopping", "signal")
+            self._notify.stopping()
             log.info("stopping")
             for t in threads:
                 t.join(timeout=3.0)
         log.info("stopped")
+        self._notify.close()
         return 0
 
     def _declare(self, session: zenoh.Session, stack: contextlib.ExitStack) -> dict[str, Any]:
@@ -205,13 +219,29 @@ class Daemon:
         with self._lock:
             if self._state == "stopping":
                 return
-            if state != self._state or reason != self._state_reason:
-                log.info("state %s%s", state, f": {reason}" if reason else "")
+            changed = state != self._state or reason != self._state_reason
             self._state, self._state_reason = state, reason
+        if changed:
+            log.info("state %s%s", state, f": {reason}" if reason else "")
+            self._notify.status(self._status_line())
+
+    def _status_line(self) -> str:
+        return f"{self._state}{': ' + self._state_reason if self._state_reason else ''}"[:200]
+
+    def _beat(self, loop: str) -> None:
+        self._beats[loop] = time.monotonic()
+
+    def _wait(self, seconds: float) -> None:
+        """A wall-clock wait in the acquisition loop that still counts as the loop being alive."""
+        end = time.monotonic() + seconds
+        while not self._stop.is_set() and time.monotonic() < end:
+            self._beat("acquire")
+            self._stop.wait(min(0.5, end - time.monotonic()))
 
     def _error(self, what: str, exc: BaseException) -> None:
         with self._lock:
             self._counters.errors += 1
+            self._faults[what] = self._faults.get(what, 0) + 1
             self._last_error = {"message": f"{what}: {exc}", "time_ns": time.time_ns()}
             self._last_error_mono = time.monotonic()
         log.warning("%s: %s", what, exc)
@@ -228,18 +258,22 @@ class Daemon:
         """Try to open the camera; on failure wait out ``backoff`` and return the next one."""
         try:
             camera.open()
+            self._first_open.set()
             return self.cfg.backoff_initial_s
         except (CameraUnavailable, BadRecording, ConfigError) as exc:
             self._error("camera unavailable", exc)
             self._set_state("camera_offline", str(exc))
-            self._stop.wait(backoff)  # a wall-clock wait, not a loop counter
+            self._first_open.set()
+            self._wait(backoff)  # a wall-clock wait, not a loop counter
             return min(backoff * 2, self.cfg.backoff_max_s)
 
     def _acquire_loop(self, camera: Camera) -> None:
         backoff = self.cfg.backoff_initial_s
         while not self._stop.is_set():
+            self._beat("acquire")
             if self._ended:
-                self._stop.wait(0.5)
+                self._first_open.set()
+                self._wait(0.5)
                 continue
             if not camera.online:
                 backoff = self._reopen(camera, backoff)
@@ -251,8 +285,12 @@ class Daemon:
                 self._ended = True
                 self._set_state("camera_offline", str(exc))
                 continue
-            except (BadFrame, CaptureTimeout, BadRecording) as exc:
-                self._error("bad capture", exc)
+            except CaptureTimeout as exc:
+                self._error("capture timeout", exc)
+                self._healthy_state()
+                continue
+            except (BadFrame, BadRecording) as exc:
+                self._error("bad frame", exc)  # never processed: no pose from a corrupt frame
                 self._healthy_state()
                 continue
             except CameraError as exc:
@@ -260,6 +298,7 @@ class Daemon:
                 camera.close()
                 self._set_state("camera_offline", str(exc))
                 continue
+            self._beat("acquire")
             if self._stop.is_set():
                 break  # the frame in flight is dropped: we are stopping
             with self._lock:
@@ -275,6 +314,7 @@ class Daemon:
         config = PipelineConfig()
         last_preview = 0.0
         while not self._stop.is_set():
+            self._beat("process")
             item = self._slot.take(timeout=0.2)
             if item is None:
                 continue
@@ -349,6 +389,8 @@ class Daemon:
                 served = True
                 try:
                     handlers[leaf](query)
+                except QueryRefused as why:
+                    self._refuse(query, str(why))
                 except Exception as exc:  # one bad query must not stop the loop
                     log.exception("query on %s failed", leaf)
                     query.reply_err(json.dumps({"error": f"internal error: {exc}"}).encode())
@@ -365,15 +407,6 @@ class Daemon:
     def _refuse(query: zenoh.Query, message: str) -> None:
         query.reply_err(json.dumps({"error": message}).encode(), encoding=JSON)
 
-    def _no_parameters(self, query: zenoh.Query) -> bool:
-        params = query_parameters(query)
-        if params:
-            self._refuse(
-                query, f"{query.key_expr} takes no parameters, got {', '.join(sorted(params))}"
-            )
-            return False
-        return True
-
     def health(self) -> dict[str, Any]:
         """The ``health`` document."""
         cam = self._camera
@@ -385,50 +418,41 @@ class Daemon:
         if cam is not None and cam.online:
             with contextlib.suppress(CameraError):
                 camera["intrinsics"] = asdict(cam.intrinsics)
+        stalled = self._stalled() if self._state in ("ok", "degraded") else None
         with self._lock:
             return {
                 "schema": HEALTH_SCHEMA,
-                "state": self._state,
-                "reason": self._state_reason,
+                "state": "degraded" if stalled else self._state,
+                "reason": stalled or self._state_reason,
                 "camera": camera,
                 "uptime_s": round(time.monotonic() - self._started, 3),
                 "frames": asdict(self._counters),
+                "faults": dict(self._faults),
                 "last_error": self._last_error,
                 "mode": self._mode,
                 "version": __version__,
             }
 
     def _on_health(self, query: zenoh.Query) -> None:
-        if self._no_parameters(query):
-            self._reply(query, self.health())
+        no_parameters(str(query.key_expr), query_parameters(query))
+        self._reply(query, self.health())
 
     def _on_latency(self, query: zenoh.Query) -> None:
-        if self._no_parameters(query):
-            self._reply(
-                query,
-                {
-                    "schema": LATENCY_SCHEMA,
-                    "camera_id": self.cfg.camera_id,
-                    "window": self.cfg.latency_window,
-                    **self._latency.report(),
-                },
-            )
+        no_parameters(str(query.key_expr), query_parameters(query))
+        self._reply(
+            query,
+            {
+                "schema": LATENCY_SCHEMA,
+                "camera_id": self.cfg.camera_id,
+                "window": self.cfg.latency_window,
+                **self._latency.report(),
+            },
+        )
 
     def _on_mode(self, query: zenoh.Query) -> None:
-        params = query_parameters(query)
-        extra = sorted(set(params) - {"set"})
-        if extra:
-            self._refuse(query, f"unknown parameter {extra[0]!r}; mode takes only set=<mode>")
-            return
-        if "set" in params:
-            wanted = params["set"]
-            if wanted not in MODES:
-                self._refuse(
-                    query, f"unknown quality mode {wanted!r}; expected one of {', '.join(MODES)}"
-                )
-                return
-            if wanted != self._mode:
-                log.info("mode %s -> %s (by query)", self._mode, wanted)
+        wanted = mode_request(query_parameters(query))
+        if wanted is not None and wanted != self._mode:
+            log.info("mode %s -> %s (by query)", self._mode, wanted)
             self._mode = wanted
         self._reply(
             query,
@@ -439,6 +463,32 @@ class Daemon:
                 "modes": list(MODES),
             },
         )
+
+    # --- watchdog --------------------------------------------------------------------------------
+    def _stalled(self) -> str | None:
+        """Which loop has not made progress for longer than it may, if any."""
+        mode = get_mode(self._mode)
+        limits = {"acquire": max(3 * mode.acquisition_s, STALL_MIN_S), "process": STALL_MIN_S}
+        now = time.monotonic()
+        for loop, limit in limits.items():
+            if now - self._beats[loop] > limit:
+                return f"{loop} loop stalled for {now - self._beats[loop]:.1f} s"
+        return None
+
+    def _watchdog_loop(self) -> None:
+        """WATCHDOG=1 at half the systemd interval, only while both loops make progress."""
+        period = self._notify.watchdog_s
+        if period is None:
+            return
+        withheld = False
+        while not self._stop.wait(period / 2):
+            age = time.monotonic() - min(self._beats.values())
+            if age < period:
+                self._notify.watchdog()
+                withheld = False
+            elif not withheld:
+                withheld = True
+                log.error("watchdog withheld: %s", self._stalled() or "a loop is late")
 
     # --- stats -----------------------------------------------------------------------------------
     def _stats_loop(self) -> None:

@@ -1,0 +1,188 @@
+"""Unattended operation: sd_notify and the watchdog, injected faults, hostile query selectors."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from ringlocd.drivers.sim.params import SimParams
+from ringlocd.drivers.sim.scene import build_scene
+from ringlocd.service.queries import QueryRefused, mode_request, no_parameters
+
+from ringlocd.modes import MODES
+
+from .daemon_util import DaemonProcess, client, endpoint, free_port, get_json
+
+pytestmark = pytest.mark.slow
+
+
+def test_systemd_sees_ready_then_watchdog_then_silence_when_the_loop_stalls(tmp_path: Path) -> None:
+    path = str(tmp_path / "notify.sock")
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(path)
+    sock.settimeout(0.2)
+    port = free_port()
+    env = {**os.environ, "NOTIFY_SOCKET": path, "WATCHDOG_USEC": "2000000"}
+    # Real time, 0.5 s per acquisition; the 7th capture hangs.
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "ringlocd",
+            "run",
+            "--listen",
+            endpoint(port),
+            "--mode",
+            "dynamic_fast",
+            "--source",
+            "sim://?rings=1&stall_after=6",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    got: list[tuple[float, str]] = []
+    try:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 14:
+            try:
+                got.append((time.monotonic() - t0, sock.recv(4096).decode()))
+            except TimeoutError:
+                pass
+        with client(port) as s:
+            health, _ = get_json(s, "ringloc/cam0/health")
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=10)
+        sock.close()
+    assert proc.returncode == 0, err
+    ready = [t for t, m in got if "READY=1" in m]
+    dogs = [t for t, m in got if m == "WATCHDOG=1"]
+    assert ready and ready[0] < min(dogs)
+    assert any("STATUS=" in m for _, m in got)
+    assert len(dogs) >= 3
+    gaps = np.diff(dogs)
+    assert np.all(gaps < 1.5)  # every half period (1 s) while the loops run
+    assert dogs[-1] < 14 - 4.0  # then nothing: the stalled loop gets the service restarted
+    assert health is not None and health["state"] == "degraded"
+    assert "acquire loop stalled" in health["reason"]
+    assert "watchdog withheld" in err
+
+
+def _health_until(d: DaemonProcess, pred: object, timeout: float = 40.0) -> list[dict[str, object]]:
+    seen = []
+    deadline = time.monotonic() + timeout
+    with client(d.port) as s:
+        while time.monotonic() < deadline:
+            h, _ = get_json(s, "ringloc/cam0/health", timeout=1.0)
+            if h is not None:
+                seen.append(h)
+                if pred(h):  # type: ignore[operator]
+                    return seen
+            time.sleep(0.1)
+    raise AssertionError(f"condition not reached; last health {seen[-1] if seen else None}")
+
+
+def test_corrupt_frames_are_counted_and_never_become_poses() -> None:
+    url = "sim://?seed=51&rings=2&tilt_deg=10&clock=virtual&corrupt_every=2"
+    d = DaemonProcess(url)
+    try:
+        d.wait_ready()
+        seen = _health_until(d, lambda h: h["faults"].get("bad frame", 0) >= 6)
+        assert any(h["state"] == "degraded" for h in seen)
+        last = seen[-1]
+        reasons = last["last_error"]["message"]  # type: ignore[index]
+        assert "bad frame" in reasons
+        from .test_daemon import _poses
+
+        truth = build_scene(SimParams(seed=51, rings=2, tilt_deg=10)).truth()
+        for msg in _poses(d.port, "ringloc/cam0/poses", 5):
+            for m in msg["markers"]:  # type: ignore[attr-defined]
+                err = min(
+                    np.linalg.norm(np.subtract(m["entry_point_mm"], t.entry_point_mm))
+                    for t in truth.markers
+                )
+                assert err < 0.5  # only sound poses from sound frames
+        code, _, _ = d.terminate()
+        assert code == 0
+    finally:
+        if d.proc.poll() is None:
+            d.proc.kill()
+
+
+def test_a_disconnect_goes_offline_and_recovers_without_a_restart() -> None:
+    url = "sim://?seed=52&rings=1&disconnect_after=6&disconnect_for_s=1.5"
+    d = DaemonProcess(url, extra=("--mode", "dynamic_fast"))
+    try:
+        d.wait_ready()
+        offline = _health_until(d, lambda h: h["state"] == "camera_offline")[-1]
+        assert "disconnect" in str(offline["reason"])
+        before = offline["frames"]["processed"]  # type: ignore[index]
+        back = _health_until(
+            d, lambda h: h["camera"]["online"] and h["frames"]["processed"] > before
+        )[-1]  # type: ignore[index]
+        assert back["state"] in ("ok", "degraded")
+        assert back["faults"]["camera lost"] >= 1  # type: ignore[index]
+        assert d.proc.poll() is None  # the same process: no restart
+        code, _, _ = d.terminate()
+        assert code == 0
+    finally:
+        if d.proc.poll() is None:
+            d.proc.kill()
+
+
+params = st.dictionaries(st.text(max_size=12), st.text(max_size=20), max_size=4)
+
+
+@given(params)
+def test_mode_selector_answers_or_refuses_never_raises(p: dict[str, str]) -> None:
+    try:
+        wanted = mode_request(p)
+    except QueryRefused as why:
+        assert str(why)
+        assert p  # an empty selector is always fine
+    else:
+        assert wanted is None or wanted in MODES
+        assert set(p) <= {"set"}
+
+
+@given(params)
+def test_health_and_latency_selectors_refuse_any_parameter(p: dict[str, str]) -> None:
+    for key in ("ringloc/cam0/health", "ringloc/cam0/latency"):
+        if p:
+            with pytest.raises(QueryRefused, match="takes no parameters"):
+                no_parameters(key, p)
+        else:
+            no_parameters(key, p)
+
+
+selector_text = st.text(
+    alphabet=st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00#"), max_size=30
+)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(leaf=st.sampled_from(["health", "latency", "mode"]), tail=selector_text)
+def test_a_live_daemon_answers_every_selector(live: DaemonProcess, leaf: str, tail: str) -> None:
+    with client(live.port) as s:
+        ok, err = get_json(s, f"ringloc/cam0/{leaf}?{tail}", timeout=3.0)
+        assert ok is not None or err is not None  # an answer, never silence
+        alive, _ = get_json(s, "ringloc/cam0/health", timeout=3.0)
+        assert alive is not None
+
+
+@pytest.fixture(scope="module")
+def live() -> object:
+    d = DaemonProcess("sim://?seed=53&rings=1&clock=virtual")
+    d.wait_ready()
+    yield d
+    d.terminate()
