@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import TypeVar
 
 from ringlocd.drivers.base import Camera
+from ringlocd.drivers.faults import FaultInjector, FaultParams
 
 from ringlocd.clock import Clock, SystemClock
 from ringlocd.errors import BadRecording, ConfigError, EndOfStream
@@ -27,8 +28,8 @@ _F = TypeVar("_F", GrayFrame, DepthFrame)
 
 
 @dataclass(frozen=True)
-class ReplayParams:
-    """Parameters of ``replay://`` URLs."""
+class ReplayParams(FaultParams):
+    """Parameters of ``replay://`` URLs (plus the fault-injection ones of FaultParams)."""
 
     pace: str = field(default="recorded", metadata={"choices": ("recorded", "fast")})
     loop: bool = False
@@ -54,6 +55,7 @@ class ReplayCamera(Camera):
         self._cursor = 0
         self._lap = 0
         self._pace_anchor: tuple[float, int] | None = None  # (clock seconds, stamp ns)
+        self._faults = FaultInjector(params, self._clock, url, self._lost, lambda: self.online)
 
     @property
     def take(self) -> Take:
@@ -67,9 +69,11 @@ class ReplayCamera(Camera):
         return self.params.pace == "recorded"
 
     def _open(self) -> None:
+        self._faults.on_open()
         self._take = Take(self.path)  # raises BadRecording naming the file
+        if self._cursor or self._lap:  # reopened: a new lap, so sequence numbers keep rising
+            self._lap += 1
         self._cursor = 0
-        self._lap = 0
         self._pace_anchor = None
 
     def _close(self) -> None:
@@ -122,15 +126,18 @@ class ReplayCamera(Camera):
         return DepthFrame(f.depth, self._relabel(f.seq), f.stamp_ns, f.mode, f.device_ns, f.truth)
 
     def _capture_gray(self, mode: QualityMode) -> GrayFrame:
-        return self._gray_at(self._position())
+        self._faults.on_capture(starts_acquisition=True)
+        return self._faults.gray(self._gray_at(self._position()))
 
     def _capture_depth(self, mode: QualityMode) -> DepthFrame:
+        self._faults.on_capture(starts_acquisition=False)
         frame = self._depth_at(self._position())
         self._cursor += 1  # a pair ends with its depth
-        return frame
+        return self._faults.depth(frame)
 
     def _capture_oneshot(self, mode: QualityMode) -> tuple[GrayFrame, DepthFrame]:
+        self._faults.on_capture(starts_acquisition=True)
         i = self._position()
-        pair = self._gray_at(i), self._depth_at(i)
+        gray, depth = self._gray_at(i), self._depth_at(i)
         self._cursor += 1
-        return pair
+        return self._faults.gray(gray), self._faults.depth(depth)

@@ -115,6 +115,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         result = accuracy.run(args.frames_per_scene, args.out, progress=not args.json)
         text = report.accuracy_text(result)
+    elif args.bench == "soak":
+        from ringlocd.bench import soak
+
+        result = soak.run(args.frames, progress=not args.json)
+        text = soak.text(result)
     elif args.bench == "daemon":
         from ringlocd.bench import daemon
 
@@ -328,6 +333,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--frames", type=int, default=10000, help="frames (default: %(default)s)")
     b.add_argument("--out", type=Path, default=None, help="directory for daemon.json and a plot")
+    b.add_argument("--json", action="store_true", help="print JSON")
+    b.set_defaults(func=cmd_bench)
+    b = bench.add_parser(
+        "soak",
+        help="many frames with faults mixed in: crashes, bad poses, "
+        "memory (a daemon subprocess on a looped sim take)",
+    )
+    b.add_argument("--frames", type=int, default=10000, help="frames (default: %(default)s)")
     b.add_argument("--json", action="store_true", help="print JSON")
     b.set_defaults(func=cmd_bench)
     b = bench.add_parser("latency", help="per-stage p50/p95/p99 per 1280x800 frame, 1 and 4 rings")

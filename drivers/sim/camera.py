@@ -3,16 +3,15 @@
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 
 import numpy as np
 from ringlocd.drivers.base import Camera
+from ringlocd.drivers.faults import FaultInjector
 from ringlocd.drivers.sim.params import SimParams
 from ringlocd.drivers.sim.render import INTRINSICS, Renderer
 from ringlocd.drivers.sim.scene import Scene, build_scene
 
 from ringlocd.clock import Clock, SystemClock, VirtualClock
-from ringlocd.errors import CameraUnavailable, CaptureTimeout
 from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
 from ringlocd.modes import QualityMode
 
@@ -38,20 +37,14 @@ class SimCamera(Camera):
         self._renderer: Renderer | None = None
         self._seq = 0
         self._t_open = 0.0
-        self._captures = 0  # since the last open, for fault injection
-        self._acquisitions = 0
-        self._corrupt: str | None = None
-        self._offline_until = -1e18
+        self._faults = FaultInjector(params, self._clock, url, self._lost, lambda: self.online)
 
     @property
     def realtime(self) -> bool:
         return not isinstance(self._clock, VirtualClock)
 
     def _open(self) -> None:
-        wait = self._offline_until - self._clock.monotonic()
-        if wait > 0:
-            raise CameraUnavailable(f"{self.url}: disconnected (simulated), back in {wait:.1f} s")
-        self._captures = 0
+        self._faults.on_open()
         if self._renderer is None:  # the scene is fixed for a seed: build it once per camera
             self._scene = build_scene(self.params)
             self._renderer = Renderer(self._scene, INTRINSICS)
@@ -111,50 +104,18 @@ class SimCamera(Camera):
         depth = renderer.depth(renderer.hits(origin), origin, mode, self._rng(seq, 2))
         return DepthFrame(depth, seq, stamp, mode.name, dev, scene.truth(offset))
 
-    # --- fault injection (sim://?disconnect_after=..&corrupt_every=..&stall_after=..) -----------
-    def _fault_check(self, starts_acquisition: bool) -> None:
-        """Count a capture; raise or hang as the URL asks; pick this acquisition's corruption."""
-        p = self.params
-        self._captures += 1
-        if p.stall_after and self._captures > p.stall_after:
-            while self.online and not isinstance(self._clock, VirtualClock):
-                self._clock.sleep(0.5)  # hangs until close(): the daemon's watchdog notices
-            raise CaptureTimeout(f"{self.url}: capture stalled (simulated)")
-        if p.disconnect_after and self._captures > p.disconnect_after:
-            self._offline_until = self._clock.monotonic() + p.disconnect_for_s
-            raise self._lost("USB disconnect (simulated)")
-        if starts_acquisition:
-            self._acquisitions += 1
-            self._corrupt = None
-            if p.corrupt_every and self._acquisitions % p.corrupt_every == 0:
-                self._corrupt = ("zero_depth", "wrong_size", "saturated_gray")[
-                    (self._acquisitions // p.corrupt_every - 1) % 3
-                ]
-
-    def _corrupt_gray(self, frame: GrayFrame) -> GrayFrame:
-        if self._corrupt == "wrong_size":
-            return replace(frame, image=frame.image[:-8])
-        if self._corrupt == "saturated_gray":
-            return replace(frame, image=np.full_like(frame.image, 255))
-        return frame
-
-    def _corrupt_depth(self, frame: DepthFrame) -> DepthFrame:
-        if self._corrupt == "zero_depth":
-            return replace(frame, depth=np.zeros_like(frame.depth))
-        return frame
-
     def _capture_gray(self, mode: QualityMode) -> GrayFrame:
-        self._fault_check(starts_acquisition=True)
-        return self._corrupt_gray(self._gray(mode, mode.gray_s))
+        self._faults.on_capture(starts_acquisition=True)
+        return self._faults.gray(self._gray(mode, mode.gray_s))
 
     def _capture_depth(self, mode: QualityMode) -> DepthFrame:
-        self._fault_check(starts_acquisition=False)
-        return self._corrupt_depth(self._depth(mode, mode.depth_s))
+        self._faults.on_capture(starts_acquisition=False)
+        return self._faults.depth(self._depth(mode, mode.depth_s))
 
     def _capture_oneshot(self, mode: QualityMode) -> tuple[GrayFrame, DepthFrame]:
-        self._fault_check(starts_acquisition=True)
+        self._faults.on_capture(starts_acquisition=True)
         gray, depth = self._oneshot(mode)
-        return self._corrupt_gray(gray), self._corrupt_depth(depth)
+        return self._faults.gray(gray), self._faults.depth(depth)
 
     def _oneshot(self, mode: QualityMode) -> tuple[GrayFrame, DepthFrame]:
         offset, stamp, dev = self._expose(mode.acquisition_s)

@@ -4,10 +4,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from ringlocd.drivers.faults import FaultParams
+
 
 @dataclass(frozen=True)
-class SimParams:
-    """Everything a ``sim://?key=value&...`` URL can set. Defaults give one ring at 400 mm."""
+class SimParams(FaultParams):
+    """Everything a ``sim://?key=value&...`` URL can set. Defaults give one ring at 400 mm.
+
+    The fault-injection parameters come from FaultParams (drivers/faults.py).
+    """
 
     seed: int = field(default=0, metadata={"range": (0, 2**31 - 1)})
     rings: int = field(default=1, metadata={"range": (0, 6)})
@@ -22,11 +27,3 @@ class SimParams:
     # real: captures take their mode's acquisition time on the wall clock (like the device);
     # virtual: stamps advance by the same times but nothing waits (records, benches, tests).
     clock: str = field(default="real", metadata={"choices": ("real", "virtual")})
-    # Fault injection (0 = never), for tests and soak benches:
-    # after this many captures the camera drops off the bus for disconnect_for_s seconds
-    disconnect_after: int = field(default=0, metadata={"range": (0, 10**9)})
-    disconnect_for_s: float = field(default=2.0, metadata={"range": (0.0, 3600.0)})
-    # every Nth capture is corrupt: all-zero depth, a wrong size, a saturated gray, in turn
-    corrupt_every: int = field(default=0, metadata={"range": (0, 10**9)})
-    # after this many captures the next capture hangs (until the camera is closed)
-    stall_after: int = field(default=0, metadata={"range": (0, 10**9)})
