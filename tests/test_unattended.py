@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import subprocess
@@ -54,10 +55,8 @@ def test_systemd_sees_ready_then_watchdog_then_silence_when_the_loop_stalls(tmp_
     try:
         t0 = time.monotonic()
         while time.monotonic() - t0 < 14:
-            try:
+            with contextlib.suppress(TimeoutError):  # nothing this 0.2 s
                 got.append((time.monotonic() - t0, sock.recv(4096).decode()))
-            except TimeoutError:
-                pass
         with client(port) as s:
             health, _ = get_json(s, "ringloc/cam0/health")
     finally:

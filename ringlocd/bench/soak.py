@@ -56,7 +56,8 @@ def run(frames: int, progress: bool = True, timeout_s: float = 3600.0) -> dict[s
             text=True,
         )
         lock = threading.Lock()
-        stats = {"messages": 0, "poses": 0, "bad_poses": 0, "worst_mm": 0.0}
+        stats = {"messages": 0, "poses": 0, "bad_poses": 0}
+        worst = [0.0]
         done = threading.Event()
 
         def on_sample(sample: Any) -> None:
@@ -67,7 +68,7 @@ def run(frames: int, progress: bool = True, timeout_s: float = 3600.0) -> dict[s
                 for m in msg["markers"]:
                     err = float(np.min(np.linalg.norm(ref - np.array(m["entry_point_mm"]), axis=1)))
                     stats["poses"] += 1
-                    stats["worst_mm"] = max(stats["worst_mm"], err)
+                    worst[0] = max(worst[0], err)
                     if err > BAD_POSE_MM:
                         stats["bad_poses"] += 1
                 if stats["messages"] >= frames:
@@ -107,7 +108,7 @@ def run(frames: int, progress: bool = True, timeout_s: float = 3600.0) -> dict[s
         "frames": stats["messages"],
         "poses": stats["poses"],
         "bad_poses": stats["bad_poses"],
-        "worst_pose_error_mm": stats["worst_mm"],
+        "worst_pose_error_mm": worst[0],
         "crashed": crashed,
         "exit_code": proc.returncode,
         "tracebacks": err.count("Traceback"),
