@@ -35,6 +35,7 @@ from ringlocd.service.stats import Counters, LatencyStats
 from ringlocd.service.zenoh_io import daemon_config, query_parameters
 
 from ringlocd import __version__
+from ringlocd.clock import InterruptibleClock
 from ringlocd.errors import (
     BadFrame,
     BadRecording,
@@ -55,23 +56,6 @@ log = logging.getLogger(__name__)
 DEGRADED_FOR_S = 10.0  # a frame error keeps health "degraded" this long
 STALL_MIN_S = 5.0  # a loop silent this long (or 3 cycles) is reported as stalled
 JSON = zenoh.Encoding.APPLICATION_JSON
-
-
-class StopClock:
-    """The wall clock, with sleeps that end early when the daemon stops (fast, clean shutdown)."""
-
-    def __init__(self, stop: threading.Event) -> None:
-        self._stop = stop
-
-    def now_ns(self) -> int:
-        return time.time_ns()
-
-    def monotonic(self) -> float:
-        return time.monotonic()
-
-    def sleep(self, seconds: float) -> None:
-        if seconds > 0:
-            self._stop.wait(seconds)
 
 
 class LatestSlot:
@@ -142,7 +126,7 @@ class Daemon:
         if install_signals:
             signal.signal(signal.SIGTERM, self.stop)
             signal.signal(signal.SIGINT, self.stop)
-        camera = self._camera_factory(self.cfg.source, clock=StopClock(self._stop))
+        camera = self._camera_factory(self.cfg.source, clock=InterruptibleClock(self._stop))
         self._camera = camera
         with contextlib.ExitStack() as stack:
             try:
