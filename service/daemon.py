@@ -54,6 +54,7 @@ from ringlocd.tracking import RingTracker
 log = logging.getLogger(__name__)
 
 DEGRADED_FOR_S = 10.0  # a frame error keeps health "degraded" this long
+LOG_EVERY_S = 5.0  # at most one log line per fault kind in this long
 STALL_MIN_S = 5.0  # a loop silent this long (or 3 cycles) is reported as stalled
 JSON = zenoh.Encoding.APPLICATION_JSON
 
@@ -104,6 +105,7 @@ class Daemon:
         self._started = time.monotonic()
         self._counters = Counters()
         self._faults: dict[str, int] = {}  # errors by kind, for health
+        self._logged: dict[str, tuple[float, int]] = {}  # kind -> (last logged, hidden since)
         self._notify = Notifier()
         self._beats = {"acquire": time.monotonic(), "process": time.monotonic()}
         self._first_open = threading.Event()
@@ -223,12 +225,20 @@ class Daemon:
             self._stop.wait(min(0.5, end - time.monotonic()))
 
     def _error(self, what: str, exc: BaseException) -> None:
+        now = time.monotonic()
         with self._lock:
             self._counters.errors += 1
             self._faults[what] = self._faults.get(what, 0) + 1
             self._last_error = {"message": f"{what}: {exc}", "time_ns": time.time_ns()}
-            self._last_error_mono = time.monotonic()
-        log.warning("%s: %s", what, exc)
+            self._last_error_mono = now
+            # One line per kind every LOG_EVERY_S, so a camera sending garbage at 30 fps does not
+            # flood the journal; health keeps the full counts.
+            last, hidden = self._logged.get(what, (-1e9, 0))
+            if now - last < LOG_EVERY_S:
+                self._logged[what] = (last, hidden + 1)
+                return
+            self._logged[what] = (now, 0)
+        log.warning("%s: %s%s", what, exc, f" (+{hidden} more since)" if hidden else "")
 
     def _healthy_state(self) -> None:
         recent = time.monotonic() - self._last_error_mono < DEGRADED_FOR_S

@@ -38,6 +38,8 @@ def run(frames: int, progress: bool = True, timeout_s: float = 3600.0) -> dict[s
         truth = {i: np.array([m.entry_point_mm for m in t.markers]) for i, t in take.truth.items()}
         n_take = len(take)
         port = _free_port()
+        log_path = Path(tmp) / "daemon.log"
+        log_file = log_path.open("w")
         proc = subprocess.Popen(
             [
                 sys.executable,
@@ -51,8 +53,9 @@ def run(frames: int, progress: bool = True, timeout_s: float = 3600.0) -> dict[s
                 "--source",
                 f"replay://{take_dir}?loop=1&pace=fast&{FAULTS}",
             ],
+            # The log goes to a file: an undrained pipe fills up and blocks the daemon's writes.
             stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
+            stderr=log_file,
             text=True,
         )
         lock = threading.Lock()
@@ -97,10 +100,12 @@ def run(frames: int, progress: bool = True, timeout_s: float = 3600.0) -> dict[s
             crashed = proc.poll() is not None
             proc.send_signal(signal.SIGTERM)
             try:
-                _, err = proc.communicate(timeout=10)
+                proc.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 proc.kill()
-                _, err = proc.communicate()
+                proc.wait()
+            log_file.close()
+            err = log_path.read_text()
     steady = [m for n, m in rss if n >= 200] or [m for _, m in rss]
     ns = np.array([n for n, _ in rss if n >= 200], float)
     slope = float(np.polyfit(ns, steady, 1)[0] * 1000) if len(ns) > 2 and np.ptp(ns) > 0 else 0.0
