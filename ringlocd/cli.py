@@ -158,7 +158,14 @@ def cmd_run(args: argparse.Namespace) -> int:
 def _ops(args: argparse.Namespace, leaf: str, parameters: str = "") -> dict[str, Any]:
     from ringlocd.service.ops import fetch
 
-    return fetch(leaf, args.camera_id, args.connect or DEFAULT_CONNECT, args.timeout, parameters)
+    return fetch(
+        leaf,
+        args.camera_id,
+        args.connect or DEFAULT_CONNECT,
+        args.timeout,
+        parameters,
+        args.zenoh_config,
+    )
 
 
 def cmd_status(args: argparse.Namespace) -> int:
@@ -190,7 +197,9 @@ def cmd_watch(args: argparse.Namespace) -> int:
     """Print poses as they arrive (a live view) until Ctrl-C or --count messages."""
     from ringlocd.service.ops import poses_text, watch
 
-    for msg in watch(args.camera_id, args.connect or DEFAULT_CONNECT, args.timeout, args.count):
+    for msg in watch(
+        args.camera_id, args.connect or DEFAULT_CONNECT, args.timeout, args.count, args.zenoh_config
+    ):
         print(json.dumps(msg) if args.json else poses_text(msg), flush=True)
     return 0
 
@@ -409,6 +418,13 @@ def build_parser() -> argparse.ArgumentParser:
             type=float,
             default=3.0 if name != "watch" else 10.0,
             help="seconds to wait for an answer (default: %(default)s)",
+        )
+        p.add_argument(
+            "--zenoh-config",
+            default="",
+            metavar="FILE",
+            help="a Zenoh JSON5 client config (TLS certificates, user/password); "
+            "--connect still applies",
         )
         p.add_argument("--json", action="store_true", help="print JSON")
         if name == "mode":

@@ -205,7 +205,9 @@ class Daemon:
         with self._lock:
             if self._state == "stopping":
                 return
-            changed = state != self._state or reason != self._state_reason
+            # Log and notify when the state changes; a new reason in the same state (the next bad
+            # frame) only updates health, or a faulty camera would flood the journal.
+            changed = state != self._state
             self._state, self._state_reason = state, reason
         if changed:
             log.info("state %s%s", state, f": {reason}" if reason else "")

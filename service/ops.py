@@ -29,10 +29,10 @@ class NoAnswer(RinglocError):
 
 
 @contextmanager
-def client_session(connect: Sequence[str]) -> Iterator[zenoh.Session]:
+def client_session(connect: Sequence[str], config_file: str = "") -> Iterator[zenoh.Session]:
     """A Zenoh client session, closed on exit."""
     try:
-        session = zenoh.open(client_config(connect))
+        session = zenoh.open(client_config(connect, config_file))
     except zenoh.ZError as exc:
         raise NoAnswer(f"cannot reach a Zenoh peer at {', '.join(connect)}: {exc}") from None
     try:
@@ -55,21 +55,30 @@ def ask(
         raise NoAnswer(f"{selector}: the daemon refused: {err}")
     raise NoAnswer(
         f"no daemon answered {selector} via {', '.join(where)} within {timeout_s:g} s "
-        "(is ringlocd running, with this --camera-id?)"
+        "(is ringlocd running, with this --camera-id? may this client ask, under the ACL?)"
     )
 
 
 def fetch(
-    leaf: str, camera_id: str, connect: Sequence[str], timeout_s: float, parameters: str = ""
+    leaf: str,
+    camera_id: str,
+    connect: Sequence[str],
+    timeout_s: float,
+    parameters: str = "",
+    config_file: str = "",
 ) -> dict[str, Any]:
     """Query ``ringloc/<camera_id>/<leaf>[?parameters]`` once."""
     selector = key(camera_id, leaf) + (f"?{parameters}" if parameters else "")
-    with client_session(connect) as session:
+    with client_session(connect, config_file) as session:
         return ask(session, selector, timeout_s, connect)
 
 
 def watch(
-    camera_id: str, connect: Sequence[str], timeout_s: float, count: int | None
+    camera_id: str,
+    connect: Sequence[str],
+    timeout_s: float,
+    count: int | None,
+    config_file: str = "",
 ) -> Iterator[dict[str, Any]]:
     """Yield ``poses`` messages as they arrive; NoAnswer if none comes within ``timeout_s``."""
     inbox: queue.Queue[bytes] = queue.Queue(maxsize=100)
@@ -79,7 +88,7 @@ def watch(
             inbox.put_nowait(sample.payload.to_bytes())
 
     selector = key(camera_id, "poses")
-    with client_session(connect) as session:
+    with client_session(connect, config_file) as session:
         sub = session.declare_subscriber(selector, on_sample)
         try:
             seen = 0
