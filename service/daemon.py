@@ -156,9 +156,7 @@ class Daemon:
             )
             threads = [
                 threading.Thread(target=self._acquire_loop, args=(camera,), name="acquire"),
-                threading.Thread(
-                    target=self._process_loop, args=(camera, pubs, pool), name="process"
-                ),
+                threading.Thread(target=self._process_loop, args=(pubs, pool), name="process"),
                 threading.Thread(
                     target=self._query_loop, args=(pubs["queryables"],), name="queries"
                 ),
@@ -299,14 +297,16 @@ class Daemon:
                 break  # the frame in flight is dropped: we are stopping
             with self._lock:
                 self._counters.captured += 1
-            if self._slot.put((gray, depth, time.time_ns(), mode)):
+            # The intrinsics travel with the pair: by the time it is processed the camera may be
+            # gone (and reopened with another calibration).
+            if self._slot.put((gray, depth, time.time_ns(), mode, camera.intrinsics)):
                 with self._lock:
                     self._counters.dropped += 1
             if not camera.realtime:
                 self._slot.wait_empty(1.0)  # as fast as processing, without dropping
 
     # --- processing ------------------------------------------------------------------------------
-    def _process_loop(self, camera: Camera, pubs: dict[str, Any], pool: ThreadPoolExecutor) -> None:
+    def _process_loop(self, pubs: dict[str, Any], pool: ThreadPoolExecutor) -> None:
         config = PipelineConfig()
         last_preview = 0.0
         while not self._stop.is_set():
@@ -314,12 +314,12 @@ class Daemon:
             item = self._slot.take(timeout=0.2)
             if item is None:
                 continue
-            gray, depth, ready_ns, mode = item
+            gray, depth, ready_ns, mode, intrinsics = item
             try:
                 result = locate_frame(
                     gray.image,
                     depth.depth,
-                    camera.intrinsics,
+                    intrinsics,
                     config,
                     speckle=get_mode(mode).oneshot,
                     executor=pool,
