@@ -17,8 +17,10 @@ import contextlib
 import json
 import logging
 import signal
+import sys
 import threading
 import time
+import traceback
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict
@@ -54,6 +56,7 @@ from ringlocd.tracking import RingTracker
 log = logging.getLogger(__name__)
 
 DEGRADED_FOR_S = 10.0  # a frame error keeps health "degraded" this long
+JOIN_S = 1.5  # at SIGTERM, how long the loops get to finish before the rest shuts down
 LOG_EVERY_S = 5.0  # at most one log line per fault kind in this long
 STALL_MIN_S = 5.0  # a loop silent this long (or 3 cycles) is reported as stalled
 JSON = zenoh.Encoding.APPLICATION_JSON
@@ -164,6 +167,7 @@ class Daemon:
                 threading.Thread(target=self._watchdog_loop, name="watchdog"),
             ]
             for t in threads:
+                t.daemon = True  # a thread stuck in a driver must not keep the process alive
                 t.start()
             # READY once Zenoh is up and the camera has opened or been declared offline.
             self._first_open.wait(timeout=60.0)
@@ -173,11 +177,26 @@ class Daemon:
             self._set_state("stopping", "signal")
             self._notify.stopping()
             log.info("stopping")
-            for t in threads:
-                t.join(timeout=3.0)
+            self._join(threads, deadline=time.monotonic() + JOIN_S)
         log.info("stopped")
         self._notify.close()
         return 0
+
+    @staticmethod
+    def _join(threads: list[threading.Thread], deadline: float) -> None:
+        """Join every loop by one deadline; name (with its stack) any that is stuck."""
+        for t in threads:
+            t.join(timeout=max(0.0, deadline - time.monotonic()))
+        frames = sys._current_frames()
+        for t in threads:
+            if t.is_alive() and t.ident in frames:
+                stack = "".join(traceback.format_stack(frames[t.ident]))
+                log.error(
+                    "thread %s did not stop within %.1f s; left behind at:\n%s",
+                    t.name,
+                    JOIN_S,
+                    stack,
+                )
 
     def _declare(self, session: zenoh.Session, stack: contextlib.ExitStack) -> dict[str, Any]:
         cid = self.cfg.camera_id

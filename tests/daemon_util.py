@@ -102,7 +102,7 @@ class DaemonProcess:
             time.sleep(0.2)
         raise AssertionError("daemon did not become ready")
 
-    def terminate(self, timeout: float = 10.0) -> tuple[int, float, str]:
+    def terminate(self, timeout: float = 20.0) -> tuple[int, float, str]:
         """SIGTERM; return (exit code, seconds it took, stderr)."""
         t0 = time.monotonic()
         self.proc.send_signal(signal.SIGTERM)

@@ -111,8 +111,8 @@ def test_corrupt_frames_are_counted_and_never_become_poses() -> None:
                     for t in truth.markers
                 )
                 assert err < 0.5  # only sound poses from sound frames
-        code, _, _ = d.terminate()
-        assert code == 0
+        code, _, err = d.terminate()
+        assert code == 0, err[-3000:]
     finally:
         if d.proc.poll() is None:
             d.proc.kill()
