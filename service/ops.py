@@ -29,12 +29,21 @@ class NoAnswer(RinglocError):
 
 
 @contextmanager
-def client_session(connect: Sequence[str], config_file: str = "") -> Iterator[zenoh.Session]:
-    """A Zenoh client session, closed on exit."""
-    try:
-        session = zenoh.open(client_config(connect, config_file))
-    except zenoh.ZError as exc:
-        raise NoAnswer(f"cannot reach a Zenoh peer at {', '.join(connect)}: {exc}") from None
+def client_session(
+    connect: Sequence[str], config_file: str = "", wait_s: float = 0.0
+) -> Iterator[zenoh.Session]:
+    """A Zenoh client session, closed on exit; retries for ``wait_s`` (a daemon starting up)."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            session = zenoh.open(client_config(connect, config_file))
+            break
+        except zenoh.ZError as exc:
+            if time.monotonic() >= deadline:
+                raise NoAnswer(
+                    f"cannot reach a Zenoh peer at {', '.join(connect)}: {exc}"
+                ) from None
+            time.sleep(0.3)
     try:
         yield session
     finally:
@@ -88,7 +97,7 @@ def watch(
             inbox.put_nowait(sample.payload.to_bytes())
 
     selector = key(camera_id, "poses")
-    with client_session(connect, config_file) as session:
+    with client_session(connect, config_file, wait_s=timeout_s) as session:
         sub = session.declare_subscriber(selector, on_sample)
         try:
             seen = 0
