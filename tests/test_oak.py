@@ -92,6 +92,9 @@ def test_a_device_stuck_on_usb_gets_a_usb_reset() -> None:
     with pytest.raises(CameraUnavailable, match=r"USB 2\.3 .* USB reset issued"):
         cam.open()
     assert bus.devices[0].resets == [1]
+    with pytest.raises(CameraUnavailable, match="USB reset already issued"):
+        cam.open()  # the back-off retries soon after: no second reset for a while
+    assert bus.devices[0].resets == [1]
     empty = OakCamera("oak://", backend=FakeBackend(present=False), usb_backend=FakeUsbBackend([]))
     with pytest.raises(CameraUnavailable, match="no OAK device found"):
         empty.open()

@@ -33,6 +33,7 @@ from ringlocd.modes import DEFAULT_MODE, QualityMode, get_mode
 log = logging.getLogger(__name__)
 
 TIMEOUT_MARGIN_S = 1.0  # beyond a step's expected time before a capture counts as stalled
+USB_RESET_EVERY_S = 60.0  # a stuck device gets at most one USB reset in this long
 
 
 def default_backend() -> OakBackend:
@@ -66,6 +67,7 @@ class OakCamera(Camera):
         self.device: DeviceRecord | None = None
         self.discarded = 0  # frames dropped because they carried the previous illumination
         self._last_mode = get_mode(DEFAULT_MODE)
+        self._last_reset = -1e9
 
     # --- lifecycle -------------------------------------------------------------------------------
     def _get_backend(self) -> OakBackend:
@@ -83,6 +85,12 @@ class OakCamera(Camera):
             stuck = []
         if stuck:
             path = stuck[0].port_path
+            if time.monotonic() - self._last_reset < USB_RESET_EVERY_S:
+                return CameraUnavailable(
+                    f"{self.url}: the device at USB {path} is on the bus "
+                    "but does not answer (USB reset already issued)"
+                )
+            self._last_reset = time.monotonic()
             usb.reset(path, self._usb_backend)
             return CameraUnavailable(
                 f"{self.url}: the device at USB {path} is on the bus but "
