@@ -246,7 +246,6 @@ class Daemon:
     def _error(self, what: str, exc: BaseException) -> None:
         now = time.monotonic()
         with self._lock:
-            self._counters.errors += 1
             self._faults[what] = self._faults.get(what, 0) + 1
             self._last_error = {"message": f"{what}: {exc}", "time_ns": time.time_ns()}
             self._last_error_mono = now
@@ -441,7 +440,8 @@ class Daemon:
                 "reason": stalled or self._state_reason,
                 "camera": camera,
                 "uptime_s": round(time.monotonic() - self._started, 3),
-                "frames": asdict(self._counters),
+                # errors is the sum over kinds, not a counter of its own
+                "frames": asdict(self._counters) | {"errors": sum(self._faults.values())},
                 "faults": dict(self._faults),
                 "last_error": self._last_error,
                 "mode": self._mode,

@@ -22,7 +22,6 @@ class Counters:
     processed: int = 0
     dropped: int = 0
     rejected: int = 0
-    errors: int = 0
 
 
 class _Histogram:

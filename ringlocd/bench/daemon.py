@@ -19,6 +19,8 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -72,10 +74,32 @@ def _open_client(port: int, proc: subprocess.Popen[str]) -> Any:
             time.sleep(0.3)
 
 
-def _measure(
-    take: Path, pace: str, frames: int, label: str, progress: bool, timeout_s: float
-) -> dict[str, Any]:
-    """Run a daemon on ``take`` and collect ``frames`` end-to-end latencies and RSS samples."""
+@dataclass
+class DaemonRun:
+    """What one daemon subprocess did while a bench drove it."""
+
+    messages: int
+    rss: list[tuple[int, float]]  # (messages so far, daemon RSS in MB), about once a second
+    crashed: bool  # it exited before the bench stopped it
+    exit_code: int | None
+    stop_s: float  # SIGTERM to exit
+    log: str
+    health: dict[str, Any]  # its last health reply
+
+
+def drive(
+    source: str,
+    frames: int,
+    on_message: Callable[[dict[str, Any], int], None],
+    label: str,
+    progress: bool,
+    timeout_s: float,
+    log_path: Path,
+) -> DaemonRun:
+    """Run ``ringlocd run`` on ``source`` until ``frames`` poses messages arrived; each goes to
+    ``on_message(msg, arrival_ns)`` on a Zenoh thread. The daemon's log goes to ``log_path``: an
+    undrained pipe fills up and blocks the daemon's writes.
+    """
     port = _free_port()
     cmd = [
         sys.executable,
@@ -85,61 +109,101 @@ def _measure(
         "--camera-id",
         "bench",
         "--source",
-        f"replay://{take}?loop=1&pace={pace}",
+        source,
         "--listen",
         f"tcp/127.0.0.1:{port}",
     ]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, text=True)
-    latencies: list[float] = []
+    log_file = log_path.open("w")
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log_file, text=True)
+    count = [0]
     done = threading.Event()
-    lock = threading.Lock()
 
-    def on_sample(sample: Any) -> None:  # a Zenoh thread: record and return
+    def on_sample(sample: Any) -> None:  # a Zenoh thread: hand over and return
         now = time.time_ns()
-        ready = json.loads(sample.payload.to_bytes())["stamps_ns"]["ready"]
-        with lock:
-            latencies.append((now - ready) / 1e6)
-            if len(latencies) >= frames:
-                done.set()
+        on_message(json.loads(sample.payload.to_bytes()), now)
+        count[0] += 1
+        if count[0] >= frames:
+            done.set()
 
     rss: list[tuple[int, float]] = []
     bar = Progress(frames, label, enabled=progress)
     session = None
+    health: dict[str, Any] = {}
     try:
         session = _open_client(port, proc)
         sub = session.declare_subscriber("ringloc/bench/poses", on_sample)
         t_end = time.monotonic() + timeout_s
         while True:
             finished = done.wait(1.0)
-            with lock:
-                n = len(latencies)
-            rss.append((n, _rss_mb(proc.pid)))
-            bar.update(n - bar.done)
+            rss.append((count[0], _rss_mb(proc.pid)))
+            bar.update(count[0] - bar.done)
             if finished or time.monotonic() > t_end or proc.poll() is not None:
                 break
         sub.undeclare()
+        for reply in session.get("ringloc/bench/health", timeout=3.0):
+            if reply.ok is not None:
+                health = json.loads(reply.ok.payload.to_bytes())
     finally:
         if session is not None:
             session.close()
+        crashed = proc.poll() is not None
         t0 = time.monotonic()
         proc.send_signal(signal.SIGTERM)
         try:
             proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
             proc.kill()
+            proc.wait()
         stop_s = time.monotonic() - t0
+        log_file.close()
+    return DaemonRun(
+        count[0], rss, crashed, proc.returncode, round(stop_s, 3), log_path.read_text(), health
+    )
+
+
+def rss_summary(rss: list[tuple[int, float]]) -> dict[str, float | None]:
+    """RSS after warm-up, at the end, its maximum, and the slope per 1000 frames."""
+    steady = [(n, m) for n, m in rss if n >= WARMUP_FRAMES] or rss
+    ns, mbs = np.array([n for n, _ in steady], float), np.array([m for _, m in steady])
+    slope = float(np.polyfit(ns, mbs, 1)[0] * 1000) if len(ns) > 2 and np.ptp(ns) > 0 else 0.0
+    return {
+        "after_warmup": float(mbs[0]) if len(mbs) else None,
+        "end": float(mbs[-1]) if len(mbs) else None,
+        "max": float(max(m for _, m in rss)) if rss else None,
+        "slope_mb_per_1000_frames": slope,
+    }
+
+
+def _measure(
+    take: Path, pace: str, frames: int, label: str, progress: bool, timeout_s: float
+) -> dict[str, Any]:
+    """End-to-end latencies and RSS of a daemon on ``take``."""
+    latencies: list[float] = []
+
+    def on_message(msg: dict[str, Any], arrival_ns: int) -> None:
+        latencies.append((arrival_ns - msg["stamps_ns"]["ready"]) / 1e6)
+
+    r = drive(
+        f"replay://{take}?loop=1&pace={pace}",
+        frames,
+        on_message,
+        label,
+        progress,
+        timeout_s,
+        take.parent / f"{take.name}.log",
+    )
     lat = np.array(latencies[:frames]) if latencies else np.array([np.nan])
     return {
         "frames": len(latencies[:frames]),
-        "exit_code": proc.returncode,
-        "stop_s": round(stop_s, 3),
+        "exit_code": r.exit_code,
+        "stop_s": r.stop_s,
         "end_to_end_ms": {
             "p50": float(np.percentile(lat, 50)),
             "p95": float(np.percentile(lat, 95)),
             "p99": float(np.percentile(lat, 99)),
             "max": float(np.max(lat)),
         },
-        "rss_series": rss,
+        "rss_series": r.rss,
     }
 
 
@@ -162,18 +226,10 @@ def run(
         )
         fast = _measure(fast_take, "fast", frames, "bench daemon (flat out)", progress, timeout_s)
     rss = fast["rss_series"]
-    steady = [(n, m) for n, m in rss if n >= WARMUP_FRAMES] or rss
-    ns, mbs = np.array([n for n, _ in steady], float), np.array([m for _, m in steady])
-    slope = float(np.polyfit(ns, mbs, 1)[0] * 1000) if len(ns) > 2 and np.ptp(ns) > 0 else 0.0
     report = {
         "paced": {k: v for k, v in paced.items() if k != "rss_series"},
         "flat_out": {k: v for k, v in fast.items() if k != "rss_series"},
-        "rss_mb": {
-            "after_warmup": float(mbs[0]) if len(mbs) else None,
-            "end": float(mbs[-1]) if len(mbs) else None,
-            "max": float(max(m for _, m in rss)) if rss else None,
-            "slope_mb_per_1000_frames": slope,
-        },
+        "rss_mb": rss_summary(rss),
         "rss_series": rss,
     }
     if out_dir is not None:

@@ -17,13 +17,3 @@ def back_project(u: np.ndarray, v: np.ndarray, z_mm: np.ndarray, intr: Intrinsic
 def pixel_rays(u: np.ndarray, v: np.ndarray, intr: Intrinsics) -> np.ndarray:
     """(N, 3) ray directions (z = 1) through pixels (u, v)."""
     return np.column_stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u)])
-
-
-def project(points: np.ndarray, intr: Intrinsics) -> np.ndarray:
-    """(N, 2) pixel coordinates of camera-frame points (N, 3)."""
-    return np.column_stack(
-        [
-            intr.fx * points[:, 0] / points[:, 2] + intr.cx,
-            intr.fy * points[:, 1] / points[:, 2] + intr.cy,
-        ]
-    )
