@@ -44,12 +44,51 @@ def _add_source(p: argparse.ArgumentParser) -> None:
     )
 
 
+def _add_detector(
+    p: argparse.ArgumentParser, model: bool = True, from_config: bool = False
+) -> None:
+    from ringlocd.pipeline.detect import DEFAULT_DETECTOR, DETECTORS
+
+    p.add_argument(
+        "--detector",
+        choices=DETECTORS,
+        default=None if from_config else DEFAULT_DETECTOR,
+        help="ring proposals: onnx, the learned detector shipped in the package (default"
+        f"{', or as the config says' if from_config else ''}), or classical, the paper's "
+        "thresholding chain",
+    )
+    if model:
+        p.add_argument(
+            "--model",
+            type=Path,
+            default=None,
+            metavar="FILE",
+            help="ONNX model for --detector onnx (default: the shipped ringlocd/models/"
+            "ring_detector.onnx)",
+        )
+
+
+def _detector(args: argparse.Namespace) -> Any:
+    from ringlocd.pipeline.detect import make_detector
+
+    return make_detector(args.detector, getattr(args, "model", None))
+
+
 def cmd_record(args: argparse.Namespace) -> int:
-    """Record --frames acquisitions from --source into the take directory --out."""
+    """Record --frames acquisitions from --source into the take directory --out.
+
+    With --keep-hard only the hard cases are written: frames where the pipeline rejected a
+    proposal, or where the learned and the classical detector disagree (each kept frame's reasons
+    go to stderr). Such a take, from sim://, is extra training data for `train-detector`.
+    """
     from ringlocd.drivers import camera_for_url
+    from ringlocd.modes import get_mode
+    from ringlocd.pipeline.detect import ClassicalDetector
+    from ringlocd.pipeline.hard import hard_reasons
     from ringlocd.progress import Progress
     from ringlocd.recording import TakeWriter
 
+    learned = _detector(args) if args.keep_hard else None
     with (
         camera_for_url(args.source) as cam,
         TakeWriter(args.out, cam.intrinsics, args.camera_id) as writer,
@@ -57,17 +96,32 @@ def cmd_record(args: argparse.Namespace) -> int:
         bar = Progress(args.frames, "record", enabled=not args.json)
         for i in bar.iterate(range(args.frames)):
             gray, depth = cam.acquire(args.mode)
+            if learned is not None:
+                reasons = hard_reasons(
+                    gray.image,
+                    depth.depth,
+                    cam.intrinsics,
+                    learned,
+                    ClassicalDetector(),
+                    speckle=get_mode(gray.mode).oneshot,
+                )
+                if not reasons:
+                    continue
+                print(f"ringlocd record: frame {i} kept: {'; '.join(reasons)}", file=sys.stderr)
             writer.write(i, gray, depth)
     summary = {
         "out": str(args.out),
         "frames": writer.count,
+        "acquired": args.frames,
         "source": args.source,
         "mode": args.mode,
+        "keep_hard": args.keep_hard,
     }
     if args.json:
         print(json.dumps(summary))
     else:
-        print(f"wrote {writer.count} frames from {args.source} ({args.mode}) to {args.out}")
+        kept = f" (the hard cases of {args.frames})" if args.keep_hard else ""
+        print(f"wrote {writer.count} frames{kept} from {args.source} ({args.mode}) to {args.out}")
     return 0
 
 
@@ -79,7 +133,7 @@ def cmd_locate(args: argparse.Namespace) -> int:
     from ringlocd.pipeline import PipelineConfig, locate_frame
     from ringlocd.present import frame_json, frame_table
 
-    config = PipelineConfig(method=args.method)
+    config = PipelineConfig(method=args.method, detector=_detector(args))
     failed = 0
     with camera_for_url(args.source) as cam:
         intr = cam.intrinsics
@@ -113,23 +167,32 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.bench == "accuracy":
         from ringlocd.bench import accuracy
 
-        result = accuracy.run(args.frames_per_scene, args.out, progress=not args.json)
+        result = accuracy.run(
+            args.frames_per_scene, args.out, _detector(args), progress=not args.json
+        )
         text = report.accuracy_text(result)
+    elif args.bench == "detector":
+        from ringlocd.bench import detector
+
+        result = detector.run(
+            args.images, args.model, progress=not args.json, seed=args.seed, out_dir=args.out
+        )
+        text = detector.text(result)
     elif args.bench == "soak":
         from ringlocd.bench import soak
 
-        result = soak.run(args.frames, progress=not args.json)
+        result = soak.run(args.frames, progress=not args.json, detector=args.detector)
         text = soak.text(result)
     elif args.bench == "daemon":
         from ringlocd.bench import daemon
 
-        result = daemon.run(args.frames, args.out, progress=not args.json)
+        result = daemon.run(args.frames, args.out, progress=not args.json, detector=args.detector)
         result.pop("rss_series", None) if args.json else None
         text = daemon.text(result)
     else:
         from ringlocd.bench import latency
 
-        result = latency.run(args.frames, progress=not args.json)
+        result = latency.run(args.frames, _detector(args), progress=not args.json)
         text = report.latency_text(result)
     if args.json:
         print(json.dumps({k: v for k, v in result.items() if k != "conditions"}, indent=1))
@@ -151,8 +214,51 @@ def cmd_run(args: argparse.Namespace) -> int:
         camera_id=args.camera_id,
         **{"zenoh.listen": args.listen, "zenoh.connect": args.connect},
         preview=True if args.preview else None,
+        detector=args.detector,
+        model=str(args.model) if args.model else None,
     )
     return Daemon(cfg).run()
+
+
+def cmd_train_detector(args: argparse.Namespace) -> int:
+    """Render simulated training images, train the ring detector, export ONNX and its model card.
+
+    Defaults (see TrainConfig in ringlocd/training/train.py) finish in well under an hour on two
+    CPU cores. The same arguments give the same model. Needs torch: pip install -e '.[train]'.
+    """
+    from dataclasses import replace
+
+    try:
+        from ringlocd.training.train import TrainConfig, run
+    except ModuleNotFoundError as exc:
+        if exc.name not in ("torch", "onnx"):
+            raise
+        raise ConfigError(
+            f"train-detector needs {exc.name}, from the train extra: pip install -e '.[train]' "
+            "(torch==2.13.0, the CPU build)"
+        ) from None
+    cfg = TrainConfig()
+    for key in ("images", "epochs", "seed", "eval_images", "calibration_images"):
+        value = getattr(args, key)
+        if value is not None:
+            if value < (0 if key in ("seed", "eval_images", "calibration_images") else 1):
+                raise ConfigError(f"--{key.replace('_', '-')}: {value} is out of range")
+            cfg = replace(cfg, **{key: value})
+    cfg = replace(cfg, extra_takes=tuple(str(t) for t in args.extra_take))
+    say = (
+        (lambda _: None)
+        if args.json
+        else (lambda m: print(f"train-detector: {m}", file=sys.stderr))
+    )
+    card = run(cfg, args.out, progress=not args.json, on_phase=say)
+    if args.json:
+        print(json.dumps(card, indent=1))
+    else:
+        from ringlocd.training.train import card_markdown
+
+        print(card_markdown(card))
+        print(f"wrote {args.out} and its model card {args.out.with_suffix('.card.md')}")
+    return 0
 
 
 def _ops(args: argparse.Namespace, leaf: str, parameters: str = "") -> dict[str, Any]:
@@ -283,6 +389,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, required=True, help="number of acquisitions to record")
     p.add_argument("--out", type=Path, required=True, help="take directory to create")
     p.add_argument("--camera-id", default="cam0", help="camera id written to camera.json")
+    p.add_argument(
+        "--keep-hard",
+        action="store_true",
+        help="write only the hard cases: frames with a rejected proposal, or where the "
+        "learned (--detector onnx, --model) and the classical detector disagree",
+    )
+    _add_detector(p)
     p.add_argument("--json", action="store_true", help="print a JSON summary instead of text")
     p.set_defaults(func=cmd_record)
 
@@ -310,6 +423,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="stop after N frames (default: until the source ends or Ctrl-C)",
     )
+    _add_detector(p)
     p.set_defaults(func=cmd_locate)
 
     p = sub.add_parser(
@@ -333,7 +447,23 @@ def build_parser() -> argparse.ArgumentParser:
         default=10,
         help="captures of each static scene (default: %(default)s)",
     )
+    _add_detector(b)
     b.add_argument("--json", action="store_true", help="print the summary as JSON")
+    b.set_defaults(func=cmd_bench)
+    b = bench.add_parser(
+        "detector",
+        help="the detector alone on held-out simulated images: recall by tilt, precision, "
+        "box-centre error, learned vs classical",
+    )
+    b.add_argument("--images", type=int, default=400, help="images (default: %(default)s)")
+    b.add_argument(
+        "--seed", type=int, default=0, help="held-out stream seed (default: %(default)s)"
+    )
+    b.add_argument(
+        "--model", type=Path, default=None, metavar="FILE", help="ONNX model (default: shipped)"
+    )
+    b.add_argument("--out", type=Path, default=None, help="directory for detector.json and a plot")
+    b.add_argument("--json", action="store_true", help="print JSON")
     b.set_defaults(func=cmd_bench)
     b = bench.add_parser(
         "daemon",
@@ -342,6 +472,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--frames", type=int, default=10000, help="frames (default: %(default)s)")
     b.add_argument("--out", type=Path, default=None, help="directory for daemon.json and a plot")
+    _add_detector(b, model=False)
     b.add_argument("--json", action="store_true", help="print JSON")
     b.set_defaults(func=cmd_bench)
     b = bench.add_parser(
@@ -350,10 +481,12 @@ def build_parser() -> argparse.ArgumentParser:
         "memory (a daemon subprocess on a looped sim take)",
     )
     b.add_argument("--frames", type=int, default=10000, help="frames (default: %(default)s)")
+    _add_detector(b, model=False)
     b.add_argument("--json", action="store_true", help="print JSON")
     b.set_defaults(func=cmd_bench)
     b = bench.add_parser("latency", help="per-stage p50/p95/p99 per 1280x800 frame, 1 and 4 rings")
     b.add_argument("--frames", type=int, default=60, help="frames per scene (default: %(default)s)")
+    _add_detector(b)
     b.add_argument("--json", action="store_true", help="print JSON instead of a table")
     b.set_defaults(func=cmd_bench)
 
@@ -391,7 +524,41 @@ def build_parser() -> argparse.ArgumentParser:
         help="Zenoh endpoint to connect to (a router or peer), repeatable",
     )
     p.add_argument("--preview", action="store_true", help="publish JPEG previews")
+    _add_detector(p, from_config=True)
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser(
+        "train-detector",
+        help="train the learned detector on simulated images and export it as ONNX "
+        "(needs the train extra: torch)",
+        description=cmd_train_detector.__doc__,
+    )
+    p.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
+    p.add_argument("--images", type=int, default=None, help="simulated training images")
+    p.add_argument("--epochs", type=int, default=None, help="passes over the images")
+    p.add_argument("--seed", type=int, default=None, help="seed of the data and the weights")
+    p.add_argument(
+        "--extra-take",
+        action="append",
+        default=[],
+        type=Path,
+        metavar="DIR",
+        help="a take with truth (from sim://, e.g. `record --keep-hard`) to add, repeatable",
+    )
+    p.add_argument(
+        "--eval-images",
+        type=int,
+        default=None,
+        help="held-out images measured after training for the model card (0: none)",
+    )
+    p.add_argument(
+        "--calibration-images",
+        type=int,
+        default=None,
+        help="validation images the score threshold is chosen on (0: a fixed 0.35)",
+    )
+    p.add_argument("--json", action="store_true", help="print the model card as JSON")
+    p.set_defaults(func=cmd_train_detector)
 
     for name, func, text in (
         ("status", cmd_status, "health of a running daemon"),

@@ -43,3 +43,12 @@ class BadRecording(RinglocError):
         super().__init__(f"{path}: {problem}")
         self.path = str(path)
         self.problem = problem
+
+
+class ModelError(RinglocError):
+    """A detector model file is missing, corrupt, or not laid out as the runtime expects."""
+
+    def __init__(self, path: object, problem: str) -> None:
+        super().__init__(f"{path}: {problem}")
+        self.path = str(path)
+        self.problem = problem

@@ -13,6 +13,7 @@ from typing import Any
 
 from ringlocd.errors import ConfigError
 from ringlocd.modes import DEFAULT_MODE, MODES
+from ringlocd.pipeline.detect import DEFAULT_DETECTOR, DETECTORS
 
 DEFAULT_LISTEN = ("tcp/127.0.0.1:7447",)
 
@@ -44,6 +45,8 @@ class DaemonConfig:
     backoff_initial_s: float = 0.5
     backoff_max_s: float = 10.0
     workers: int = 2  # threads the pipeline may use for one frame
+    detector: str = DEFAULT_DETECTOR
+    model: str = ""  # an ONNX file for the onnx detector; empty: the model shipped in the package
 
 
 # section -> key -> (attribute path, type)
@@ -63,7 +66,11 @@ _SCHEMA: dict[str, dict[str, tuple[str, type]]] = {
         "backoff_initial_s": ("backoff_initial_s", float),
         "backoff_max_s": ("backoff_max_s", float),
     },
-    "pipeline": {"workers": ("workers", int)},
+    "pipeline": {
+        "workers": ("workers", int),
+        "detector": ("detector", str),
+        "model": ("model", str),
+    },
 }
 
 
@@ -155,3 +162,11 @@ def validate(cfg: DaemonConfig) -> None:
         raise ConfigError(f"[stats] latency_window: {cfg.latency_window} must be 10..100000")
     if not 1 <= cfg.workers <= 8:
         raise ConfigError(f"[pipeline] workers: {cfg.workers} must be 1..8")
+    if cfg.detector not in DETECTORS:
+        raise ConfigError(
+            f"[pipeline] detector: {cfg.detector!r} must be one of {', '.join(DETECTORS)}"
+        )
+    if cfg.model and cfg.detector != "onnx":
+        raise ConfigError(
+            f"[pipeline] model: only the onnx detector uses a model, not {cfg.detector}"
+        )

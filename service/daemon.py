@@ -50,6 +50,7 @@ from ringlocd.errors import (
 from ringlocd.frames import DepthFrame, GrayFrame
 from ringlocd.modes import MODES, get_mode
 from ringlocd.pipeline import FrameResult, PipelineConfig, locate_frame
+from ringlocd.pipeline.detect import make_detector
 from ringlocd.schema import HEALTH_SCHEMA, LATENCY_SCHEMA, MODE_SCHEMA, key, poses_message
 from ringlocd.tracking import RingTracker
 
@@ -120,6 +121,8 @@ class Daemon:
         self._tracker = RingTracker()
         self._camera: Camera | None = None
         self._ended = False  # a take ran out: stay offline, do not replay it again
+        # Built here, before anything starts, so that a missing model stops the start (exit 2).
+        self._pipeline = PipelineConfig(detector=make_detector(cfg.detector, cfg.model or None))
 
     # --- lifecycle -------------------------------------------------------------------------------
     def stop(self, *_: object) -> None:
@@ -325,7 +328,7 @@ class Daemon:
 
     # --- processing ------------------------------------------------------------------------------
     def _process_loop(self, pubs: dict[str, Any], pool: ThreadPoolExecutor) -> None:
-        config = PipelineConfig()
+        config = self._pipeline
         last_preview = 0.0
         while not self._stop.is_set():
             self._beat("process")
@@ -445,8 +448,14 @@ class Daemon:
                 "faults": dict(self._faults),
                 "last_error": self._last_error,
                 "mode": self._mode,
+                "detector": self._detector_info(),
                 "version": __version__,
             }
+
+    def _detector_info(self) -> dict[str, str]:
+        det = self._pipeline.detector
+        path = getattr(det, "path", None)
+        return {"name": det.name} | ({"model": str(path)} if path is not None else {})
 
     def _on_health(self, query: zenoh.Query) -> None:
         no_parameters(str(query.key_expr), query_parameters(query))

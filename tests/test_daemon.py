@@ -56,7 +56,8 @@ def test_poses_match_the_truth_with_stable_ids(daemon: DaemonProcess) -> None:
         assert msg["schema"] == "ringloc.poses/1" and msg["camera_id"] == "cam0"
         assert set(msg["stamps_ns"]) == {"gray", "depth", "ready", "published"}
         assert msg["frame_id"] == "cam0_optical"
-        assert len(msg["markers"]) == 2 and len(msg["rejected"]) >= 1
+        # The learned detector does not even propose the sticker; whatever is rejected says why.
+        assert len(msg["markers"]) == 2
         assert all(r["reason"] for r in msg["rejected"])
         for m in msg["markers"]:
             dists = [
@@ -79,6 +80,8 @@ def test_health_latency_and_mode_answer(daemon: DaemonProcess) -> None:
     assert health is not None and health["state"] == "ok"
     assert health["camera"]["online"] and health["camera"]["intrinsics"]["width"] == 1280
     assert health["frames"]["processed"] > 0 and health["last_error"] is None
+    assert health["detector"]["name"] == "onnx"  # the default, with the model it loaded
+    assert health["detector"]["model"].endswith("ring_detector.onnx")
     assert latency is not None and latency["recent"]["end_to_end"]["p99"] > 0
     assert {"enhance", "detect", "fit", "register", "total"} <= set(latency["recent"])
     assert mode is not None and mode["mode"] == "static_balance"

@@ -16,6 +16,7 @@ from ringlocd.clock import VirtualClock
 from ringlocd.errors import BadFrame
 from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
 from ringlocd.pipeline import FrameResult, PipelineConfig, locate_frame
+from ringlocd.pipeline.detect import ClassicalDetector
 
 SCENE = "sim://?seed=21&rings=3&distractors=2&tilt_deg=20&clock=virtual"
 DISTRACTORS = "sim://?seed=22&rings=0&distractors=4&tilt_deg=10&clock=virtual"
@@ -70,7 +71,11 @@ def test_every_ring_is_found_close_to_the_truth(
 
 def test_each_distractor_gets_a_geometric_rejection() -> None:
     gray, depth, intr = _capture(DISTRACTORS)
-    result = locate_frame(gray.image, depth.depth, intr)
+    assert locate_frame(gray.image, depth.depth, intr).markers == ()  # the learned detector
+    # The classical detector proposes every look-alike: the 3D gates must refuse each one.
+    result = locate_frame(
+        gray.image, depth.depth, intr, PipelineConfig(detector=ClassicalDetector())
+    )
     assert result.markers == ()
     assert depth.truth is not None and len(depth.truth.distractors) == 4
     for d in depth.truth.distractors:
@@ -189,7 +194,10 @@ def test_locate_cli_prints_json_lines_and_survives_a_broken_frame(
 
 def test_locate_cli_table_is_readable(capsys: pytest.CaptureFixture[str]) -> None:
     rc = cli_main(
-        ["locate", "--source", "sim://?rings=1&distractors=1&clock=virtual", "--frames", "1"]
+        [
+            *("locate", "--source", "sim://?rings=1&distractors=1&clock=virtual", "--frames", "1"),
+            *("--detector", "classical"),  # it proposes the sticker: the table shows a rejection
+        ]
     )
     out = capsys.readouterr().out
     assert rc == 0

@@ -233,6 +233,7 @@ def run(
     results = [run_condition(c, frames, detector, bar.update) for c in conds]
     report = {
         "frames_per_scene": frames,
+        "detector": (detector.name if detector is not None else "default"),
         "conditions": results,
         "summary": {
             "targets (tilt <= 35)": summarise(results, in_targets),

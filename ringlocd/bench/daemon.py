@@ -28,6 +28,7 @@ import numpy as np
 
 from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
+from ringlocd.pipeline.detect import DEFAULT_DETECTOR
 from ringlocd.progress import Progress
 from ringlocd.recording import TakeWriter
 
@@ -95,6 +96,7 @@ def drive(
     progress: bool,
     timeout_s: float,
     log_path: Path,
+    detector: str = DEFAULT_DETECTOR,
 ) -> DaemonRun:
     """Run ``ringlocd run`` on ``source`` until ``frames`` poses messages arrived; each goes to
     ``on_message(msg, arrival_ns)`` on a Zenoh thread. The daemon's log goes to ``log_path``: an
@@ -112,6 +114,8 @@ def drive(
         source,
         "--listen",
         f"tcp/127.0.0.1:{port}",
+        "--detector",
+        detector,
     ]
     log_file = log_path.open("w")
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log_file, text=True)
@@ -175,7 +179,13 @@ def rss_summary(rss: list[tuple[int, float]]) -> dict[str, float | None]:
 
 
 def _measure(
-    take: Path, pace: str, frames: int, label: str, progress: bool, timeout_s: float
+    take: Path,
+    pace: str,
+    frames: int,
+    label: str,
+    progress: bool,
+    timeout_s: float,
+    detector: str,
 ) -> dict[str, Any]:
     """End-to-end latencies and RSS of a daemon on ``take``."""
     latencies: list[float] = []
@@ -191,6 +201,7 @@ def _measure(
         progress,
         timeout_s,
         take.parent / f"{take.name}.log",
+        detector,
     )
     lat = np.array(latencies[:frames]) if latencies else np.array([np.nan])
     return {
@@ -213,6 +224,7 @@ def run(
     progress: bool = True,
     paced_frames: int = 240,
     timeout_s: float = 3600.0,
+    detector: str = DEFAULT_DETECTOR,
 ) -> dict[str, Any]:
     """Two runs: a take at its recorded pace (latency as deployed: one frame at a time), then
     the same daemon flat out for ``frames`` frames (memory, and latency under full load).
@@ -222,11 +234,20 @@ def run(
         _record(paced_take, "oneshot", TAKE_FRAMES)  # 0.25 s apart: 4 frames a second
         _record(fast_take, "static_balance", TAKE_FRAMES)
         paced = _measure(
-            paced_take, "recorded", paced_frames, "bench daemon (paced)", progress, timeout_s
+            paced_take,
+            "recorded",
+            paced_frames,
+            "bench daemon (paced)",
+            progress,
+            timeout_s,
+            detector,
         )
-        fast = _measure(fast_take, "fast", frames, "bench daemon (flat out)", progress, timeout_s)
+        fast = _measure(
+            fast_take, "fast", frames, "bench daemon (flat out)", progress, timeout_s, detector
+        )
     rss = fast["rss_series"]
     report = {
+        "detector": detector,
         "paced": {k: v for k, v in paced.items() if k != "rss_series"},
         "flat_out": {k: v for k, v in fast.items() if k != "rss_series"},
         "rss_mb": rss_summary(rss),

@@ -47,4 +47,10 @@ def run(frames: int, detector: Detector | None = None, progress: bool = True) ->
             }
             for s, v in laps.items()
         }
-    return {"frames": frames, "width": width, "height": height, "scenes": scenes}
+    return {
+        "frames": frames,
+        "width": width,
+        "height": height,
+        "detector": config.detector.name,
+        "scenes": scenes,
+    }

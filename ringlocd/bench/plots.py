@@ -80,3 +80,39 @@ def accuracy_plots(results: list[dict[str, Any]], out_dir: Path) -> list[str]:
         plt.close(fig)
         written.append(str(path))
     return written
+
+
+def detector_plot(
+    result: dict[str, Any], errors: dict[str, list[float]], out_dir: Path
+) -> list[str]:
+    """Recall against tilt and the box-centre error distribution, per detector."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        log.warning("matplotlib is not installed (pip install 'ringlocd[bench]'): no plots")
+        return []
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for name, style in (("onnx", "o-"), ("classical", "s--")):
+        if name not in result:
+            continue
+        bins = result[name]["recall_by_tilt_10deg"]
+        axes[0].plot([b["tilt_deg"] for b in bins], [b["recall"] for b in bins], style, label=name)
+        e = np.sort(errors.get(name, []))
+        if len(e):
+            axes[1].plot(e, np.arange(1, len(e) + 1) / len(e), style[1:], label=name)
+    axes[0].axhline(0.995, color="grey", lw=0.8, ls=":")
+    axes[0].set(xlabel="tilt from the line of sight [deg]", ylabel="recall", ylim=(0, 1.02))
+    axes[1].axvline(1.5, color="grey", lw=0.8, ls=":")
+    axes[1].set(xlabel="box-centre error [px, 1280x800]", ylabel="fraction of rings", xlim=(0, 8))
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        ax.legend()
+    fig.suptitle(f"detector on {result['onnx']['images']} held-out simulated images")
+    fig.tight_layout()
+    path = out_dir / "detector.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return [str(path)]

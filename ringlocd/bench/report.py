@@ -47,7 +47,8 @@ def _check(ok: bool | None) -> str:
 def accuracy_text(report: dict[str, Any]) -> str:
     """Per-condition rows for both methods, then the pooled figures against the targets."""
     lines = [
-        f"bench accuracy: {report['frames_per_scene']} captures per scene; per condition "
+        f"bench accuracy ({report.get('detector', '?')} detector): "
+        f"{report['frames_per_scene']} captures per scene; per condition "
         "the worst ring's σ and mean deviation from the mean (the paper's metric), error "
         "against truth (mm), normal error p95 (deg)",
         "",
@@ -157,7 +158,10 @@ def latency_text(report: dict[str, Any]) -> str:
     """Per-stage p50/p95/p99 per scene."""
     lines = []
     for scene, stages in report["scenes"].items():
-        lines.append(f"{scene} ({report['frames']} frames, {report['width']}x{report['height']})")
+        lines.append(
+            f"{scene} ({report['frames']} frames, {report['width']}x{report['height']}, "
+            f"{report.get('detector', '?')} detector)"
+        )
         lines.append(f"  {'stage':<10} {'p50':>8} {'p95':>8} {'p99':>8} {'max':>8}   ms")
         for stage, q in stages.items():
             lines.append(
@@ -168,5 +172,11 @@ def latency_text(report: dict[str, Any]) -> str:
         lines.append(
             f"\n4 rings total p50 {target:.1f} ms (target <= 40 ms) "
             f"{'ok' if target <= 40 else 'NO'}"
+        )
+    detect = report["scenes"].get("4 rings", {}).get("detect", {}).get("p50")
+    if detect is not None:
+        lines.append(
+            f"detect p50 {detect:.1f} ms, both images (target <= 10 ms) "
+            f"{'ok' if detect <= 10 else 'NO'}"
         )
     return "\n".join(lines)

@@ -16,13 +16,19 @@ from typing import Any
 import numpy as np
 
 from ringlocd.bench.daemon import _record, drive, rss_summary
+from ringlocd.pipeline.detect import DEFAULT_DETECTOR
 from ringlocd.recording import Take
 
 BAD_POSE_MM = 1.0
 FAULTS = "corrupt_every=9&disconnect_after=1500&disconnect_for_s=1"
 
 
-def run(frames: int, progress: bool = True, timeout_s: float = 3600.0) -> dict[str, Any]:
+def run(
+    frames: int,
+    progress: bool = True,
+    timeout_s: float = 3600.0,
+    detector: str = DEFAULT_DETECTOR,
+) -> dict[str, Any]:
     """Publish ``frames`` frames under faults; report crashes, bad poses, faults and RSS."""
     with tempfile.TemporaryDirectory() as tmp:
         take_dir = Path(tmp) / "take"
@@ -49,9 +55,11 @@ def run(frames: int, progress: bool = True, timeout_s: float = 3600.0) -> dict[s
             progress,
             timeout_s,
             Path(tmp) / "daemon.log",
+            detector,
         )
     rss = rss_summary(r.rss)
     return {
+        "detector": detector,
         "frames": r.messages,
         "poses": stats["poses"],
         "bad_poses": stats["bad_poses"],

@@ -10,12 +10,17 @@ stickers and electrodes must reach the 3D gates and be rejected there, by their 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Protocol
 
 import cv2
 import numpy as np
 
+from ringlocd.pipeline.enhance import enhance
 from ringlocd.pipeline.types import Box, Detection
+
+DETECTORS = ("onnx", "classical")
+DEFAULT_DETECTOR = "onnx"  # the learned detector (issue 4); classical stays for comparison
 
 
 class Detector(Protocol):
@@ -158,3 +163,26 @@ def to_full_resolution(detections: list[Detection]) -> list[Detection]:
         Detection((d.box[0] * s, d.box[1] * s, d.box[2] * s, d.box[3] * s), d.score, d.source)
         for d in detections
     ]
+
+
+def make_detector(name: str = DEFAULT_DETECTOR, model: str | Path | None = None) -> Detector:
+    """The detector called ``name``: ``onnx`` (the shipped model, or ``model``) or ``classical``.
+
+    Raises ModelError, naming the file, when the ONNX model is missing or cannot be loaded.
+    """
+    if name == "classical":
+        return ClassicalDetector()
+    if name == "onnx":
+        from ringlocd.pipeline.learned import OnnxDetector
+
+        return OnnxDetector(model)
+    raise ValueError(f"unknown detector {name!r}; expected one of {', '.join(DETECTORS)}")
+
+
+def proposals(detector: Detector, gray: np.ndarray) -> list[Detection]:
+    """The fused proposals of one full-resolution gray image, in full-resolution pixels, as
+    ``locate_frame`` makes them (which runs the two images side by side instead)."""
+    small = detection_image(gray)
+    found = detector.detect(small, "original")
+    found += detector.detect(enhance(small, scale=DETECT_SCALE), "enhanced")
+    return to_full_resolution(nms(found))

@@ -20,9 +20,9 @@ from ringlocd.errors import BadFrame
 from ringlocd.frames import Intrinsics
 from ringlocd.pipeline.detect import (
     DETECT_SCALE,
-    ClassicalDetector,
     Detector,
     detection_image,
+    make_detector,
     nms,
     to_full_resolution,
 )
@@ -42,7 +42,7 @@ class PipelineConfig:
     """How to locate: the method, the detector, and the gate limits."""
 
     method: str = "refined"
-    detector: Detector = field(default_factory=ClassicalDetector)
+    detector: Detector = field(default_factory=make_detector)
     limits: GateLimits = field(default_factory=GateLimits)
 
 

@@ -1,0 +1,46 @@
+"""Hard cases (the paper: add the samples the detector did not recognise, and retrain).
+
+A frame is hard when the pipeline rejected a proposal on it, or when the learned and the
+classical detector disagree about where the rings are. ``ringlocd record --keep-hard`` keeps only
+such frames; ``ringlocd train-detector --extra-take`` trains on them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ringlocd.frames import Intrinsics
+from ringlocd.pipeline.detect import Detector, proposals
+from ringlocd.pipeline.locate import PipelineConfig, locate_frame
+from ringlocd.pipeline.types import Detection
+
+
+def _unmatched(a: list[Detection], b: list[Detection]) -> int:
+    """How many boxes of ``a`` have no box of ``b`` whose centre is within half their size."""
+    n = 0
+    for d in a:
+        limit = 0.5 * min(d.box[2], d.box[3])
+        if not any(np.hypot(*np.subtract(d.centre, e.centre)) <= limit for e in b):
+            n += 1
+    return n
+
+
+def hard_reasons(
+    gray: np.ndarray,
+    depth: np.ndarray,
+    intr: Intrinsics,
+    learned: Detector,
+    classical: Detector,
+    speckle: bool = False,
+) -> list[str]:
+    """Why this frame is a hard case (an empty list: it is not)."""
+    result = locate_frame(gray, depth, intr, PipelineConfig(detector=learned), speckle=speckle)
+    reasons = [f"rejected: {r.reason}" for r in result.rejected]
+    a, b = proposals(learned, gray), proposals(classical, gray)
+    only_a, only_b = _unmatched(a, b), _unmatched(b, a)
+    if only_a or only_b:
+        reasons.append(
+            f"detectors disagree: {only_a} box(es) only {learned.name}, "
+            f"{only_b} only {classical.name}"
+        )
+    return reasons
