@@ -234,7 +234,7 @@ def text(result: dict[str, Any]) -> str:
     """A readable table of a detector bench result."""
     lines = [f"held-out images: {result['onnx']['images']} ({result['stream']})"]
     names = [n for n in ("onnx", "classical") if n in result]
-    head = f"{'':34}" + "".join(f"{n:>12}" for n in names)
+    head = f"{'':34}" + "".join(f"{n:>14}" for n in names)
     lines.append(head)
 
     def row(label: str, get: Callable[[dict[str, Any]], Any]) -> None:
@@ -242,7 +242,7 @@ def text(result: dict[str, Any]) -> str:
         for n in names:
             v = get(result[n])
             cells.append(
-                f"{v:>12.4f}" if isinstance(v, float) else f"{'-' if v is None else v:>12}"
+                f"{v:>14.4f}" if isinstance(v, float) else f"{'-' if v is None else v:>14}"
             )
         lines.append(f"{label:34}" + "".join(cells))
 

@@ -104,7 +104,7 @@ def detector_plot(
         if len(e):
             axes[1].plot(e, np.arange(1, len(e) + 1) / len(e), style[1:], label=name)
     axes[0].axhline(0.995, color="grey", lw=0.8, ls=":")
-    axes[0].set(xlabel="tilt from the line of sight [deg]", ylabel="recall", ylim=(0, 1.02))
+    axes[0].set(xlabel="tilt from the line of sight [deg]", ylabel="recall", ylim=(0.9, 1.005))
     axes[1].axvline(1.5, color="grey", lw=0.8, ls=":")
     axes[1].set(xlabel="box-centre error [px, 1280x800]", ylabel="fraction of rings", xlim=(0, 8))
     for ax in axes:

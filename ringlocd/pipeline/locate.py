@@ -167,7 +167,11 @@ def locate_frame(
     pool: Executor | _Inline = executor or _Inline()
     laps = _Laps(clock)
     small = detection_image(gray)
+    laps("enhance")  # the downscale prepares both images
     branch = pool.submit(_enhanced_branch, cfg.detector, small, clock)
+    # Inline, the branch has just run and timed itself; threaded, it runs beside what follows.
+    # Either way the original image's detection is timed from here, so nothing counts twice.
+    laps.last = clock()
     original = cfg.detector.detect(small, "original")
     laps("detect")
     enhanced, branch_laps = branch.result()
