@@ -88,6 +88,11 @@ def cmd_record(args: argparse.Namespace) -> int:
     from ringlocd.progress import Progress
     from ringlocd.recording import TakeWriter
 
+    if args.keep_hard and args.detector != "onnx":
+        raise ConfigError(
+            "--keep-hard compares the learned detector with the classical one: "
+            "it needs --detector onnx"
+        )
     learned = _detector(args) if args.keep_hard else None
     with (
         camera_for_url(args.source) as cam,
@@ -215,7 +220,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         **{"zenoh.listen": args.listen, "zenoh.connect": args.connect},
         preview=True if args.preview else None,
         detector=args.detector,
-        model=str(args.model) if args.model else None,
+        # --detector classical overrides the config's detector, and with it any model it names
+        model=str(args.model) if args.model else ("" if args.detector == "classical" else None),
     )
     return Daemon(cfg).run()
 

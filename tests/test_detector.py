@@ -14,7 +14,9 @@ from ringlocd.drivers import camera_for_url
 from ringlocd.service.config import load_config
 
 from ringlocd.cli import main as cli_main
-from ringlocd.errors import BadRecording, ConfigError, ModelError
+from ringlocd.errors import BadFrame, BadRecording, ConfigError, ModelError
+from ringlocd.frames import Intrinsics
+from ringlocd.pipeline import locate_frame
 from ringlocd.pipeline.detect import DETECT_SCALE, ClassicalDetector, make_detector, proposals
 from ringlocd.pipeline.learned import (
     INPUT_SIZE,
@@ -233,6 +235,24 @@ def test_keep_hard_keeps_only_hard_frames_and_they_train(tmp_path: Path) -> None
     [found] = OnnxDetector().boxes(samples[0].image)
     box = samples[0].boxes[0]
     assert np.hypot(*((found[0][:2] + found[0][2:]) / 2 - (box[:2] + box[2:]) / 2)) < 1.5
+
+
+def test_keep_hard_needs_the_learned_detector(capsys: pytest.CaptureFixture[str]) -> None:
+    rc = cli_main(
+        [
+            *("record", "--source", SIM_URL, "--frames", "1", "--out", "/nonexistent/x"),
+            *("--keep-hard", "--detector", "classical"),
+        ]
+    )
+    assert rc == 2 and "--keep-hard" in capsys.readouterr().err
+
+
+def test_the_learned_detector_names_a_frame_size_it_cannot_take() -> None:
+    gray = np.zeros((480, 640), np.uint8)
+    depth = np.zeros((480, 640), np.uint16)
+    intr = Intrinsics(640, 480, 500.0, 500.0, 319.5, 239.5)
+    with pytest.raises(BadFrame, match=r"1280x800.*--detector classical"):
+        locate_frame(gray, depth, intr)
 
 
 def test_keep_hard_skips_easy_frames(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

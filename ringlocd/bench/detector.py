@@ -36,8 +36,9 @@ def _centre(box: np.ndarray) -> np.ndarray:
 
 
 def _det_box(d: Detection) -> np.ndarray:
+    """An integer box (pixels x..x+w-1) in the labels' pixel-centre coordinates."""
     x, y, w, h = d.box
-    return np.array([x, y, x + w, y + h], float)
+    return np.array([x - 0.5, y - 0.5, x + w - 0.5, y + h - 0.5], float)
 
 
 def _match(found: list[np.ndarray], truth: np.ndarray) -> tuple[list[int | None], set[int]]:

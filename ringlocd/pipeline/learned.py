@@ -22,7 +22,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ringlocd.errors import ModelError
+from ringlocd.errors import BadFrame, ModelError
 from ringlocd.pipeline.types import Detection
 
 INPUT_NAME = "image"
@@ -61,12 +61,17 @@ def decode(maps: np.ndarray, threshold: float) -> list[tuple[np.ndarray, float]]
 
 
 def to_int_box(box: np.ndarray, shape: tuple[int, int]) -> tuple[int, int, int, int]:
-    """A float (x0, y0, x1, y1) box as the pipeline's integer (x, y, w, h), clipped to ``shape``."""
+    """A float (x0, y0, x1, y1) box as the pipeline's integer (x, y, w, h), clipped to ``shape``.
+
+    The float box is in pixel-centre coordinates (pixel i spans i-0.5..i+0.5, as the training
+    labels); the integer box covers pixels x..x+w-1, so its edges sit at x and x+w in the
+    pipeline's corner convention (``Detection.centre`` is x + w/2). Hence the half-pixel shift.
+    """
     h, w = shape
-    x0 = int(np.clip(np.floor(box[0]), 0, w - 1))
-    y0 = int(np.clip(np.floor(box[1]), 0, h - 1))
-    x1 = int(np.clip(np.ceil(box[2]), x0 + 1, w))
-    y1 = int(np.clip(np.ceil(box[3]), y0 + 1, h))
+    x0 = int(np.clip(np.floor(box[0] + 0.5), 0, w - 1))
+    y0 = int(np.clip(np.floor(box[1] + 0.5), 0, h - 1))
+    x1 = int(np.clip(np.ceil(box[2] + 0.5), x0 + 1, w))
+    y1 = int(np.clip(np.ceil(box[3] + 0.5), y0 + 1, h))
     return (x0, y0, x1 - x0, y1 - y0)
 
 
@@ -98,7 +103,10 @@ class OnnxDetector:
         """The network's (5, H/4, W/4) output for one uint8 detection image."""
         w, h = INPUT_SIZE
         if image.dtype != np.uint8 or image.shape != (h, w):
-            raise ValueError(f"the detector needs uint8 {(h, w)}, got {image.dtype} {image.shape}")
+            raise BadFrame(
+                f"the onnx detector takes {2 * w}x{2 * h} frames (detection image uint8 "
+                f"{(h, w)}), got {image.dtype} {image.shape}; use --detector classical"
+            )
         x = np.broadcast_to(image.astype(np.float32), (1, CHANNELS, h, w))
         out = self._session.run([OUTPUT_NAME], {INPUT_NAME: np.ascontiguousarray(x)})[0]
         return np.asarray(out[0])
@@ -146,7 +154,7 @@ def _open_session(path: Path, threads: int, version: tuple[int, int] | None) -> 
         raise ModelError(
             path,
             f"not a loadable ONNX model ({exc.__class__.__name__}: "
-            f"{str(exc).splitlines()[0][:200]})",
+            f"{(str(exc).splitlines() or [''])[0][:200]})",
         ) from exc
     _check_layout(path, session)
     return session

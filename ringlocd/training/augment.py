@@ -1,10 +1,12 @@
 """Training crops with the paper's augmentations (section 2.2.3), for gray images.
 
 Each crop is a random affine view of a sample (scale 0.5-1.5, rotation up to 10 degrees,
-translation up to 0.1 of the image, horizontal flip with probability 0.5) with brightness jitter
-0.4, or, half the time, a mosaic of four such views. Ring outlines go through the same transform,
-so boxes stay tight; rings that a crop or mosaic tile cuts are marked "ignore" rather than
-background. numpy and OpenCV only; every draw comes from the generator passed in.
+horizontal flip with probability 0.5) with brightness jitter 0.4, or, half the time, a mosaic of
+four such views. Crops are smaller than the image, so where a crop sits stands for the paper's
+translation: near a ring or a look-alike, or anywhere within 0.4 of the image from its centre.
+Ring outlines go through the same transform, so boxes stay tight; rings that a crop or mosaic
+tile cuts are marked "ignore" rather than background. numpy and OpenCV only; every draw comes
+from the generator passed in.
 """
 
 from __future__ import annotations
@@ -18,14 +20,14 @@ from ringlocd.training.scenes import BORDER_PX, Sample, outline_boxes
 
 SCALE = (0.5, 1.5)
 ROTATE_DEG = 10.0
-TRANSLATE = 0.1
+TRANSLATE = 0.1  # crop centres away from rings move within 4x this of the image
 FLIP = 0.5
 BRIGHTNESS = 0.4
 MOSAIC = 0.5
 AUGMENTATION = (
     f"flip {FLIP}, mosaic {MOSAIC}, brightness {BRIGHTNESS}, rotation {ROTATE_DEG:g} deg, "
-    f"translate {TRANSLATE}, scale {SCALE[0]}-{SCALE[1]}; original and Fourier-enhanced copy of "
-    "every image"
+    f"scale {SCALE[0]}-{SCALE[1]}, translation by crop placement (within {4 * TRANSLATE:g} of "
+    "the image, or near a ring or look-alike); original and Fourier-enhanced copy of every image"
 )
 AIM_AT_RING = 0.6  # most crops are centred near a ring, so small crops still see rings
 AIM_AT_LOOKALIKE = 0.25  # and many near a sticker or electrode: the hard negatives
@@ -101,9 +103,10 @@ def make_crop(
 ) -> Crop:
     """One crop from ``samples[0]`` or, half the time, a mosaic of four (``samples`` has four).
 
-    ``enhanced[i]`` says whether sample i is seen through its Fourier-enhanced copy. Reflected
-    borders can mirror a ring at the crop's edge; such copies lie outside the sample's image and
-    are marked ignore by the crop-region test.
+    ``enhanced[i]`` says whether sample i is seen through its Fourier-enhanced copy. Where a crop
+    reaches past the image, the border is reflected; a ring mirrored there has no label and
+    counts as background (a known flaw, noted in the README: the next training round should
+    ignore what lies outside the image).
     """
     pick = [s.enhanced if e else s.image for s, e in zip(samples, enhanced, strict=True)]
     if rng.random() >= MOSAIC:

@@ -2,7 +2,7 @@
 
 A 4x4 stride-4 stem, depthwise-separable blocks down to stride 16, and a top-down path back to
 stride 4 (a small FPN), then a head with the five output maps of ``pipeline.learned``. About
-25 k parameters and 80 M multiply-adds at 640x400: a ring is a simple, high-contrast shape, and
+30 k parameters and 80 M multiply-adds at 640x400: a ring is a simple, high-contrast shape, and
 the detector must stay under 10 ms for two images on two CPU cores. The receptive field (about
 150 px) covers the largest ring (about 40 px at 250 mm) with its surround and skin.
 """

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 import warnings
 from collections.abc import Callable
@@ -17,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import onnx  # imported here, not at export: a missing onnx must stop the command before training
 import torch
 from torch.nn import functional as F
 
@@ -63,10 +65,10 @@ class TrainConfig:
     eval_images: int = 300  # held-out images measured after training (0: none)
     calibration_images: int = 200  # validation images the score threshold is chosen on
 
-    @property
-    def steps_per_epoch(self) -> int:
-        """One epoch shows every image once as original and once as enhanced copy."""
-        return max(1, math.ceil(2 * self.images / self.batch))
+    def steps_per_epoch(self, images: int) -> int:
+        """One epoch shows each of ``images`` (the rendered ones and those of the extra takes)
+        once as original and once as enhanced copy."""
+        return max(1, math.ceil(2 * images / self.batch))
 
 
 def focal_loss(logits: torch.Tensor, heat: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
@@ -151,7 +153,8 @@ def fit(
     net = RingNet()
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     batches = Batches(samples, cfg)
-    total = cfg.epochs * cfg.steps_per_epoch
+    per_epoch = cfg.steps_per_epoch(len(samples))
+    total = cfg.epochs * per_epoch
     history: list[dict[str, float]] = []
     running: dict[str, float] = {}
     bar = Progress(total, "train", enabled=progress)
@@ -166,8 +169,8 @@ def fit(
         opt.step()
         for k, v in parts.items():
             running[k] = running.get(k, 0.0) + float(v.detach())
-        if (step + 1) % cfg.steps_per_epoch == 0 or step + 1 == total:
-            seen = (step % cfg.steps_per_epoch) + 1
+        if (step + 1) % per_epoch == 0 or step + 1 == total:
+            seen = (step % per_epoch) + 1
             history.append({"step": step + 1, **{n: v / seen for n, v in running.items()}})
             running = {}
         bar.update()
@@ -176,8 +179,6 @@ def fit(
 
 def export(net: RingNet, out: Path, metadata: dict[str, str]) -> None:
     """Write the ONNX file: fixed 640x400 input, any batch size, opset OPSET, with metadata."""
-    import onnx
-
     w, h = INPUT_SIZE
     out.parent.mkdir(parents=True, exist_ok=True)
     model = Exported(net).eval()
@@ -226,7 +227,8 @@ def run(
     t_data = time.monotonic() - t0
     rings = int(sum(len(s.outlines) for s in samples))
     on_phase(
-        f"training {cfg.epochs} epochs of {cfg.steps_per_epoch} steps on {len(samples)} "
+        f"training {cfg.epochs} epochs of {cfg.steps_per_epoch(len(samples))} steps on "
+        f"{len(samples)} "
         f"images ({rings} rings)"
     )
     net, history = fit(samples, cfg, progress)
@@ -239,7 +241,10 @@ def run(
         "offset x, offset y, log w, log h (stride 4)",
         "ringlocd.train_config": json.dumps(asdict(cfg), sort_keys=True),
     }
-    export(net, out, meta)
+    # The model is written beside ``out`` and moved over it only once it carries its threshold,
+    # so an interrupted run never leaves a shipped model that cannot load.
+    staging = out.with_suffix(".staging.onnx")
+    export(net, staging, meta)
     card: dict[str, Any] = {
         "model": out.name,
         "architecture": f"RingNet (ringlocd/training/net.py), widths {list(WIDTHS)}, "
@@ -259,7 +264,7 @@ def run(
         "seconds": {"data": round(t_data, 1), "train": round(t_train, 1)},
         "torch": torch.__version__,
     }
-    card = finish(out, cfg, card, progress, on_phase)
+    card = finish(staging, out, cfg, card, progress, on_phase)
     card["seconds"]["total"] = round(time.monotonic() - t0, 1)
     write_card(out, card)
     return card
@@ -290,8 +295,6 @@ def calibrate(out: Path, cfg: TrainConfig, progress: bool) -> dict[str, Any]:
 
 def set_threshold(out: Path, threshold: float) -> None:
     """Write the score threshold into the model's metadata (replacing any earlier one)."""
-    import onnx
-
     proto = onnx.load(str(out))
     props = [p for p in proto.metadata_props if p.key != THRESHOLD_KEY]
     del proto.metadata_props[:]
@@ -302,17 +305,20 @@ def set_threshold(out: Path, threshold: float) -> None:
 
 
 def finish(
+    staging: Path,
     out: Path,
     cfg: TrainConfig,
     card: dict[str, Any],
     progress: bool,
     on_phase: Callable[[str], None],
 ) -> dict[str, Any]:
-    """After export: calibrate the threshold into the model, then measure it on held-out images."""
+    """After export to ``staging``: calibrate the threshold into the model, move it to ``out``,
+    then measure it on held-out images."""
     on_phase(f"calibrating the score threshold on {cfg.calibration_images} validation images")
-    card["calibration"] = calibrate(out, cfg, progress)
-    set_threshold(out, card["calibration"]["threshold"])
+    card["calibration"] = calibrate(staging, cfg, progress)
+    set_threshold(staging, card["calibration"]["threshold"])
     card["score_threshold"] = card["calibration"]["threshold"]
+    os.replace(staging, out)
     if cfg.eval_images:
         from ringlocd.bench import detector as bench
 
