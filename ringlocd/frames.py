@@ -32,6 +32,13 @@ class Intrinsics:
         """The 3x3 camera matrix K."""
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """Pixels (n, 2) of camera-frame points (n, 3) in mm."""
+        p = np.asarray(points, dtype=float).reshape(-1, 3)
+        return np.column_stack(
+            [self.fx * p[:, 0] / p[:, 2] + self.cx, self.fy * p[:, 1] / p[:, 2] + self.cy]
+        )
+
     @property
     def shape(self) -> tuple[int, int]:
         """The (rows, columns) of every image on this grid."""

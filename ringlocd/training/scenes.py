@@ -125,9 +125,7 @@ def rim_outline(
     t = np.linspace(0.0, 2 * np.pi, RIM_POINTS, endpoint=False)
     circle = RING.outer_radius_mm * (np.cos(t)[:, None] * e1 + np.sin(t)[:, None] * e2)
     rims = np.concatenate([circle, circle + RING.height_mm * axis]) + centre - origin
-    uv = np.column_stack(
-        [intr.fx * rims[:, 0] / rims[:, 2] + intr.cx, intr.fy * rims[:, 1] / rims[:, 2] + intr.cy]
-    )
+    uv = intr.project(rims)
     sight = (centre - origin) / np.linalg.norm(centre - origin)
     tilt = float(np.degrees(np.arccos(np.clip(-sight @ axis, -1.0, 1.0))))
     return uv, tilt
@@ -158,9 +156,7 @@ def label(
             tilts.append(tilt)
     looks = []
     for d in truth.distractors:
-        p = np.array(d.centre_mm) - origin
-        uv = np.array([[intr.fx * p[0] / p[2] + intr.cx, intr.fy * p[1] / p[2] + intr.cy]])
-        c = _to_detection_px(uv)[0]
+        c = _to_detection_px(intr.project(np.array(d.centre_mm) - origin))[0]
         if 0 <= c[0] < w and 0 <= c[1] < h:
             looks.append(c)
 

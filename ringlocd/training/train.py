@@ -201,9 +201,7 @@ def export(net: RingNet, out: Path, metadata: dict[str, str]) -> None:
         )
     proto = onnx.load(str(tmp))
     onnx.checker.check_model(proto)
-    for k, v in sorted(metadata.items()):
-        entry = proto.metadata_props.add()
-        entry.key, entry.value = k, v
+    _set_metadata(proto, metadata)
     proto.producer_name = "ringlocd train-detector"
     onnx.save(proto, str(out))
     tmp.unlink()
@@ -296,12 +294,18 @@ def calibrate(out: Path, cfg: TrainConfig, progress: bool) -> dict[str, Any]:
 def set_threshold(out: Path, threshold: float) -> None:
     """Write the score threshold into the model's metadata (replacing any earlier one)."""
     proto = onnx.load(str(out))
-    props = [p for p in proto.metadata_props if p.key != THRESHOLD_KEY]
-    del proto.metadata_props[:]
-    proto.metadata_props.extend(props)
-    entry = proto.metadata_props.add()
-    entry.key, entry.value = THRESHOLD_KEY, repr(threshold)
+    _set_metadata(proto, {THRESHOLD_KEY: repr(threshold)})
     onnx.save(proto, str(out))
+
+
+def _set_metadata(proto: Any, items: dict[str, str]) -> None:
+    """Set ``items`` in an ONNX model's metadata, replacing entries with the same keys."""
+    kept = [p for p in proto.metadata_props if p.key not in items]
+    del proto.metadata_props[:]
+    proto.metadata_props.extend(kept)
+    for k, v in sorted(items.items()):
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = k, v
 
 
 def finish(
