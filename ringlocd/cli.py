@@ -82,7 +82,6 @@ def cmd_record(args: argparse.Namespace) -> int:
     go to stderr). Such a take, from sim://, is extra training data for `train-detector`.
     """
     from ringlocd.drivers import camera_for_url
-    from ringlocd.modes import get_mode
     from ringlocd.pipeline.detect import ClassicalDetector
     from ringlocd.pipeline.hard import hard_reasons
     from ringlocd.progress import Progress
@@ -102,14 +101,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         for i in bar.iterate(range(args.frames)):
             gray, depth = cam.acquire(args.mode)
             if learned is not None:
-                reasons = hard_reasons(
-                    gray.image,
-                    depth.depth,
-                    cam.intrinsics,
-                    learned,
-                    ClassicalDetector(),
-                    speckle=get_mode(gray.mode).oneshot,
-                )
+                reasons = hard_reasons(gray, depth, cam.intrinsics, learned, ClassicalDetector())
                 if not reasons:
                     continue
                 print(f"ringlocd record: frame {i} kept: {'; '.join(reasons)}", file=sys.stderr)
@@ -134,8 +126,7 @@ def cmd_locate(args: argparse.Namespace) -> int:
     """Locate every ring in each frame of --source; print JSON lines or a table per frame."""
     from ringlocd.drivers import camera_for_url
     from ringlocd.errors import BadFrame, BadRecording, EndOfStream
-    from ringlocd.modes import get_mode
-    from ringlocd.pipeline import PipelineConfig, locate_frame
+    from ringlocd.pipeline import PipelineConfig, locate_pair
     from ringlocd.present import frame_json, frame_table
 
     config = PipelineConfig(method=args.method, detector=_detector(args))
@@ -146,9 +137,7 @@ def cmd_locate(args: argparse.Namespace) -> int:
         while args.frames is None or count < args.frames:
             try:
                 gray, depth = cam.acquire(args.mode)
-                result = locate_frame(
-                    gray.image, depth.depth, intr, config, speckle=get_mode(gray.mode).oneshot
-                )
+                result = locate_pair(gray, depth, intr, config)
             except EndOfStream:
                 break
             except (BadFrame, BadRecording) as exc:  # one bad frame: say so and go on
@@ -163,6 +152,17 @@ def cmd_locate(args: argparse.Namespace) -> int:
                 print(frame_table(index, result), flush=True)
             count += 1
     return 1 if failed else 0
+
+
+def _positive(text: str) -> int:
+    """An argparse type: a whole number of at least 1."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"{n} must be at least 1")
+    return n
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -183,6 +183,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
             args.images, args.model, progress=not args.json, seed=args.seed, out_dir=args.out
         )
         text = detector.text(result)
+    elif args.bench == "robustness":
+        from ringlocd.bench import robustness
+
+        result = robustness.run(
+            args.scenes, args.frames, args.out, progress=not args.json, only=args.only
+        )
+        text = robustness.text(result)
     elif args.bench == "soak":
         from ringlocd.bench import soak
 
@@ -433,7 +440,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_locate)
 
     p = sub.add_parser(
-        "bench", help="benchmarks: accuracy or latency", description=cmd_bench.__doc__
+        "bench",
+        help="benchmarks: accuracy, robustness, latency, detector, daemon, soak",
+        description=cmd_bench.__doc__,
     )
     bench = p.add_subparsers(dest="bench", required=True, metavar="BENCH")
     b = bench.add_parser(
@@ -488,6 +497,24 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--frames", type=int, default=10000, help="frames (default: %(default)s)")
     _add_detector(b, model=False)
+    b.add_argument("--json", action="store_true", help="print JSON")
+    b.set_defaults(func=cmd_bench)
+    b = bench.add_parser(
+        "robustness",
+        help="every imaging variation axis (blur, light, sensor, ring and skin, depth artefacts) "
+        "at 3-4 levels, plus the modes and a mixed row: recall, false poses, error p95, MDM and "
+        "r95 coverage per cell (about 1 s per frame on 2 cores)",
+    )
+    b.add_argument(
+        "--scenes", type=_positive, default=3, help="scenes per cell (default: %(default)s)"
+    )
+    b.add_argument(
+        "--frames", type=_positive, default=4, help="captures per scene (default: %(default)s)"
+    )
+    b.add_argument(
+        "--only", default=None, metavar="TEXT", help="only the cells whose name contains TEXT"
+    )
+    b.add_argument("--out", type=Path, default=None, help="directory for robustness.json and .png")
     b.add_argument("--json", action="store_true", help="print JSON")
     b.set_defaults(func=cmd_bench)
     b = bench.add_parser("latency", help="per-stage p50/p95/p99 per 1280x800 frame, 1 and 4 rings")

@@ -17,6 +17,11 @@ class Intrinsics:
     """Pinhole intrinsics of the gray grid, which the depth map is registered to.
 
     ``depth_scale`` is depth units per metre, as in Open3D: 1000.0 means the uint16 depth is mm.
+    ``registration_px`` is how well the depth map is registered to the gray grid (sigma, px): no
+    residual of one frame can reveal it, so it is a calibration fact of the device, and each
+    pose's uncertainty carries it (pipeline/uncertainty.py). The default is for a device whose
+    registration has not been measured: right to the nearest pixel, the sigma of a uniform
+    +-0.5 px error.
     """
 
     width: int
@@ -26,6 +31,7 @@ class Intrinsics:
     cx: float
     cy: float
     depth_scale: float = 1000.0
+    registration_px: float = 0.3
 
     @property
     def matrix(self) -> np.ndarray:

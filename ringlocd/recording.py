@@ -70,6 +70,7 @@ def camera_json(intr: Intrinsics, camera_id: str) -> dict[str, Any]:
         "height": intr.height,
         "intrinsic_matrix": [float(v) for v in k.T.ravel()],  # column-major, as Open3D writes it
         "depth_scale": intr.depth_scale,
+        "registration_px": intr.registration_px,
     }
 
 
@@ -98,10 +99,17 @@ def parse_camera_json(path: Path) -> tuple[Intrinsics, str]:
     cx = _number(path, k, "intrinsic_matrix[6]", positive=False)
     cy = _number(path, k, "intrinsic_matrix[7]", positive=False)
     depth_scale = _number(path, doc, "depth_scale")
+    # Optional (older takes lack it): the depth-to-gray registration sigma, else the default.
+    registration = (
+        _number(path, doc, "registration_px", positive=False)
+        if "registration_px" in doc
+        else Intrinsics.registration_px
+    )
     camera_id = doc.get("camera_id", "replay")
     if not isinstance(camera_id, str) or not camera_id:
         raise BadRecording(path, f"'camera_id' must be a non-empty string, got {camera_id!r}")
-    return Intrinsics(doc["width"], doc["height"], fx, fy, cx, cy, depth_scale), camera_id
+    intr = Intrinsics(doc["width"], doc["height"], fx, fy, cx, cy, depth_scale, registration)
+    return intr, camera_id
 
 
 def _read_json(path: Path) -> dict[str, Any]:

@@ -49,7 +49,7 @@ from ringlocd.errors import (
 )
 from ringlocd.frames import DepthFrame, GrayFrame
 from ringlocd.modes import MODES, get_mode
-from ringlocd.pipeline import FrameResult, PipelineConfig, locate_frame
+from ringlocd.pipeline import FrameResult, PipelineConfig, locate_pair
 from ringlocd.pipeline.detect import make_detector
 from ringlocd.schema import HEALTH_SCHEMA, LATENCY_SCHEMA, MODE_SCHEMA, key, poses_message
 from ringlocd.tracking import RingTracker
@@ -335,16 +335,9 @@ class Daemon:
             item = self._slot.take(timeout=0.2)
             if item is None:
                 continue
-            gray, depth, ready_ns, mode, intrinsics = item
+            gray, depth, ready_ns, _requested_mode, intrinsics = item
             try:
-                result = locate_frame(
-                    gray.image,
-                    depth.depth,
-                    intrinsics,
-                    config,
-                    speckle=get_mode(mode).oneshot,
-                    executor=pool,
-                )
+                result = locate_pair(gray, depth, intrinsics, config, executor=pool)
             except (BadFrame, CameraError) as exc:
                 self._error("bad frame", exc)
                 self._healthy_state()
@@ -354,7 +347,8 @@ class Daemon:
                 self._error("pipeline failure", exc)
                 self._healthy_state()
                 continue
-            self._publish(pubs["poses"], gray, depth, ready_ns, mode, result)
+            # The frame's own mode: a replayed take delivers what was recorded, whatever was asked.
+            self._publish(pubs["poses"], gray, depth, ready_ns, gray.mode, result)
             if (
                 pubs["preview"] is not None
                 and time.monotonic() - last_preview >= 1.0 / self.cfg.preview_hz

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 from ringlocd.drivers.base import Camera
@@ -10,6 +11,7 @@ from ringlocd.drivers.faults import FaultInjector
 from ringlocd.drivers.sim.params import SimParams
 from ringlocd.drivers.sim.render import INTRINSICS, Renderer
 from ringlocd.drivers.sim.scene import Scene, build_scene
+from ringlocd.drivers.sim.variation import imaging_of
 
 from ringlocd.clock import Clock, SystemClock, VirtualClock
 from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
@@ -47,14 +49,20 @@ class SimCamera(Camera):
         self._faults.on_open()
         if self._renderer is None:  # the scene is fixed for a seed: build it once per camera
             self._scene = build_scene(self.params)
-            self._renderer = Renderer(self._scene, INTRINSICS)
+            p = self.params
+            self._renderer = Renderer(
+                self._scene, INTRINSICS, imaging_of(p), distance_mm=p.distance_mm, seed=p.seed
+            )
         self._t_open = self._clock.monotonic()
 
     def _close(self) -> None:
         pass  # nothing to release; the scene is kept so a reopened camera shows the same world
 
     def _intrinsics(self) -> Intrinsics:
-        return INTRINSICS
+        # The simulator's depth is registered exactly, unless misalign_px shifts it by that much
+        # in a random direction; the sigma along any one direction is then misalign_px / sqrt 2.
+        # Like a calibrated device, the source states its own registration.
+        return replace(INTRINSICS, registration_px=self.params.misalign_px / math.sqrt(2.0))
 
     @property
     def scene(self) -> Scene:
@@ -99,6 +107,9 @@ class SimCamera(Camera):
 
     def _depth(self, mode: QualityMode, step_s: float) -> DepthFrame:
         offset, stamp, dev = self._expose(step_s)
+        # motion_mm: the body moved this far along its normal since the gray step (a breath
+        # caught between the two steps); oneshot has one exposure, so none.
+        offset += self.params.motion_mm
         renderer, scene, origin = self._render(offset)
         seq = self._next_seq()
         depth = renderer.depth(renderer.hits(origin), origin, mode, self._rng(seq, 2))

@@ -5,13 +5,16 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from ringlocd.drivers.faults import FaultParams
+from ringlocd.drivers.sim.variation import ImagingParams
 
 
 @dataclass(frozen=True)
-class SimParams(FaultParams):
+class SimParams(FaultParams, ImagingParams):
     """Everything a ``sim://?key=value&...`` URL can set. Defaults give one ring at 400 mm.
 
-    The fault-injection parameters come from FaultParams (drivers/faults.py).
+    The fault-injection parameters come from FaultParams (drivers/faults.py), the imaging
+    variation (blur, light, sensor, ring and skin, depth artefacts) from ImagingParams
+    (drivers/sim/variation.py).
     """
 
     seed: int = field(default=0, metadata={"range": (0, 2**31 - 1)})

@@ -26,7 +26,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import open3d as o3d
+from ringlocd.drivers.sim import variation as var
 from ringlocd.drivers.sim.scene import ALBEDO, Scene
+from ringlocd.drivers.sim.variation import ImagingParams
 
 from ringlocd.frames import Intrinsics
 from ringlocd.modes import QualityMode
@@ -81,24 +83,44 @@ class Hits:
     cos_i: np.ndarray  # (H, W) |n . d|
     radiance_flood: np.ndarray  # (H, W) flood term before flood intensity, supersampled at edges
     points: np.ndarray  # (H, W, 3) hit points in the camera frame
+    ceramic: np.ndarray  # (H, W) bool: the ring's glazed ceramic (for the highlight)
 
 
 class Renderer:
-    """Renders one :class:`Scene` for the simulated camera. Deterministic for given inputs."""
+    """Renders one :class:`Scene` for the simulated camera. Deterministic for given inputs.
 
-    def __init__(self, scene: Scene, intrinsics: Intrinsics = INTRINSICS) -> None:
+    ``imaging`` is the variation layer (variation.py); its defaults are the nominal renderer.
+    ``distance_mm`` is where ``imaging.psf_px`` applies, ``seed`` picks the skin's texture.
+    """
+
+    def __init__(
+        self,
+        scene: Scene,
+        intrinsics: Intrinsics = INTRINSICS,
+        imaging: ImagingParams | None = None,
+        distance_mm: float = FOCUS_MM,
+        seed: int = 0,
+    ) -> None:
         self.intr = intrinsics
+        self.imaging = imaging or ImagingParams()
+        self._distance_mm = distance_mm
+        self._seed = seed
         self._rc = o3d.t.geometry.RaycastingScene()
         albedo: list[float] = []
+        materials: list[str] = []
+        table = {**ALBEDO, "matte_black": self.imaging.surround_albedo}
         for mesh in scene.meshes:
             t = o3d.t.geometry.TriangleMesh()
             t.vertex.positions = o3d.core.Tensor.from_numpy(mesh.vertices.astype(np.float32))
             t.triangle.indices = o3d.core.Tensor.from_numpy(mesh.triangles.astype(np.int32))
             gid = self._rc.add_triangles(t)
             assert gid == len(albedo)  # geometry ids are handed out in order
-            albedo.append(ALBEDO[mesh.material])
+            albedo.append(table[mesh.material])
+            materials.append(mesh.material)
         # One extra slot for misses (Open3D reports INVALID_ID, which we clip to it).
         self._albedo = np.array([*albedo, 0.0])
+        self._materials = np.array([*materials, "none"])
+        self._gain = var.illumination_gain(intrinsics.shape, self.imaging)
         h, w = intrinsics.shape
         u, v = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
         self._dirs = self._directions(u, v)
@@ -138,7 +160,15 @@ class Renderer:
         flood = self._supersample_edges(origin, gid, flood)
         z = t * self._dirs[..., 2]
         points = origin + self._dirs * np.where(np.isfinite(t), t, 0.0)[..., None]
-        hits = Hits(t, z, albedo, cos_i, flood, points)
+        material = self._materials[gid]
+        if self.imaging.texture > 0:
+            skin = material == "skin"
+            factor = var.skin_texture(points[skin], self.imaging.texture, self._seed)
+            albedo = albedo.copy()
+            albedo[skin] *= factor
+            flood = flood.copy()
+            flood[skin] *= factor
+        hits = Hits(t, z, albedo, cos_i, flood, points, material == "ceramic")
         self._cache = (key, hits)
         return hits
 
@@ -183,12 +213,16 @@ class Renderer:
         rng: np.random.Generator,
     ) -> np.ndarray:
         """The 8-bit gray image for ``mode`` (projector on only in oneshot)."""
-        radiance = mode.flood * FLOOD_DN * hits.radiance_flood
+        im = self.imaging
+        flood = hits.radiance_flood
+        if im.specular > 0:
+            flood = flood + np.where(hits.ceramic, var.specular(hits.cos_i, im.specular), 0.0)
+        radiance = mode.flood * FLOOD_DN * flood * self._gain
         radiance = radiance + hits.albedo * AMBIENT_DN_PER_LUX * lux
         if mode.oneshot:
             radiance = radiance + mode.projector * self._speckle_term(hits, origin)
-        radiance = self._blur(radiance, hits.z)
-        return _expose(radiance, mode.gray_exposure_us, rng)
+        radiance = self._blur(radiance * im.exposure, hits.z)
+        return _expose(radiance, mode.gray_exposure_us, rng, im.noise, im.gamma)
 
     def _speckle_term(self, hits: Hits, origin: np.ndarray) -> np.ndarray:
         p = hits.points - (origin + np.array([PROJECTOR_X_MM, 0.0, 0.0]))
@@ -202,16 +236,23 @@ class Renderer:
         return SPECKLE_DN * dots * hits.albedo * hits.cos_i * (FOCUS_MM / np.maximum(r, 1.0)) ** 2
 
     def _blur(self, radiance: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """Depth-dependent Gaussian blur: a few blur levels, interpolated per pixel by its depth."""
+        """Depth-dependent blur: a few blur levels, interpolated per pixel by its depth."""
         finite = np.isfinite(z)
         zf = np.where(finite, z, np.median(z[finite]) if finite.any() else FOCUS_MM)
-        sigma = blur_sigma_px(zf)
+        im = self.imaging
+        sigma = var.psf_sigma(zf, im, self._distance_mm) if im.psf_px > 0 else blur_sigma_px(zf)
         lo, hi = float(sigma.min()), float(sigma.max())
         img = radiance.astype(np.float32)
+
+        def blur(s: float) -> np.ndarray:
+            if im.psf == "disc":
+                return np.asarray(cv2.filter2D(img, -1, var.psf_kernel(s, "disc")))
+            return np.asarray(cv2.GaussianBlur(img, (0, 0), s))
+
         if hi - lo < 0.05:
-            return cv2.GaussianBlur(img, (0, 0), (lo + hi) / 2).astype(np.float64)
+            return blur((lo + hi) / 2).astype(np.float64)
         levels = np.linspace(lo, hi, 6)
-        stack = np.stack([cv2.GaussianBlur(img, (0, 0), s) for s in levels])
+        stack = np.stack([blur(s) for s in levels])
         pos = (sigma - lo) / (levels[1] - levels[0])
         i0 = np.clip(np.floor(pos).astype(int), 0, len(levels) - 2)
         frac = pos - i0
@@ -223,19 +264,23 @@ class Renderer:
         self, hits: Hits, origin: np.ndarray, mode: QualityMode, rng: np.random.Generator
     ) -> np.ndarray:
         """The uint16 depth map in mm (0 = invalid) for ``mode``, registered to the gray grid."""
+        im = self.imaging
         z = hits.z
         valid = np.isfinite(z) & (hits.cos_i >= GRAZING_COS)
         valid &= self._visible_from(hits, origin + np.array([BASELINE_MM, 0.0, 0.0]))
         valid &= self._visible_from(hits, origin + np.array([PROJECTOR_X_MM, 0.0, 0.0]))
+        z, valid = var.fatten(z, valid, im.fatten_px, EDGE_JUMP_MM)
         valid &= ~_occluding_edges(z, valid)
         matte = hits.albedo < MATTE_ALBEDO
         valid &= ~matte | (rng.random(z.shape) < MATTE_VALID * mode.projector)
         valid &= rng.random(z.shape) >= DROPOUT
+        valid &= ~var.cluster_mask(z.shape, im.clusters, rng)
+        z, valid = var.misalign(z, valid, im.misalign_px, rng)
         s = mode.depth_scale_px
         if s > 1:  # 400P: match on the binned grid, then upsample to the gray grid
             z, valid = _bin(z, valid, s)
         albedo = hits.albedo[::s, ::s]
-        sigma = depth_sigma_mm(np.where(valid, z, 0.0), mode, albedo)
+        sigma = depth_sigma_mm(np.where(valid, z, 0.0), mode, albedo) * im.depth_noise
         noisy = np.where(valid, z, 0.0) + sigma * _correlated_noise(z.shape, rng)
         mm = np.where(valid, np.rint(noisy), 0.0)
         out = np.clip(mm, 0, 65535).astype(np.uint16)
@@ -257,10 +302,20 @@ class Renderer:
 
 
 def _occluding_edges(z: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    far = np.where(valid, z, 0.0).astype(np.float32)
-    near = np.where(valid, z, 1e6).astype(np.float32)
-    k = np.ones((3, 3), np.uint8)
-    return (cv2.dilate(far, k) - cv2.erode(near, k)) > EDGE_JUMP_MM
+    """Pixels within one of a depth discontinuity of more than EDGE_JUMP_MM.
+
+    A discontinuity is a jump in the slope (the second difference along a row or a column), not
+    a large depth range: a plane seen steeply far away spans more than EDGE_JUMP_MM across three
+    pixels, and a stereo matcher follows a slanted plane, while it fails where a surface ends.
+    """
+    zf = np.where(valid, z, np.nan)
+    edge = np.zeros(z.shape, dtype=bool)
+    with np.errstate(invalid="ignore"):
+        d2u = np.abs(zf[:, 2:] - 2 * zf[:, 1:-1] + zf[:, :-2]) > EDGE_JUMP_MM
+        d2v = np.abs(zf[2:, :] - 2 * zf[1:-1, :] + zf[:-2, :]) > EDGE_JUMP_MM
+    edge[:, 1:-1] |= d2u
+    edge[1:-1, :] |= d2v
+    return np.asarray(cv2.dilate(edge.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0)
 
 
 def _bin(z: np.ndarray, valid: np.ndarray, s: int) -> tuple[np.ndarray, np.ndarray]:
@@ -279,11 +334,19 @@ def _correlated_noise(shape: tuple[int, int], rng: np.random.Generator) -> np.nd
     return field.astype(np.float64) / float(np.sum(k**2))
 
 
-def _expose(radiance_dn: np.ndarray, exposure_us: float, rng: np.random.Generator) -> np.ndarray:
-    """Electrons with shot and read noise, gain back to the reference brightness, 8-bit."""
+def _expose(
+    radiance_dn: np.ndarray,
+    exposure_us: float,
+    rng: np.random.Generator,
+    noise_gain: float = 1.0,
+    gamma: float = 1.0,
+) -> np.ndarray:
+    """Electrons with shot and read noise, gain back to the reference brightness, the sensor's
+    tone curve, 8-bit. ``noise_gain`` scales both noises (a noisier or quieter sensor)."""
     electrons = np.maximum(radiance_dn, 0.0) * ELECTRONS_PER_DN * (exposure_us / REF_EXPOSURE_US)
-    noisy = electrons + rng.standard_normal(electrons.shape) * np.sqrt(electrons + READ_NOISE_E**2)
-    dn = noisy / ELECTRONS_PER_DN * (REF_EXPOSURE_US / exposure_us)
+    sd = noise_gain * np.sqrt(electrons + READ_NOISE_E**2)
+    noisy = electrons + rng.standard_normal(electrons.shape) * sd
+    dn = var.response(noisy / ELECTRONS_PER_DN * (REF_EXPOSURE_US / exposure_us), gamma)
     return np.clip(np.rint(dn), 0, 255).astype(np.uint8)
 
 

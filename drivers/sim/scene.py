@@ -179,28 +179,53 @@ def annulus_solid(r_in: float, r_out: float, w0: float, w1: float) -> tuple[np.n
     return verts, np.concatenate(tris).astype(np.int32)
 
 
+def revolved_solid(profile: list[tuple[float, float]]) -> tuple[np.ndarray, np.ndarray]:
+    """A closed solid of revolution from a closed cross-section ``profile`` of (r, w) points,
+    none on the axis, in local (u, v, w)."""
+    ang = np.linspace(0.0, 2 * np.pi, _SEGMENTS, endpoint=False)
+    n, m = _SEGMENTS, len(profile)
+    prof = np.asarray(profile, dtype=float)
+    verts = np.concatenate(
+        [np.column_stack([r * np.cos(ang), r * np.sin(ang), np.full(n, w)]) for r, w in prof]
+    )
+    cur, nxt = np.arange(n), (np.arange(n) + 1) % n
+    tris = []
+    for j in range(m):
+        a, b = j * n + cur, j * n + nxt
+        c, d = ((j + 1) % m) * n + cur, ((j + 1) % m) * n + nxt
+        tris.append(np.concatenate([np.stack([a, b, c], 1), np.stack([b, d, c], 1)]))
+    return verts, np.concatenate(tris).astype(np.int32)
+
+
+def ring_solid(fillet_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """The ceramic ring; with ``fillet_mm`` > 0 its top edges are rounded by that radius."""
+    ri, ro, h = g.RING.hole_radius_mm, g.RING.outer_radius_mm, g.RING.height_mm
+    if fillet_mm <= 0:
+        return annulus_solid(ri, ro, 0.0, h)
+    f = fillet_mm
+    arc = np.linspace(0.0, np.pi / 2, 5)
+    profile = [(ri, 0.0), (ro, 0.0)]
+    profile += [(ro - f + f * np.cos(a), h - f + f * np.sin(a)) for a in arc]
+    profile += [(ri + f - f * np.cos(a), h - f + f * np.sin(a)) for a in arc[::-1]]
+    return revolved_solid(profile)
+
+
 def _place(p: Placement, local: tuple[np.ndarray, np.ndarray], material: str) -> Mesh:
     v, t = local
     world = p.centre + v[:, :1] * p.e1 + v[:, 1:2] * p.e2 + v[:, 2:3] * p.axis
     return Mesh(material, world, t)
 
 
-def _object_meshes(p: Placement, surround: bool) -> list[Mesh]:
+def _object_meshes(p: Placement, params: SimParams) -> list[Mesh]:
     if p.kind == "ring":
-        meshes = [
-            _place(
-                p,
-                annulus_solid(g.RING.hole_radius_mm, g.RING.outer_radius_mm, 0.0, g.RING.height_mm),
-                "ceramic",
-            )
-        ]
-        if surround:
+        meshes = [_place(p, ring_solid(params.fillet_mm), "ceramic")]
+        if params.surround:
             meshes.append(
                 _place(
                     p,
                     annulus_solid(
                         g.RING.outer_radius_mm + 0.05,
-                        g.SURROUND_OUTER_RADIUS_MM,
+                        params.surround_mm,
                         0.0,
                         g.SURROUND_THICKNESS_MM,
                     ),
@@ -228,9 +253,9 @@ def _object_meshes(p: Placement, surround: bool) -> list[Mesh]:
     return [_place(p, foam, "foam"), _place(p, snap, "snap")]
 
 
-def _footprint(kind: str, surround: bool) -> float:
+def _footprint(kind: str, params: SimParams) -> float:
     if kind == "ring":
-        return g.SURROUND_OUTER_RADIUS_MM if surround else g.RING.outer_radius_mm
+        return params.surround_mm if params.surround else g.RING.outer_radius_mm
     if kind == "sticker":
         return g.STICKER_OUTER_RADIUS_MM
     return g.ELECTRODE_RADIUS_MM
@@ -252,7 +277,7 @@ def build_scene(params: SimParams) -> Scene:
         x, y = np.array(_SLOTS[i], dtype=float) + (jitter[i] if i else 0.0)
         z = float(skin.natural(np.array(x), np.array(y)))
         n = skin.natural_normal(x, y)
-        skin.flats.append((np.array([x, y, z]), n, _footprint(kind, params.surround) + 0.5))
+        skin.flats.append((np.array([x, y, z]), n, _footprint(kind, params) + 0.5))
         body_items.append((kind, np.array([x, y, z]), n, spin[i]))
 
     def to_cam(p: np.ndarray) -> np.ndarray:
@@ -286,5 +311,5 @@ def build_scene(params: SimParams) -> Scene:
     )
     meshes.append(Mesh("bed", to_cam(bed), np.array([[0, 2, 1], [1, 2, 3]], dtype=np.int32)))
     for p in placements:
-        meshes.extend(_object_meshes(p, params.surround))
+        meshes.extend(_object_meshes(p, params))
     return Scene(tuple(meshes), tuple(placements), rot @ np.array([0.0, 0.0, -1.0]))

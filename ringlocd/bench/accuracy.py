@@ -19,8 +19,7 @@ import numpy as np
 from ringlocd.bench.matching import match, normal_error_deg, repeatability
 from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
-from ringlocd.modes import get_mode
-from ringlocd.pipeline import METHODS, PipelineConfig, locate_frame
+from ringlocd.pipeline import METHODS, PipelineConfig, locate_pair
 from ringlocd.pipeline.detect import Detector
 from ringlocd.progress import Progress
 
@@ -96,7 +95,6 @@ def run_condition(
     cond: Condition, frames: int, detector: Detector | None, tick: Callable[[], None]
 ) -> dict[str, Any]:
     """Capture ``frames`` frames of one scene and locate them with both methods."""
-    speckle = get_mode(cond.mode).oneshot
     configs = {
         m: (
             PipelineConfig(method=m)
@@ -114,7 +112,7 @@ def run_condition(
             assert depth.truth is not None
             truth = depth.truth.markers
             for m in METHODS:
-                res = locate_frame(gray.image, depth.depth, intr, configs[m], speckle=speckle)
+                res = locate_pair(gray, depth, intr, configs[m])
                 mt = match(res.markers, truth)
                 o = out[m]
                 o["truth_instances"] += len(truth)

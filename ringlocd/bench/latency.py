@@ -8,7 +8,7 @@ import numpy as np
 
 from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
-from ringlocd.pipeline import PipelineConfig, locate_frame
+from ringlocd.pipeline import PipelineConfig, locate_pair
 from ringlocd.pipeline.detect import Detector
 from ringlocd.progress import Progress
 
@@ -30,11 +30,11 @@ def run(frames: int, detector: Detector | None = None, progress: bool = True) ->
             intr = cam.intrinsics
             width, height = intr.width, intr.height
             pairs = [cam.acquire("static_balance") for _ in range(CAPTURES)]
-        locate_frame(pairs[0][0].image, pairs[0][1].depth, intr, config)  # warm caches
+        locate_pair(*pairs[0], intr, config)  # warm caches
         laps: dict[str, list[float]] = {}
         for i in range(frames):
             gray, depth = pairs[i % CAPTURES]
-            res = locate_frame(gray.image, depth.depth, intr, config)
+            res = locate_pair(gray, depth, intr, config)
             for stage, ms in res.latency_ms.items():
                 laps.setdefault(stage, []).append(ms)
             bar.update()

@@ -116,3 +116,52 @@ def detector_plot(
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return [str(path)]
+
+
+_HEAT_COLUMNS = (
+    ("recall", "recall", ".3f"),
+    ("false_positives", "false poses", "d"),
+    ("err_p95_mm", "error p95 mm", ".2f"),
+    ("mdm_near_mm", "MDM <=450 mm", ".3f"),
+    ("mdm_far_mm", "MDM >450 mm", ".3f"),
+    ("coverage", "r95 coverage", ".2f"),
+)
+
+
+def robustness_heatmap(matrix: dict[str, dict[str, Any]], out_dir: Path) -> list[str]:
+    """One row per cell, one column per figure: green where it meets its target, red where not,
+    grey where the cell has no such figure; each square carries its value."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        log.warning("matplotlib is not installed (pip install 'ringlocd[bench]'): no plots")
+        return []
+    names = list(matrix)
+    colour = np.zeros((len(names), len(_HEAT_COLUMNS), 3))
+    fig, ax = plt.subplots(figsize=(8.5, 0.24 * len(names) + 1.6))
+    for i, name in enumerate(names):
+        cell = matrix[name]
+        for j, (key, _, fmt) in enumerate(_HEAT_COLUMNS):
+            ok = cell["pass"][key]
+            colour[i, j] = (
+                (0.85, 0.85, 0.85)
+                if ok is None
+                else ((0.62, 0.85, 0.62) if ok else (0.95, 0.55, 0.5))
+            )
+            v = cell[key]
+            ax.text(
+                j, i, "-" if v is None else format(v, fmt), ha="center", va="center", fontsize=7
+            )
+    ax.imshow(colour, aspect="auto")
+    ax.set_xticks(range(len(_HEAT_COLUMNS)), [c[1] for c in _HEAT_COLUMNS], fontsize=8)
+    ax.set_yticks(range(len(names)), names, fontsize=7)
+    ax.xaxis.tick_top()
+    ax.set_title("bench robustness: every variation axis, 300-600 mm, 0-45 deg", fontsize=9)
+    fig.tight_layout()
+    path = out_dir / "robustness.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return [str(path)]

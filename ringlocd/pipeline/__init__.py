@@ -2,10 +2,10 @@
 
 Stages, each in its own module, in the paper's order (sections 2.2-2.3): ``enhance``, ``detect``,
 ``mask``, ``cloud``, ``fit``, ``register``, ``gate``; ``refine`` runs stages 5-7 for one ROI and
-``traditional`` is the section 2.1 baseline. ``locate_frame`` runs them all on one frame.
+``traditional`` is the section 2.1 baseline. ``locate_pair`` runs them all on one frame pair.
 """
 
-from ringlocd.pipeline.locate import METHODS, PipelineConfig, locate_frame
+from ringlocd.pipeline.locate import METHODS, PipelineConfig, locate_frame, locate_pair
 from ringlocd.pipeline.types import Detection, FrameResult, Rejection, RingPose
 
 __all__ = [
@@ -16,4 +16,5 @@ __all__ = [
     "Rejection",
     "RingPose",
     "locate_frame",
+    "locate_pair",
 ]

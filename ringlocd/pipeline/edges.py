@@ -30,8 +30,12 @@ def prepare(gray: np.ndarray, window: tuple[int, int, int, int], speckle: bool) 
 
 def edge_points(
     patch: np.ndarray, origin: tuple[int, int], ellipse: Ellipse, polarity: int, half_len_px: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """Sub-pixel edge points near ``ellipse`` (full-image px) and their gradient strengths.
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sub-pixel edge points near ``ellipse`` (full-image px), their gradient strengths, and the
+    blur sigma (px) each profile shows.
+
+    The blur is the width of the gradient around its peak (``profile_width``): a blurred step's
+    gradient is the PSF's line spread. It includes PRE_BLUR_PX, as the positions do.
 
     ``polarity`` is +1 where intensity rises going outward (the hole's edge) and -1 where it falls
     (the rim against the darker skin). Profiles whose peak sits at the end of the search, or whose
@@ -56,4 +60,91 @@ def edge_points(
     edges = pts + along[:, None] * normals
     strong = g1 > 0.35 * np.median(g1[inner]) if inner.any() else np.zeros_like(inner)
     keep = inner & strong
-    return edges[keep], g1[keep]
+    sigma = profile_width(grad, k, STEP_PX)
+    return edges[keep], g1[keep], sigma[keep]
+
+
+WIDTH_CUT = 0.2  # the gradient is measured down to this fraction of its peak
+# A Gaussian cut at WIDTH_CUT of its peak keeps |x| < 1.794 s, whose second moment is
+# s^2 (1 - 2 * 1.794 phi(1.794) / (2 Phi(1.794) - 1)) = 0.6916 s^2.
+_CUT_MOMENT = 0.6916
+
+
+def profile_width(grad: np.ndarray, peak: np.ndarray, step: float) -> np.ndarray:
+    """Per row, the sigma of the gradient bump around index ``peak``: its second moment over the
+    contiguous stretch above WIDTH_CUT of the peak, corrected for the cut. Robust to the
+    piecewise-linear interpolation that makes a three-point curvature meaningless."""
+    rows = np.arange(len(peak))
+    top = grad[rows, peak]
+    thr = WIDTH_CUT * top
+    n = grad.shape[1]
+    w = np.zeros_like(grad)
+    for direction in (1, -1):
+        alive = np.ones(len(peak), dtype=bool)
+        for d in range(0 if direction == 1 else 1, n):
+            idx = peak + direction * d
+            ok = (idx >= 0) & (idx < n)
+            safe = np.clip(idx, 0, n - 1)
+            alive &= ok & (grad[rows, safe] > thr)
+            w[rows[alive], safe[alive]] = grad[rows[alive], safe[alive]]
+    x = np.arange(n) * step
+    mass = np.maximum(w.sum(axis=1), 1e-12)
+    mean = (w * x).sum(axis=1) / mass
+    var = (w * (x - mean[:, None]) ** 2).sum(axis=1) / mass
+    return np.asarray(np.sqrt(np.maximum(var, 0.0) / _CUT_MOMENT))
+
+
+def _i0e(x: np.ndarray) -> np.ndarray:
+    """exp(-x) I0(x) for x >= 0: numpy's i0 below 50, the asymptotic series above."""
+    small = np.minimum(x, 50.0)
+    big = np.maximum(x, 50.0)
+    series = (1 + 1 / (8 * big) + 9 / (128 * big**2)) / np.sqrt(2 * np.pi * big)
+    return np.where(x < 50.0, np.i0(small) * np.exp(-small), series)
+
+
+def _disc_profile(radius_px: float, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """Radial gradient of a uniform disc blurred by a Gaussian, around its rim: (rho, dI/drho).
+
+    I(rho) = integral over r in [0, R] of r / s^2 exp(-(r - rho)^2 / 2 s^2) i0e(r rho / s^2) dr,
+    the exact radial profile of a blurred disc (i0e keeps the Bessel term finite).
+    """
+    s2 = sigma_px * sigma_px
+    rho = np.arange(max(radius_px - 4 * sigma_px, 0.1), radius_px + 4 * sigma_px, STEP_PX / 2)
+    r = np.linspace(0.0, radius_px, max(int(radius_px / 0.05), 20))
+    dr = r[1] - r[0]
+    kern = (r[None, :] / s2) * np.exp(-((r[None, :] - rho[:, None]) ** 2) / (2 * s2))
+    inten = (kern * _i0e(r[None, :] * rho[:, None] / s2)).sum(axis=1) * dr
+    return rho, -np.gradient(inten, rho)
+
+
+def _disc_edge(radius_px: float, sigma_px: float) -> tuple[float, float]:
+    """Where the gradient peak of a blurred disc sits (offset from its radius, px, negative:
+    inward) and the blur sigma its curvature shows, as ``edge_points`` measures them."""
+    rho, g = _disc_profile(radius_px, sigma_px)
+    k = int(np.clip(np.argmax(g), 1, len(g) - 2))
+    g0, g1, g2 = g[k - 1], g[k], g[k + 1]
+    denom = g0 - 2 * g1 + g2
+    step = rho[1] - rho[0]
+    peak = rho[k] + (0.5 * (g0 - g2) / denom * step if denom < 0 else 0.0)
+    apparent = float(profile_width(g[None, :], np.array([k]), step)[0])
+    return float(peak - radius_px), apparent
+
+
+def unblur_radii(
+    radii_px: tuple[float, float], sigma_seen_px: float
+) -> tuple[tuple[float, float], float]:
+    """True (rim, hole) radii in px from the measured ones, and the true blur sigma.
+
+    A blurred circle's gradient peak sits inside the circle, by about s^2 / 2R (more for a small
+    hole), for the rim and the hole alike, and a curved edge looks sharper than the PSF is. Both
+    are undone with the exact blurred-disc model (_disc_profile), by fixed-point iteration from
+    the sigma seen on the rim, whose curvature biases it least.
+    """
+    rim, hole = radii_px
+    sigma = max(sigma_seen_px, 0.3)
+    for _ in range(3):
+        off_rim, seen = _disc_edge(rim, sigma)
+        sigma = max(sigma * sigma_seen_px / max(seen, 1e-6), 0.3)
+        rim = radii_px[0] - off_rim
+        hole = radii_px[1] - _disc_edge(hole, sigma)[0]
+    return (rim, hole), sigma

@@ -88,12 +88,39 @@ def plane_basis(normal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 @dataclass(frozen=True)
 class Circles:
-    """A common centre (plane coordinates, mm) with one radius per edge set."""
+    """A common centre (plane coordinates, mm) with one radius per edge set.
+
+    ``cov`` is the covariance of (centre x, centre y, radius per set) in mm^2, from the residuals
+    of each set and how correlated they are along the contour (see ``correlation_inflation``).
+    """
 
     centre: np.ndarray
     radii: tuple[float, ...]
     rms_mm: float
     used: tuple[int, ...]
+    cov: np.ndarray
+
+
+def correlation_inflation(residuals: np.ndarray, max_lag: int = 24) -> float:
+    """How many times the variance of a mean exceeds the independent-sample value, for a series
+    of residuals in their natural order: 1 + 2 * (sum of autocorrelations), summed until the
+    autocorrelation first drops to zero (the initial-positive-sequence window of Geyer).
+
+    Neighbouring edge samples share blur and image noise, and systematic shape errors correlate
+    over long stretches; both make fewer samples independent than there are. Measured per ROI, so
+    a blurrier or dirtier image states a larger uncertainty by itself.
+    """
+    r = residuals - residuals.mean()
+    var = float(r @ r)
+    if len(r) < 4 or var <= 0:
+        return 1.0
+    tau = 1.0
+    for lag in range(1, min(max_lag, len(r) // 2)):
+        rho = float(r[lag:] @ r[:-lag]) / var
+        if rho <= 0:
+            break
+        tau += 2.0 * rho
+    return tau
 
 
 def _algebraic(sets: list[np.ndarray]) -> tuple[np.ndarray, list[float]]:
@@ -136,6 +163,22 @@ def _residuals(sets: list[np.ndarray], c: np.ndarray, radii: list[float]) -> lis
     return [np.linalg.norm(p - c, axis=1) - r for p, r in zip(sets, radii, strict=True)]
 
 
+def _covariance(sets: list[np.ndarray], c: np.ndarray, radii: list[float]) -> np.ndarray:
+    """Gauss-Newton covariance of (cx, cy, radii...), each set weighted by its own residual
+    variance inflated for the correlation along the contour."""
+    info = np.zeros((2 + len(sets), 2 + len(sets)))
+    for k, (pts, res) in enumerate(zip(sets, _residuals(sets, c, radii), strict=True)):
+        diff = pts - c
+        dist = np.maximum(np.linalg.norm(diff, axis=1), 1e-9)
+        jac = np.zeros((len(pts), 2 + len(sets)))
+        jac[:, 0:2] = -diff / dist[:, None]
+        jac[:, 2 + k] = -1.0
+        dof = max(len(pts) - 3, 1)
+        var = float(res @ res) / dof * correlation_inflation(res)
+        info += jac.T @ jac / max(var, 1e-12)
+    return np.asarray(np.linalg.inv(info))
+
+
 def fit_concentric(sets: list[np.ndarray], min_points: int = 12) -> Circles:
     """Fit concentric circles to point sets (each (N_k, 2)); two robust passes.
 
@@ -154,7 +197,13 @@ def fit_concentric(sets: list[np.ndarray], min_points: int = 12) -> Circles:
         sets = kept
         c, radii = _geometric(sets, c, radii)
     res = np.concatenate(_residuals(sets, c, radii))
-    return Circles(c, tuple(radii), float(np.sqrt(np.mean(res**2))), tuple(len(p) for p in sets))
+    return Circles(
+        c,
+        tuple(radii),
+        float(np.sqrt(np.mean(res**2))),
+        tuple(len(p) for p in sets),
+        _covariance(sets, c, radii),
+    )
 
 
 def robust_mean(values: np.ndarray, iterations: int = 4, floor: float = 0.5) -> float:

@@ -21,8 +21,14 @@ class GateLimits:
     min_floor_points: int = 6
     min_edge_points: int = 24
     max_plane_rms_mm: float = 2.0  # a gross check: noisy modes reach 1 mm on a good ring
-    max_edge_rms_px: float = 0.5
-    radius_tolerance_mm: float = 0.6
+    # The pose's own 95 % radius (uncertainty.py): the navigation's needle-entry budget is 1 mm,
+    # and half of it is left to the planning and the needle.
+    max_r95_mm: float = 0.5
+    # Radii: a rounded top edge (fillet up to 0.5 mm) moves the seen rim in and the hole out by up
+    # to its radius; the blur model leaves up to ~0.2 px (edges.unblur_radii); plus 3 sigma of
+    # the fit. A sticker has the right radii anyway: the height tells it apart.
+    radius_allowance_mm: float = 0.5
+    radius_model_px: float = 0.2
     height_tolerance_mm: float = 1.0  # 400P smooths the hole floor up by ~0.3 mm; noise adds
     max_tilt_deg: float = 65.0
     min_icp_fitness: float = 0.6
@@ -31,13 +37,16 @@ class GateLimits:
     duplicate_mm: float = 8.0  # two poses closer than this are one ring
 
 
-def check_radii(outer_mm: float, hole_mm: float, limits: GateLimits) -> str | None:
-    """A reason if the fitted rim or hole radius is not the ring's."""
-    tol = limits.radius_tolerance_mm
+def check_radii(
+    outer_mm: float, hole_mm: float, sd_mm: float, mm_per_px: float, limits: GateLimits
+) -> str | None:
+    """A reason if the fitted rim or hole radius is not the ring's, within what the fillet, the
+    blur model and the fit's own ``sd_mm`` allow."""
+    tol = limits.radius_allowance_mm + limits.radius_model_px * mm_per_px + 3.0 * sd_mm
     if abs(outer_mm - RING.outer_radius_mm) > tol:
-        return f"outer radius {outer_mm:.2f} mm, expected {RING.outer_radius_mm:.1f} ± {tol:.1f}"
+        return f"outer radius {outer_mm:.2f} mm, expected {RING.outer_radius_mm:.1f} ± {tol:.2f}"
     if abs(hole_mm - RING.hole_radius_mm) > tol:
-        return f"hole radius {hole_mm:.2f} mm, expected {RING.hole_radius_mm:.1f} ± {tol:.1f}"
+        return f"hole radius {hole_mm:.2f} mm, expected {RING.hole_radius_mm:.1f} ± {tol:.2f}"
     return None
 
 

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ringlocd.frames import Intrinsics
+from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
 from ringlocd.pipeline.detect import Detector, proposals
-from ringlocd.pipeline.locate import PipelineConfig, locate_frame
+from ringlocd.pipeline.locate import PipelineConfig, locate_pair
 from ringlocd.pipeline.types import Detection
 
 
@@ -26,17 +26,19 @@ def _unmatched(a: list[Detection], b: list[Detection]) -> int:
 
 
 def hard_reasons(
-    gray: np.ndarray,
-    depth: np.ndarray,
+    gray: GrayFrame,
+    depth: DepthFrame,
     intr: Intrinsics,
     learned: Detector,
     classical: Detector,
-    speckle: bool = False,
 ) -> list[str]:
-    """Why this frame is a hard case (an empty list: it is not)."""
-    result = locate_frame(gray, depth, intr, PipelineConfig(detector=learned), speckle=speckle)
+    """Why this frame is a hard case (an empty list: it is not).
+
+    The learned detector's proposals come from the pipeline's own run, so it runs once.
+    """
+    result = locate_pair(gray, depth, intr, PipelineConfig(detector=learned))
     reasons = [f"rejected: {r.reason}" for r in result.rejected]
-    a, b = proposals(learned, gray), proposals(classical, gray)
+    a, b = list(result.proposals), proposals(classical, gray.image)
     only_a, only_b = _unmatched(a, b), _unmatched(b, a)
     if only_a or only_b:
         reasons.append(

@@ -1,9 +1,11 @@
 """The pipeline for one gray/depth pair: enhance, detect, mask, then per ROI refine or baseline.
 
-``locate_frame`` is a pure function of its inputs (the timer only measures, it never changes a
-result), so the same frame always gives the same output bits. Given an executor it runs the
-enhanced-image branch beside the original one and the rings side by side; results are gathered
-in a fixed order, so threads change the timings only.
+``locate_pair`` is the one entry point for a frame pair: it takes everything it needs (the mode, and
+so whether the gray image carries speckle) from the frames themselves, so no caller re-derives it.
+``locate_frame`` is the array-level function under it. Both are pure functions of their inputs
+(the timer only measures, it never changes a result), so the same frame always gives the same
+output bits. Given an executor it runs the enhanced-image branch beside the original one and the
+rings side by side; results are gathered in a fixed order, so threads change the timings only.
 """
 
 from __future__ import annotations
@@ -16,8 +18,9 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from ringlocd.errors import BadFrame
-from ringlocd.frames import Intrinsics
+from ringlocd.errors import BadFrame, ConfigError
+from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
+from ringlocd.modes import get_mode
 from ringlocd.pipeline.detect import (
     DETECT_SCALE,
     Detector,
@@ -181,7 +184,7 @@ def locate_frame(
     rejected: list[Rejection] = []
     blobs = []
     for det in detections:
-        blob = analyse_blob(gray, det)
+        blob = analyse_blob(gray, det, speckle)
         if blob is None:
             rejected.append(Rejection("blob analysis found no ring contour", det.box))
         elif touches_border(blob.roi, gray.shape) and cfg.method == "refined":
@@ -205,4 +208,32 @@ def locate_frame(
     laps.last = clock()
     poses, dupes = _dedupe(poses, cfg.limits.duplicate_mm)
     laps("gate")
-    return FrameResult(tuple(poses), tuple(rejected + dupes), laps.ms())
+    return FrameResult(tuple(poses), tuple(rejected + dupes), laps.ms(), tuple(detections))
+
+
+def locate_pair(
+    gray: GrayFrame,
+    depth: DepthFrame,
+    intr: Intrinsics,
+    config: PipelineConfig | None = None,
+    *,
+    clock: Callable[[], float] = time.perf_counter,
+    executor: Executor | None = None,
+) -> FrameResult:
+    """Locate every ring in one gray/depth pair, reading the mode from the frames themselves.
+
+    A replayed take delivers what was recorded whatever mode was asked for, so the frame's own
+    mode (not the one requested) says whether the gray image carries the projector's speckle.
+    Raises BadFrame when the two frames disagree on their mode or the mode is unknown.
+    """
+    if gray.mode != depth.mode:
+        raise BadFrame(
+            f"gray frame {gray.seq} is {gray.mode!r} but depth frame {depth.seq} is {depth.mode!r}"
+        )
+    try:
+        speckle = get_mode(gray.mode).oneshot
+    except ConfigError as exc:
+        raise BadFrame(f"frame {gray.seq}: {exc}") from None
+    return locate_frame(
+        gray.image, depth.depth, intr, config, speckle=speckle, clock=clock, executor=executor
+    )

@@ -78,13 +78,26 @@ def touches_border(box: Box, shape: tuple[int, int], margin: int = 2) -> bool:
     return x <= margin or y <= margin or x + w >= shape[1] - margin or y + h >= shape[0] - margin
 
 
-def analyse_blob(gray: np.ndarray, det: Detection) -> Blob | None:
-    """Equalise, blur and binarise the ROI; return the blob nearest its centre, or None."""
+# Binarisation levels, as fractions of the way from what the ROI's centre shows to the ring's
+# white, tried in turn until one gives a contour with a hole. Blur, a hot spot, a dim exposure or
+# a steep tilt move the best level; no single one holds for every image.
+LEVELS = (0.5, 0.35, 0.65, 0.25, 0.75)
+
+
+def analyse_blob(gray: np.ndarray, det: Detection, speckle: bool = False) -> Blob | None:
+    """Equalise, blur and binarise the ROI; return the blob nearest its centre, or None.
+
+    ``speckle``: the gray image carries the projector's dots (oneshot), which a median filter
+    removes first, as the edge stage does.
+    """
     roi = grow_box(det.box, gray.shape)
     x, y, w, h = roi
     if w < 8 or h < 8:
         return None
-    patch = cv2.GaussianBlur(cv2.equalizeHist(gray[y : y + h, x : x + w]), (5, 5), 0)
+    window = gray[y : y + h, x : x + w]
+    if speckle:
+        window = cv2.medianBlur(window, 5)
+    patch = cv2.GaussianBlur(cv2.equalizeHist(window), (5, 5), 0)
     # Binarise between the white ring and what its centre shows (the skin through the hole, or
     # an electrode's snap): a global Otsu split would often fall between the black surround and
     # the skin instead, merging ring and skin into one blob without a hole.
@@ -96,7 +109,19 @@ def analyse_blob(gray: np.ndarray, det: Detection) -> Blob | None:
     white = float(np.percentile(inner, 90))
     if white - centre_level < 20:
         return None
-    _, binary = cv2.threshold(patch, (white + centre_level) / 2, 255, cv2.THRESH_BINARY)
+    first: Blob | None = None
+    for frac in LEVELS:
+        blob = _blob_at(patch, roi, det, centre_level + frac * (white - centre_level))
+        if blob is not None and blob.hole is not None:
+            return blob
+        first = first or blob
+    return first
+
+
+def _blob_at(patch: np.ndarray, roi: Box, det: Detection, level: float) -> Blob | None:
+    """The blob nearest the detection's centre in ``patch`` binarised at ``level``."""
+    x, y = roi[0], roi[1]
+    _, binary = cv2.threshold(patch, level, 255, cv2.THRESH_BINARY)
     contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
     if hierarchy is None:
         return None

@@ -40,6 +40,7 @@ from ringlocd.pipeline.gate import GateLimits, check_height, check_radii, check_
 from ringlocd.pipeline.mask import Blob, Ellipse
 from ringlocd.pipeline.register import pose_matrix, register
 from ringlocd.pipeline.types import Quality, Rejection, RingPose
+from ringlocd.pipeline.uncertainty import entry_covariance, plane_covariance, r95
 
 WALL_TOLERANCE_MM = 0.05  # edge points whose outline a wall moves more than this are left out
 EDGE_MARGIN_PX = 2.0  # depth pixels this close to an edge are mixed; keep them out of the fits
@@ -70,23 +71,26 @@ def _outside(e: Ellipse, u: np.ndarray, v: np.ndarray, margin_px: float) -> np.n
 
 @dataclass(frozen=True)
 class _Edges:
-    """Sub-pixel edge pixels of the rim and the hole (full-image coordinates, (N, 2))."""
+    """Sub-pixel edge pixels of the rim and the hole (full-image coordinates, (N, 2)), and the
+    blur sigma (px) the rim's profiles show."""
 
     rim: np.ndarray
     hole: np.ndarray
+    blur_px: float
 
 
 def _find_edges(gray: np.ndarray, blob: Blob, speckle: bool) -> _Edges:
     assert blob.hole is not None
     patch = edges.prepare(gray, blob.roi, speckle)
     origin = (blob.roi[0], blob.roi[1])
-    half_o = max(3.0, 0.2 * min(blob.outer.a, blob.outer.b))
+    # Wide enough that a 2.5 px PSF's gradient fits whole (+-1.8 sigma), for the blur estimate.
+    half_o = max(6.0, 0.3 * min(blob.outer.a, blob.outer.b))
     half_h = max(1.5, min(3.0, 0.4 * min(blob.hole.a, blob.hole.b)))
-    rim, _ = edges.edge_points(patch, origin, blob.outer, -1, half_o)
-    hole, _ = edges.edge_points(patch, origin, blob.hole, +1, half_h)
+    rim, _, blur = edges.edge_points(patch, origin, blob.outer, -1, half_o)
+    hole, _, _ = edges.edge_points(patch, origin, blob.hole, +1, half_h)
     if min(len(rim), len(hole)) < 12:
         raise _Reject(f"too few gray edge points (rim {len(rim)}, hole {len(hole)})")
-    return _Edges(rim, hole)
+    return _Edges(rim, hole, float(np.nanmedian(blur)) if np.isfinite(blur).any() else 1.0)
 
 
 def _hidden_wall(
@@ -182,8 +186,8 @@ def _first_plane(
 
 def _reselect(
     pts: np.ndarray, plane: Plane, centre: np.ndarray, limits: GateLimits
-) -> tuple[Plane, np.ndarray, int]:
-    """Refit the plane on the top-face band around ``centre``; return it, the floor, top count."""
+) -> tuple[Plane, np.ndarray, np.ndarray]:
+    """Refit the plane on the top-face band around ``centre``; return it, the floor, the top."""
     h = plane.signed_distance(pts)
     radial = _radial(pts, plane, centre)
     top = (radial > TOP_BAND_MM[0]) & (radial < TOP_BAND_MM[1]) & (np.abs(h) < 1.5)
@@ -192,7 +196,7 @@ def _reselect(
             f"too few depth points on the top face ({int(top.sum())} < {limits.min_top_points})"
         )
     floor = (radial < FLOOR_RADIUS_MM) & (np.abs(h) < 2 * RING.height_mm + 2.0)
-    return fit_plane(pts[top]), pts[floor], int(top.sum())
+    return fit_plane(pts[top]), pts[floor], top
 
 
 def refine_ring(
@@ -232,7 +236,8 @@ def _refine(
     first = _first_plane(blob, pts, u, v, hint, limits)
     found = _find_edges(gray, blob, speckle)
     centre, _ = _circles_on(first, found, hint, intr, limits)
-    plane, floor, top_points = _reselect(pts, first, centre, limits)
+    plane, floor, top_mask = _reselect(pts, first, centre, limits)
+    top_points = int(top_mask.sum())
     if plane.rms_mm > limits.max_plane_rms_mm:
         raise _Reject(
             f"top face not flat: plane rms {plane.rms_mm:.2f} mm > {limits.max_plane_rms_mm:.2f}"
@@ -252,6 +257,8 @@ def _refine(
     top = ray * float((normal @ top_icp) / (normal @ ray))
     entry = top - RING.height_mm * normal
     lap("register")
+    cov = _entry_cov(pts, u, v, top_mask, plane, circles, top, normal, intr)
+    radii = _unblurred_radii(circles, found.blur_px, float(top[2]), intr)
     quality = Quality(
         method="refined",
         points=reg.points,
@@ -260,8 +267,10 @@ def _refine(
         height_from=height_from,
         fit_rms_mm=plane.rms_mm,
         edge_rms_mm=circles.rms_mm,
-        outer_radius_mm=circles.radii[0],
-        hole_radius_mm=circles.radii[1],
+        outer_radius_mm=radii[0],
+        hole_radius_mm=radii[1],
+        blur_px=found.blur_px,
+        r95_mm=r95(cov),
         height_mm=height,
         icp_fitness=reg.fitness,
         icp_rmse_mm=reg.rmse_mm,
@@ -269,23 +278,80 @@ def _refine(
         icp_shift_mm=float(abs(normal @ (top_icp - top_fit))),
         icp_slide_mm=float(np.linalg.norm(top_icp - top_fit)),
     )
-    reason = _gate(quality, normal, top, intr, limits)
+    radius_sd = float(np.sqrt(max(circles.cov[2, 2], circles.cov[3, 3])))
+    reason = _gate(quality, normal, top, radius_sd, intr, limits)
     lap("gate")
     if reason is not None:
         raise _Reject(reason)
-    return RingPose(_vec(entry), _vec(normal), _vec(top), _rounded(asdict(quality)), blob.roi)
+    cov_mm2 = tuple(tuple(round(float(c), 6) for c in row) for row in cov)
+    return RingPose(
+        _vec(entry),
+        _vec(normal),
+        _vec(top),
+        _rounded(asdict(quality)),
+        blob.roi,
+        cov_mm2=cov_mm2,  # type: ignore[arg-type]
+        r95_mm=round(quality.r95_mm, 4),
+    )
+
+
+def _entry_cov(
+    pts: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    top_mask: np.ndarray,
+    plane: Plane,
+    circles: Circles,
+    top: np.ndarray,
+    normal: np.ndarray,
+    intr: Intrinsics,
+) -> np.ndarray:
+    """The entry point's covariance from this ROI's own residuals (uncertainty.py)."""
+    e1, e2 = plane_basis(plane.normal)  # the basis the circles were fitted in
+    res = plane.signed_distance(pts[top_mask])
+    inl = np.abs(res) < 3.0 * max(plane.rms_mm, 0.3)  # the plane fit's Tukey weights drop the rest
+    offset_var, tilt_cov = plane_covariance(
+        pts[top_mask][inl], u[top_mask][inl], v[top_mask][inl], res[inl], e1, e2
+    )
+    return entry_covariance(
+        top,
+        normal,
+        e1,
+        e2,
+        circles.cov[:2, :2],
+        offset_var,
+        tilt_cov,
+        intr.fx,
+        intr.registration_px,
+    )
+
+
+def _unblurred_radii(
+    circles: Circles, blur_px: float, z_mm: float, intr: Intrinsics
+) -> tuple[float, float]:
+    """The rim and hole radii (mm) with the blur's inward pull on the edges undone."""
+    px_per_mm = intr.fx / z_mm
+    seen = (circles.radii[0] * px_per_mm, circles.radii[1] * px_per_mm)
+    (rim, hole), _ = edges.unblur_radii(seen, blur_px)
+    return rim / px_per_mm, hole / px_per_mm
 
 
 def _gate(
-    q: Quality, normal: np.ndarray, top: np.ndarray, intr: Intrinsics, limits: GateLimits
+    q: Quality,
+    normal: np.ndarray,
+    top: np.ndarray,
+    radius_sd_mm: float,
+    intr: Intrinsics,
+    limits: GateLimits,
 ) -> str | None:
-    edge_px = q.edge_rms_mm * intr.fx / float(top[2])  # the edges' precision is a pixel matter
-    if edge_px > limits.max_edge_rms_px:
+    if q.r95_mm > limits.max_r95_mm:
         return (
-            f"edges off the circles: rms {edge_px:.2f} px > {limits.max_edge_rms_px:.2f} "
-            f"({q.edge_rms_mm:.3f} mm)"
+            f"uncertain: r95 {q.r95_mm:.2f} mm > {limits.max_r95_mm:.2f} "
+            f"(edges rms {q.edge_rms_mm:.3f} mm, top rms {q.fit_rms_mm:.2f} mm)"
         )
-    reason = check_radii(q.outer_radius_mm, q.hole_radius_mm, limits)
+    reason = check_radii(
+        q.outer_radius_mm, q.hole_radius_mm, radius_sd_mm, float(top[2]) / intr.fx, limits
+    )
     if reason:
         return reason
     tilt = float(np.degrees(np.arccos(np.clip(-normal @ top / np.linalg.norm(top), -1, 1))))

@@ -34,8 +34,10 @@ class Quality:
     height_from: str  # "hole" (skin seen through it) or "skin" (around the ring, steep tilts)
     fit_rms_mm: float  # top-face plane fit
     edge_rms_mm: float  # edge points about the fitted circles, in the top plane
-    outer_radius_mm: float
+    outer_radius_mm: float  # blur-corrected (edges.unblur_radii)
     hole_radius_mm: float
+    blur_px: float  # the blur sigma the rim's gray profiles show (optics and pre-blur)
+    r95_mm: float  # radius holding the true entry point with 95 % probability
     height_mm: float  # top face above the skin seen through the hole
     icp_fitness: float
     icp_rmse_mm: float
@@ -52,6 +54,10 @@ class RingPose:
     top_centre_mm: Vec3 | None
     quality: dict[str, Any]
     roi: Box
+    # The entry point's covariance (mm^2, camera frame) and the radius that holds the true point
+    # with 95 % probability; None where the method states none (the traditional baseline).
+    cov_mm2: tuple[Vec3, Vec3, Vec3] | None = None
+    r95_mm: float | None = None
 
 
 @dataclass(frozen=True)
@@ -69,7 +75,11 @@ class FrameResult:
     markers: tuple[RingPose, ...]
     rejected: tuple[Rejection, ...]
     latency_ms: dict[str, float] = field(default_factory=dict)
+    # The fused proposals the detector made (full resolution), for hard-case mining and previews.
+    proposals: tuple[Detection, ...] = ()
 
     def as_dict(self) -> dict[str, Any]:
-        """A JSON-serialisable dict (tuples become lists)."""
-        return asdict(self)
+        """A JSON-serialisable dict (tuples become lists); the proposals are left out."""
+        out = asdict(self)
+        out.pop("proposals")
+        return out

@@ -1,0 +1,271 @@
+"""The simulator's variation layer: imaging as a space, not a point (issue 11).
+
+Our renderer's nominal image is one point in the space of plausible images; a real OAK-D Pro, or
+another renderer, lands somewhere else in it. Each axis below is a ``sim://`` parameter (defaults:
+the nominal image, so old URLs and takes keep their meaning) and is drawn at random by
+:func:`draw` for benches and training. :data:`AXES` lists, per axis, the levels from nominal to the
+end of its range that ``ringlocd bench robustness`` sweeps.
+
+The effects are applied where the physics puts them:
+
+- geometry (scene.py): the rounded edges of the ceramic (``fillet_mm``), the surround's width and
+  reflectance;
+- radiance (render.py, before the optics): skin texture, the glazed highlight, the flood's hot spot
+  and vignetting;
+- optics: the PSF (``psf_px`` at the ring's distance, Gaussian or defocus disc, ``focus_mm``);
+- sensor: exposure, response gamma, noise gain;
+- depth: noise gain, stereo edge fattening, clustered dropouts, misregistration to the gray grid,
+  and motion of the body between the gray and the depth step (camera.py).
+
+Everything here is a pure function of its inputs and the generator it is handed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import cv2
+import numpy as np
+
+from ringlocd.geometry import SURROUND_OUTER_RADIUS_MM
+
+
+@dataclass(frozen=True)
+class ImagingParams:
+    """URL parameters of the variation layer. Every default is the nominal renderer."""
+
+    # Optics. psf_px = 0 keeps the nominal depth-dependent blur (sharpest at 400 mm); otherwise it
+    # is the PSF sigma at the scene's distance, growing with defocus from focus_mm.
+    psf_px: float = field(default=0.0, metadata={"range": (0.0, 4.0)})
+    psf: str = field(default="gauss", metadata={"choices": ("gauss", "disc")})
+    focus_mm: float = field(default=400.0, metadata={"range": (250.0, 800.0)})
+    # Illumination: the flood's hot spot (peak gain above 1 at its centre) and vignetting (the
+    # fraction lost at the image corners).
+    hotspot: float = field(default=0.0, metadata={"range": (0.0, 1.5)})
+    vignette: float = field(default=0.0, metadata={"range": (0.0, 0.6)})
+    # Sensor: exposure gain (0.25: a ring at about 40 DN; 2: clipped ceramic), response gamma,
+    # and a gain on shot and read noise.
+    exposure: float = field(default=1.0, metadata={"range": (0.1, 4.0)})
+    gamma: float = field(default=1.0, metadata={"range": (0.5, 2.0)})
+    noise: float = field(default=1.0, metadata={"range": (0.0, 5.0)})
+    # Ring and skin.
+    specular: float = field(default=0.0, metadata={"range": (0.0, 2.0)})
+    fillet_mm: float = field(default=0.0, metadata={"range": (0.0, 0.8)})
+    surround_mm: float = field(default=SURROUND_OUTER_RADIUS_MM, metadata={"range": (13.0, 30.0)})
+    surround_albedo: float = field(default=0.04, metadata={"range": (0.01, 0.4)})
+    texture: float = field(default=0.0, metadata={"range": (0.0, 1.0)})
+    # Depth.
+    depth_noise: float = field(default=1.0, metadata={"range": (0.0, 5.0)})
+    fatten_px: int = field(default=0, metadata={"range": (0, 4)})
+    clusters: float = field(default=0.0, metadata={"range": (0.0, 1.0)})
+    misalign_px: float = field(default=0.0, metadata={"range": (0.0, 2.0)})
+    motion_mm: float = field(default=0.0, metadata={"range": (-5.0, 5.0)})
+
+
+# The bench's sweep: per axis, levels from nominal to the end of the issue's range.
+AXES: dict[str, tuple[Any, ...]] = {
+    "psf_px": (0.5, 1.2, 1.8, 2.5),
+    "psf": ("gauss", "disc"),
+    "hotspot": (0.0, 0.5, 1.0),
+    "vignette": (0.0, 0.25, 0.5),
+    "exposure": (1.0, 0.5, 0.25, 2.0),
+    "gamma": (0.7, 1.0, 1.4),
+    "noise": (0.5, 1.0, 2.0, 3.0),
+    "specular": (0.0, 0.5, 1.0),
+    "fillet_mm": (0.0, 0.3, 0.5),
+    "surround_albedo": (0.04, 0.15, 0.3),
+    "surround_mm": (14.0, 18.0, 26.0),
+    "texture": (0.0, 0.5, 1.0),
+    "depth_noise": (0.5, 1.0, 2.0, 3.0),
+    "fatten_px": (0, 1, 2, 3),
+    "clusters": (0.0, 0.5, 1.0),
+    "misalign_px": (0.0, 0.5, 1.0),
+    "motion_mm": (0.0, 1.0, 2.0),
+}
+
+
+def draw(rng: np.random.Generator) -> dict[str, Any]:
+    """One random point of the whole space, as URL parameter values (the bench's "mixed" row)."""
+    return {
+        "psf_px": round(float(rng.uniform(0.5, 2.5)), 3),
+        "psf": "disc" if rng.random() < 0.3 else "gauss",
+        "focus_mm": round(float(rng.uniform(300.0, 700.0)), 1),
+        "hotspot": round(float(rng.uniform(0.0, 1.0)), 3),
+        "vignette": round(float(rng.uniform(0.0, 0.5)), 3),
+        "exposure": round(float(np.exp(rng.uniform(np.log(0.25), np.log(2.0)))), 3),
+        "gamma": round(float(rng.uniform(0.7, 1.4)), 3),
+        "noise": round(float(np.exp(rng.uniform(np.log(0.5), np.log(3.0)))), 3),
+        "specular": round(float(rng.uniform(0.0, 1.0)), 3),
+        "fillet_mm": round(float(rng.uniform(0.0, 0.5)), 3),
+        "surround_mm": round(float(rng.uniform(14.0, 26.0)), 1),
+        "surround_albedo": round(float(rng.uniform(0.02, 0.3)), 3),
+        "texture": round(float(rng.uniform(0.0, 1.0)), 3),
+        "depth_noise": round(float(np.exp(rng.uniform(np.log(0.5), np.log(3.0)))), 3),
+        "fatten_px": int(rng.integers(0, 4)),
+        "clusters": round(float(rng.uniform(0.0, 1.0)), 3),
+        "misalign_px": round(float(rng.uniform(0.0, 1.0)), 3),
+        "motion_mm": round(float(rng.uniform(-2.0, 2.0)), 3),
+    }
+
+
+def imaging_of(params: object) -> ImagingParams:
+    """The ImagingParams part of a SimParams (which inherits these fields)."""
+    return ImagingParams(**{f.name: getattr(params, f.name) for f in fields(ImagingParams)})
+
+
+# --- optics ------------------------------------------------------------------------------------
+def psf_kernel(sigma_px: float, shape: str) -> np.ndarray:
+    """A normalised PSF of standard deviation ``sigma_px`` per axis: Gaussian or defocus disc.
+
+    A uniform disc of radius R has a per-axis standard deviation R/2, so the disc that matches a
+    Gaussian's sigma has R = 2 sigma (its edge is then wider than the Gaussian's, which is the
+    point: a defocused lens spreads light evenly, not into a bell).
+    """
+    if shape == "disc":
+        r = max(2.0 * sigma_px, 0.5)
+        n = int(np.ceil(r)) + 1
+        ax = np.arange(-n, n + 1, dtype=np.float64)
+        # 4x4 supersampled coverage so small discs are round, not a plus sign.
+        sub = (np.arange(4) + 0.5) / 4 - 0.5
+        xx = ax[None, :, None, None] + sub[None, None, None, :]
+        yy = ax[:, None, None, None] + sub[None, None, :, None]
+        k = ((xx**2 + yy**2) <= r * r).mean(axis=(2, 3))
+    else:
+        n = int(np.ceil(4 * max(sigma_px, 0.3)))
+        g = cv2.getGaussianKernel(2 * n + 1, max(sigma_px, 0.3)).astype(np.float64)
+        k = g @ g.T
+    return np.asarray(k / k.sum(), dtype=np.float32)
+
+
+def psf_sigma(z_mm: np.ndarray, p: ImagingParams, distance_mm: float) -> np.ndarray:
+    """Per-pixel PSF sigma with ``psf_px`` at ``distance_mm``, growing with defocus elsewhere."""
+    from ringlocd.drivers.sim.render import DEFOCUS_PX_MM  # one place for the lens constant
+
+    def defocus(z: np.ndarray | float) -> np.ndarray:
+        return np.asarray(DEFOCUS_PX_MM * np.abs(1.0 / np.maximum(z, 1.0) - 1.0 / p.focus_mm))
+
+    base2 = max(p.psf_px**2 - float(defocus(distance_mm)) ** 2, 0.3**2)
+    return np.asarray(np.sqrt(base2 + defocus(z_mm) ** 2))
+
+
+# --- illumination -------------------------------------------------------------------------------
+def illumination_gain(shape: tuple[int, int], p: ImagingParams) -> np.ndarray:
+    """Flood gain per pixel: a hot spot off the image centre and vignetting toward the corners."""
+    h, w = shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    hu, hv = (w - 1) / 2, (h - 1) / 2
+    r2 = ((u - hu) ** 2 + (v - hv) ** 2) / (hu**2 + hv**2)  # 1 at the corners
+    gain = 1.0 - p.vignette * r2
+    if p.hotspot > 0:  # an LED's lobe, centred a little up and left of the optical axis
+        d2 = ((u - 0.42 * w) ** 2 + (v - 0.4 * h) ** 2) / (0.22 * w) ** 2
+        gain = gain * (1.0 + p.hotspot * np.exp(-0.5 * d2))
+    return gain
+
+
+def specular(cos_i: np.ndarray, strength: float) -> np.ndarray:
+    """The glazed ceramic's highlight, relative to the flood's diffuse term (flood at the camera,
+    so the mirror direction is where the surface faces the camera: a Phong lobe in cos i)."""
+    return np.asarray(strength * np.power(np.clip(cos_i, 0.0, 1.0), 60.0))
+
+
+def skin_texture(points: np.ndarray, strength: float, seed: int) -> np.ndarray:
+    """Albedo factor of the skin at 3D points (mm): mottling, freckles, hairs, a tape edge, folds.
+
+    A function of the point on the body, not of the pixel, so it moves with the body and the same
+    spot looks the same from frame to frame.
+    """
+    if strength <= 0:
+        return np.ones(points.shape[:-1])
+    rng = np.random.default_rng([seed, 11])
+    p = points.reshape(-1, 3)
+    f = np.ones(len(p))
+    # Mottling: a few random plane waves of 6-30 mm wavelength.
+    for _ in range(6):
+        k = rng.normal(size=3)
+        k *= 2 * np.pi / rng.uniform(6.0, 30.0) / np.linalg.norm(k)
+        f *= 1.0 + 0.05 * strength * np.sin(p @ k + rng.uniform(0, 2 * np.pi))
+    # Freckles: in a 5 mm lattice, some cells hold a dark spot of 0.5-1.5 mm radius.
+    cell = 5.0
+    idx = np.floor(p / cell).astype(np.int64)
+    h = (idx[:, 0] * 73856093) ^ (idx[:, 1] * 19349663) ^ (idx[:, 2] * 83492791) ^ seed
+    u1 = (h % 1000) / 1000.0
+    u2 = ((h // 1000) % 1000) / 1000.0
+    spot = u1 < 0.12 * strength
+    centre = (idx + 0.5) * cell
+    radius = 0.5 + u2
+    f[spot & (np.linalg.norm(p - centre, axis=1) < radius)] *= 0.55
+    # Hairs (0.15 mm dark lines), folds (1 mm shaded lines) and a tape edge (brighter half-plane).
+    centre0 = np.median(p[np.isfinite(p).all(axis=1)], axis=0) if len(p) else np.zeros(3)
+    for count, width, factor in ((int(40 * strength), 0.15, 0.5), (int(4 * strength), 1.0, 0.75)):
+        for _ in range(count):
+            a = centre0 + rng.uniform(-150, 150, size=3) * [1, 1, 0.2]
+            d = rng.normal(size=3)
+            d /= np.linalg.norm(d)
+            rel = p - a
+            dist = np.linalg.norm(rel - np.outer(rel @ d, d), axis=1)
+            along = np.abs(rel @ d)
+            f[(dist < width / 2) & (along < rng.uniform(10, 60))] *= factor
+    if strength >= 0.5:
+        n = rng.normal(size=3)
+        n /= np.linalg.norm(n)
+        f[(p - centre0) @ n > rng.uniform(-30, 30)] *= 1.0 + 0.25 * strength
+    return np.asarray(f.reshape(points.shape[:-1]))
+
+
+# --- sensor -------------------------------------------------------------------------------------
+def response(dn: np.ndarray, gamma: float) -> np.ndarray:
+    """The sensor and ISP's tone curve on 0..255 values: gamma < 1 lifts the darks."""
+    if gamma == 1.0:
+        return dn
+    return np.asarray(255.0 * np.power(np.clip(dn, 0.0, 255.0) / 255.0, gamma))
+
+
+# --- depth --------------------------------------------------------------------------------------
+def fatten(z: np.ndarray, valid: np.ndarray, px: int, jump_mm: float) -> tuple[np.ndarray, ...]:
+    """Stereo edge fattening: near surfaces spread ``px`` pixels over the far side of an edge.
+
+    Block matching assigns a window that straddles an edge the disparity of its stronger, nearer
+    texture, so foreground depth bleeds outward by about half the matching window.
+    """
+    if px <= 0:
+        return z, valid
+    near = np.where(valid, z, 1e6).astype(np.float32)
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
+    eroded = cv2.erode(near, k).astype(np.float64)
+    take = valid & (z - eroded > jump_mm) & (eroded < 1e5)
+    return np.where(take, eroded, z), valid
+
+
+def cluster_mask(shape: tuple[int, int], density: float, rng: np.random.Generator) -> np.ndarray:
+    """True where clustered dropouts remove depth: blobs of 2-12 px, ``density`` up to ~3 %."""
+    if density <= 0:
+        return np.zeros(shape, dtype=bool)
+    h, w = shape
+    n = int(density * h * w / 400)
+    out = np.zeros(shape, np.uint8)
+    for x, y, r in zip(
+        rng.integers(0, w, n), rng.integers(0, h, n), rng.uniform(1.0, 6.0, n), strict=True
+    ):
+        cv2.circle(out, (int(x), int(y)), round(float(r)), 1, thickness=-1)
+    return out > 0
+
+
+def misalign(
+    z: np.ndarray, valid: np.ndarray, px: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """The depth map resampled ``px`` pixels off the gray grid, in a random direction.
+
+    Linear interpolation mixes depth across edges, as a real registration does.
+    """
+    if px <= 0:
+        return z, valid
+    a = rng.uniform(0, 2 * np.pi)
+    dx, dy = px * np.cos(a), px * np.sin(a)
+    h, w = z.shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    zf = np.where(valid, z, 0.0).astype(np.float32)
+    mx, my = u + np.float32(dx), v + np.float32(dy)
+    zs = cv2.remap(zf, mx, my, cv2.INTER_LINEAR, borderValue=0.0)
+    vs = cv2.remap(valid.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderValue=0.0)
+    return zs.astype(np.float64), vs > 0.999

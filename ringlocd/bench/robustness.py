@@ -1,0 +1,269 @@
+"""``ringlocd bench robustness``: the pipeline across the space of plausible images (issue 11).
+
+One cell per level of every variation axis (drivers/sim/variation.py, ``AXES``), one per quality
+mode family, a nominal cell and a "mixed" cell with every axis drawn at random per scene. Every
+cell holds ``scenes`` static scenes at random distance (300-600 mm) and tilt (0-45 deg), with three
+rings and a look-alike (sticker or electrode), each captured ``frames`` times. Per cell: recall,
+false poses, entry error p95, MDM (the paper's mean deviation from the mean, split at 450 mm),
+and the coverage of the stated ``r95_mm`` (the share of true errors inside it).
+"""
+
+from __future__ import annotations
+
+import json
+import zlib
+from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlencode
+
+import numpy as np
+
+from ringlocd.bench.matching import match, repeatability
+from ringlocd.clock import VirtualClock
+from ringlocd.drivers import camera_for_url
+from ringlocd.drivers.sim.variation import AXES, draw
+from ringlocd.pipeline import locate_pair
+from ringlocd.progress import Progress
+
+NEAR_MM = 450.0  # the MDM target changes here
+TARGETS = {
+    "recall": 0.99,
+    "false_positives": 0,
+    "err_p95_mm": 0.5,
+    "mdm_near_mm": 0.07,
+    "mdm_far_mm": 0.12,
+    "coverage": (0.90, 0.99),
+}
+MODES = ("static_balance", "dynamic_fast", "oneshot")
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One row of the matrix: an axis at one level (or a mode, nominal, or mixed)."""
+
+    axis: str
+    level: Any
+
+    @property
+    def name(self) -> str:
+        return f"{self.axis}={self.level}"
+
+
+def cells() -> list[Cell]:
+    """Nominal, every axis level, the mode families, and mixed."""
+    out = [Cell("nominal", "-")]
+    out += [Cell(axis, level) for axis, levels in AXES.items() for level in levels]
+    out += [Cell("mode", m) for m in MODES]
+    out.append(Cell("mixed", "random"))
+    return out
+
+
+def scene_url(cell: Cell, k: int) -> tuple[str, str, float]:
+    """The sim URL, mode and distance of scene ``k`` of ``cell`` (deterministic)."""
+    seed = zlib.crc32(f"{cell.name}/{k}".encode()) & 0x7FFFFFFF
+    rng = np.random.default_rng(seed)
+    distance = round(float(rng.uniform(300.0, 600.0)), 1)
+    params: dict[str, Any] = {
+        "seed": seed,
+        "rings": 3,
+        "distractors": 1,
+        "distance_mm": distance,
+        "tilt_deg": round(float(rng.uniform(0.0, 45.0)), 1),
+        "lux": round(float(rng.uniform(130.0, 750.0)), 0),
+        "surround": int(rng.random() < 0.7),
+        "clock": "virtual",
+    }
+    mode = "static_balance"
+    if cell.axis == "mixed":
+        params.update(draw(rng))
+        mode = str(rng.choice(MODES))
+    elif cell.axis == "mode":
+        mode = str(cell.level)
+    elif cell.axis != "nominal":
+        params[cell.axis] = cell.level
+    return "sim://?" + urlencode(params), mode, distance
+
+
+def run_scene(task: tuple[Cell, int, int]) -> dict[str, Any]:
+    """Capture one scene ``frames`` times and score every frame against its truth."""
+    cell, k, frames = task
+    url, mode, distance = scene_url(cell, k)
+    truth_n = detected = fps = 0
+    errors: list[float] = []
+    inside = 0
+    tracks: dict[int, list[tuple[float, float, float]]] = {}
+    reasons: dict[str, int] = {}
+    with camera_for_url(url, clock=VirtualClock()) as cam:
+        for _ in range(frames):
+            gray, depth = cam.acquire(mode)
+            assert depth.truth is not None
+            truth = depth.truth.markers
+            res = locate_pair(gray, depth, cam.intrinsics)
+            m = match(res.markers, truth)
+            truth_n += len(truth)
+            fps += len(m.false_positives)
+            for r in res.rejected:
+                key = r.reason.split(":")[0].split(" ")[0:3]
+                reasons[" ".join(key)] = reasons.get(" ".join(key), 0) + 1
+            for j, i in enumerate(m.of_truth):
+                if i is None:
+                    continue
+                pose = res.markers[i]
+                detected += 1
+                err = float(
+                    np.linalg.norm(np.subtract(pose.entry_point_mm, truth[j].entry_point_mm))
+                )
+                errors.append(err)
+                inside += int(pose.r95_mm is not None and err <= pose.r95_mm)
+                tracks.setdefault(j, []).append(pose.entry_point_mm)
+    mdms = [repeatability(np.array(t))[1] for t in tracks.values() if len(t) >= 2]
+    return {
+        "cell": cell.name,
+        "url": url,
+        "mode": mode,
+        "distance_mm": distance,
+        "truth": truth_n,
+        "detected": detected,
+        "false_positives": fps,
+        "errors_mm": errors,
+        "inside_r95": inside,
+        "mdm_mm": mdms,
+        "rejections": reasons,
+    }
+
+
+def _summary(scenes: list[dict[str, Any]]) -> dict[str, Any]:
+    truth = sum(s["truth"] for s in scenes)
+    det = sum(s["detected"] for s in scenes)
+    errs = [e for s in scenes for e in s["errors_mm"]]
+    near = [m for s in scenes if s["distance_mm"] <= NEAR_MM for m in s["mdm_mm"]]
+    far = [m for s in scenes if s["distance_mm"] > NEAR_MM for m in s["mdm_mm"]]
+    reasons: dict[str, int] = {}
+    for s in scenes:
+        for r, n in s["rejections"].items():
+            reasons[r] = reasons.get(r, 0) + n
+    out = {
+        "truth": truth,
+        "recall": det / truth if truth else None,
+        "false_positives": sum(s["false_positives"] for s in scenes),
+        "err_p95_mm": float(np.percentile(errs, 95)) if errs else None,
+        "mdm_near_mm": float(np.mean(near)) if near else None,
+        "mdm_far_mm": float(np.mean(far)) if far else None,
+        "coverage": sum(s["inside_r95"] for s in scenes) / det if det else None,
+        "rejections": dict(sorted(reasons.items(), key=lambda kv: -kv[1])),
+    }
+    out["pass"] = _passes(out)
+    return out
+
+
+def _passes(c: dict[str, Any]) -> dict[str, bool | None]:
+    def le(v: float | None, t: float) -> bool | None:
+        return None if v is None else v <= t
+
+    cov = c["coverage"]
+    lo, hi = TARGETS["coverage"]  # type: ignore[misc]
+    return {
+        "recall": None if c["recall"] is None else c["recall"] >= TARGETS["recall"],
+        "false_positives": c["false_positives"] == 0,
+        "err_p95_mm": le(c["err_p95_mm"], TARGETS["err_p95_mm"]),  # type: ignore[arg-type]
+        "mdm_near_mm": le(c["mdm_near_mm"], TARGETS["mdm_near_mm"]),  # type: ignore[arg-type]
+        "mdm_far_mm": le(c["mdm_far_mm"], TARGETS["mdm_far_mm"]),  # type: ignore[arg-type]
+        "coverage": None if cov is None else lo <= cov <= hi,
+    }
+
+
+def _tasks(selected: list[Cell], scenes: int, frames: int) -> Iterator[tuple[Cell, int, int]]:
+    for c in selected:
+        for k in range(scenes):
+            yield (c, k, frames)
+
+
+def run(
+    scenes: int = 3,
+    frames: int = 4,
+    out_dir: Path | None = None,
+    progress: bool = True,
+    only: str | None = None,
+    workers: int = 2,
+) -> dict[str, Any]:
+    """Run the matrix (or the cells whose name contains ``only``); write JSON and a heatmap."""
+    selected = [c for c in cells() if only is None or only in c.name]
+    tasks = list(_tasks(selected, scenes, frames))
+    bar = Progress(len(tasks), "bench robustness", enabled=progress)
+    results: dict[str, list[dict[str, Any]]] = {c.name: [] for c in selected}
+    if workers > 1:
+        with ProcessPoolExecutor(workers) as pool:
+            for r in pool.map(run_scene, tasks):
+                results[r["cell"]].append(r)
+                bar.update()
+    else:
+        for t in tasks:
+            r = run_scene(t)
+            results[r["cell"]].append(r)
+            bar.update()
+    matrix = {name: _summary(rs) for name, rs in results.items()}
+    report: dict[str, Any] = {
+        "bench": "robustness",
+        "scenes_per_cell": scenes,
+        "frames_per_scene": frames,
+        "targets": TARGETS,
+        "cells": matrix,
+        "short": [
+            n for n, c in matrix.items() if not all(v is not False for v in c["pass"].values())
+        ],
+    }
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "robustness.json").write_text(
+            json.dumps({**report, "scenes": results}, indent=1)
+        )
+        from ringlocd.bench.plots import robustness_heatmap
+
+        report["plots"] = robustness_heatmap(matrix, out_dir)
+    return report
+
+
+def _fmt(v: float | None, f: str) -> str:
+    return "-" if v is None else format(v, f)
+
+
+def text(report: dict[str, Any]) -> str:
+    """A readable matrix: a row per cell, a mark on every figure short of its target."""
+    head = (
+        f"{'cell':<24} {'rings':>5} {'recall':>7} {'FP':>3} {'p95 mm':>7} {'MDM<=450':>8} "
+        f"{'MDM>450':>8} {'cover':>6}  main rejection"
+    )
+    lines = [
+        f"bench robustness: {report['scenes_per_cell']} scenes x {report['frames_per_scene']} "
+        "frames per cell, 300-600 mm, 0-45 deg, 3 rings + 1 look-alike each",
+        head,
+    ]
+    for name, c in report["cells"].items():
+        p = c["pass"]
+
+        def mark(k: str, p: dict[str, bool | None] = p) -> str:
+            return "!" if p[k] is False else " "
+
+        top = next(iter(c["rejections"].items()), None)
+        lines.append(
+            f"{name:<24} {c['truth']:>5} {_fmt(c['recall'], '.3f'):>6}{mark('recall')} "
+            f"{c['false_positives']:>2}{mark('false_positives')} "
+            f"{_fmt(c['err_p95_mm'], '.3f'):>6}{mark('err_p95_mm')} "
+            f"{_fmt(c['mdm_near_mm'], '.3f'):>7}{mark('mdm_near_mm')} "
+            f"{_fmt(c['mdm_far_mm'], '.3f'):>7}{mark('mdm_far_mm')} "
+            f"{_fmt(c['coverage'], '.3f'):>5}{mark('coverage')}  "
+            f"{'' if top is None else f'{top[0]} ({top[1]})'}"
+        )
+    t = report["targets"]
+    lines.append(
+        f"targets: recall >= {t['recall']}, FP 0, p95 <= {t['err_p95_mm']} mm, MDM <= "
+        f"{t['mdm_near_mm']} / {t['mdm_far_mm']} mm, coverage {t['coverage'][0]}-"
+        f"{t['coverage'][1]}; ! = short. {len(report['short'])} of {len(report['cells'])} "
+        "cells short."
+    )
+    for f in report.get("plots", []):
+        lines.append(f"wrote {f}")
+    return "\n".join(lines)

@@ -1,0 +1,120 @@
+"""Each pose's own uncertainty: the entry point's 3x3 covariance (mm^2) and its 95 % radius.
+
+The entry point is built from three measured things, and its covariance adds their parts:
+
+1. **The lateral centre**, from the gray edges fitted with concentric circles on the top plane
+   (fit.py gives its 2x2 covariance from the edge residuals, inflated for their correlation along
+   the contour).
+2. **The top plane**, from the depth on the top face: its offset moves the centre along the line
+   of sight, and its tilt moves the entry point, 3 mm below the top, sideways. Both follow from the
+   plane residuals, inflated for the correlation of neighbouring depth pixels, which is measured on
+   the same residuals (stereo matching windows and 400P binning spread one error over several
+   pixels).
+3. **What the residuals cannot show**: the registration of depth to gray (a lateral depth error
+   of ``Intrinsics.registration_px``, a calibration fact of the camera, moves a tilted plane along
+   the line of sight), and the ceramic's height tolerance along the axis.
+
+``r95`` is the radius of the sphere around the estimate that holds the true point with 95 %
+probability under that Gaussian, computed from the covariance's eigenvalues on a fixed set of
+normal samples, so it is deterministic.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+
+from ringlocd.geometry import RING
+
+# Height tolerance of the ceramic ring (sigma, mm): +-0.05 mm machined, uniform.
+HEIGHT_SIGMA_MM = 0.05 / np.sqrt(3.0)
+_MAX_LAG_PX = 4
+
+
+def _lag_correlation(img: np.ndarray, axis: int) -> float:
+    """1 + 2 * sum of the positive autocorrelations of a residual image along one axis (NaN =
+    no sample), up to _MAX_LAG_PX."""
+    tau = 1.0
+    for lag in range(1, _MAX_LAG_PX + 1):
+        a = np.take(img, range(lag, img.shape[axis]), axis=axis)
+        b = np.take(img, range(img.shape[axis] - lag), axis=axis)
+        ok = np.isfinite(a) & np.isfinite(b)
+        if ok.sum() < 20:
+            break
+        x, y = a[ok], b[ok]
+        rho = float(np.mean(x * y) / max(np.sqrt(np.mean(x * x) * np.mean(y * y)), 1e-12))
+        if rho <= 0:
+            break
+        tau += 2.0 * rho
+    return tau
+
+
+def depth_inflation(u: np.ndarray, v: np.ndarray, residuals: np.ndarray) -> float:
+    """How many neighbouring depth pixels share one error: the product of the integrated
+    autocorrelations of the plane residuals along rows and columns (a separable model)."""
+    if len(u) < 20:
+        return 1.0
+    ui, vi = np.rint(u).astype(int), np.rint(v).astype(int)
+    u0, v0 = ui.min(), vi.min()
+    img = np.full((vi.max() - v0 + 1, ui.max() - u0 + 1), np.nan)
+    img[vi - v0, ui - u0] = residuals - residuals.mean()
+    return _lag_correlation(img, 0) * _lag_correlation(img, 1)
+
+
+def plane_covariance(
+    points: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    residuals: np.ndarray,
+    e1: np.ndarray,
+    e2: np.ndarray,
+) -> tuple[float, np.ndarray]:
+    """Variance of the plane's offset (mm^2) and 2x2 covariance of its tilt (rad^2, about e1/e2)
+    from the top-face points, their pixels and their residuals to the plane."""
+    n = len(points)
+    if n < 4:
+        raise ValueError(f"a plane's uncertainty needs 4 points, got {n}")
+    s2 = float(residuals @ residuals) / (n - 3) * depth_inflation(u, v, residuals)
+    q = points - points.mean(axis=0)
+    qq = np.column_stack([q @ e1, q @ e2])
+    return s2 / n, s2 * np.linalg.inv(qq.T @ qq)
+
+
+def entry_covariance(
+    top: np.ndarray,
+    normal: np.ndarray,
+    e1: np.ndarray,
+    e2: np.ndarray,
+    centre_cov: np.ndarray,
+    offset_var: float,
+    tilt_cov: np.ndarray,
+    fx: float,
+    registration_px: float,
+) -> np.ndarray:
+    """The entry point's 3x3 covariance (mm^2) from the parts in the module docstring."""
+    basis = np.column_stack([e1, e2])  # 3x2, in-plane directions
+    ray = top / np.linalg.norm(top)
+    cos_t = abs(float(ray @ normal))
+    along = ray / max(cos_t, 0.2)  # a plane offset of 1 mm moves the point this far on its ray
+    tan_t = np.sqrt(max(1.0 - cos_t * cos_t, 0.0)) / max(cos_t, 0.2)
+    reg_mm = registration_px * float(top[2]) / fx * tan_t
+    cov = basis @ centre_cov @ basis.T
+    cov += RING.height_mm**2 * (basis @ tilt_cov @ basis.T)
+    cov += (offset_var + reg_mm**2) * np.outer(along, along)
+    cov += HEIGHT_SIGMA_MM**2 * np.outer(normal, normal)
+    return np.asarray(0.5 * (cov + cov.T))
+
+
+@lru_cache(maxsize=1)
+def _unit_samples() -> np.ndarray:
+    # Fixed squared standard-normal samples: r95 is then a deterministic function of the
+    # eigenvalues (percentile accuracy about 0.5 % at this count).
+    rng = np.random.default_rng(20261214)
+    return np.asarray(rng.standard_normal((20000, 3)) ** 2)
+
+
+def r95(cov: np.ndarray) -> float:
+    """Radius (mm) of the sphere that holds a 3D Gaussian's true point with 95 % probability."""
+    lam = np.clip(np.linalg.eigvalsh(cov), 0.0, None)
+    return float(np.sqrt(np.percentile(_unit_samples() @ lam, 95.0)))

@@ -1,0 +1,208 @@
+"""Issue 11: the variation layer, blur-proof radii, each pose's uncertainty, one frame entry point."""
+
+from __future__ import annotations
+
+import json
+import queue
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from ringlocd.drivers import camera_for_url
+from ringlocd.drivers.sim.variation import AXES, ImagingParams, draw, psf_kernel
+
+from ringlocd.bench import robustness
+from ringlocd.clock import VirtualClock
+from ringlocd.errors import BadFrame, ConfigError
+from ringlocd.frames import DepthFrame, GrayFrame
+from ringlocd.pipeline import edges, locate_pair
+from ringlocd.pipeline.fit import correlation_inflation
+from ringlocd.pipeline.mask import Ellipse
+from ringlocd.pipeline.uncertainty import r95
+from ringlocd.recording import TakeWriter
+
+from .daemon_util import DaemonProcess, client
+
+SCENE = "sim://?seed=5&rings=2&distractors=0&tilt_deg=15&distance_mm=420&clock=virtual"
+
+
+def _pair(url: str, mode: str = "static_balance") -> tuple[GrayFrame, DepthFrame, object]:
+    with camera_for_url(url, clock=VirtualClock()) as cam:
+        gray, depth = cam.acquire(mode)
+        return gray, depth, cam.intrinsics
+
+
+# --- the variation layer ------------------------------------------------------------------------
+def test_every_axis_is_a_url_parameter_and_draw_stays_in_range() -> None:
+    names = {f for f in ImagingParams.__dataclass_fields__}
+    assert set(AXES) <= names
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        values = draw(rng)
+        assert set(values) <= names
+        url = "sim://?" + "&".join(f"{k}={v}" for k, v in values.items())
+        camera_for_url(url)  # parses and range-checks every drawn value
+    with pytest.raises(ConfigError, match="psf_px"):
+        camera_for_url("sim://?psf_px=9")
+
+
+def test_psf_kernels_have_the_sigma_they_claim() -> None:
+    for shape in ("gauss", "disc"):
+        k = psf_kernel(2.0, shape).astype(np.float64)
+        n = k.shape[0] // 2
+        x = np.arange(-n, n + 1)
+        assert abs(k.sum() - 1.0) < 1e-6
+        sd = float(np.sqrt((k.sum(axis=0) * x**2).sum()))
+        assert sd == pytest.approx(2.0, rel=0.1), shape
+
+
+def test_blur_misalignment_and_motion_act_where_they_should() -> None:
+    g0, d0, intr = _pair(SCENE)
+    g1, d1, _ = _pair(SCENE + "&psf_px=2.5")
+    # Blur acts on the gray image, not on the depth; the pipeline measures it on the rim.
+    assert np.array_equal(d0.depth, d1.depth) and not np.array_equal(g0.image, g1.image)
+    sharp, blurred = (locate_pair(g, d0, intr) for g in (g0, g1))  # type: ignore[arg-type]
+    assert len(sharp.markers) == len(blurred.markers) == 2
+    for a, b in zip(sharp.markers, blurred.markers, strict=True):
+        assert b.quality["blur_px"] > a.quality["blur_px"] + 1.0
+    # Motion between the steps: the depth step's truth moved by motion_mm, the gray one's not.
+    g2, d2, _ = _pair(SCENE + "&motion_mm=2")
+    assert d2.truth is not None and g2.truth is not None
+    moved = np.subtract(d2.truth.markers[0].entry_point_mm, g2.truth.markers[0].entry_point_mm)
+    assert float(np.linalg.norm(moved)) == pytest.approx(2.0, abs=1e-6)
+    # Misregistration: the source states it, as a calibrated device would.
+    _, _, intr = _pair(SCENE + "&misalign_px=1")
+    assert intr.registration_px == pytest.approx(1 / np.sqrt(2))  # type: ignore[attr-defined]
+
+
+# --- blur-proof radii ---------------------------------------------------------------------------
+def _blurred_disc(radius: float, sigma: float, bright_inside: bool) -> np.ndarray:
+    h, c = 160, 80.3
+    yy, xx = np.mgrid[0:h, 0:h]
+    cover = np.zeros((h, h))
+    for dy in np.linspace(-0.375, 0.375, 4):
+        for dx in np.linspace(-0.375, 0.375, 4):
+            cover += (xx + dx - c) ** 2 + (yy + dy - c) ** 2 < radius**2
+    cover /= 16
+    img = 200 * cover + 40 if bright_inside else 200 * (1 - cover) + 40
+    blurred = cv2.GaussianBlur(img.astype(np.float32), (0, 0), sigma)
+    return np.asarray(cv2.GaussianBlur(blurred, (0, 0), edges.PRE_BLUR_PX))
+
+
+def _measured_radius(radius: float, sigma: float, bright: bool) -> tuple[float, float]:
+    patch = _blurred_disc(radius, sigma, bright)
+    e = Ellipse(80.3, 80.3, radius + 0.5, radius + 0.5, 0.0)
+    pts, _, blur = edges.edge_points(patch, (0, 0), e, -1 if bright else +1, 5.0)
+    return float(np.hypot(pts[:, 0] - 80.3, pts[:, 1] - 80.3).mean()), float(np.median(blur))
+
+
+@pytest.mark.parametrize("sigma", [0.7, 1.5, 2.5])
+def test_blur_no_longer_shrinks_the_radii(sigma: float) -> None:
+    rim, hole = 17.6, 7.3  # the ring at 600 mm, in px
+    seen_rim, blur = _measured_radius(rim, sigma, True)
+    seen_hole, _ = _measured_radius(hole, sigma, False)
+    (fixed_rim, fixed_hole), est = edges.unblur_radii((seen_rim, seen_hole), blur)
+    assert est == pytest.approx(np.hypot(sigma, edges.PRE_BLUR_PX), rel=0.15)
+    assert abs(fixed_hole - hole) < 0.2 and abs(fixed_rim - rim) < 0.2
+    if sigma >= 1.5:  # the uncorrected hole is measurably too small
+        assert hole - seen_hole > 0.25
+        assert abs(fixed_hole - hole) < 0.5 * (hole - seen_hole)
+
+
+# --- uncertainty --------------------------------------------------------------------------------
+def test_r95_of_known_gaussians() -> None:
+    # An isotropic sigma: the chi distribution with 3 dof has its 95th percentile at 2.7955.
+    assert r95(np.eye(3) * 0.01) == pytest.approx(0.27955, rel=0.01)
+    # One axis only: the two-sided 95 % of a normal, 1.96 sigma.
+    assert r95(np.diag([0.04, 0.0, 0.0])) == pytest.approx(0.392, rel=0.01)
+
+
+def test_correlated_residuals_state_a_larger_uncertainty() -> None:
+    rng = np.random.default_rng(1)
+    white = rng.standard_normal(400)
+    smooth = np.convolve(white, np.ones(6) / 6, mode="same")
+    assert correlation_inflation(white) < 1.5
+    assert correlation_inflation(smooth) > 4.0
+
+
+def test_every_pose_states_a_covariance_and_errors_mostly_fall_inside() -> None:
+    inside = total = 0
+    with camera_for_url(SCENE.replace("seed=5", "seed=6"), clock=VirtualClock()) as cam:
+        for _ in range(4):
+            gray, depth = cam.acquire("static_balance")
+            res = locate_pair(gray, depth, cam.intrinsics)
+            assert depth.truth is not None and len(res.markers) == 2
+            for m in res.markers:
+                cov = np.array(m.cov_mm2)
+                assert cov.shape == (3, 3) and np.allclose(cov, cov.T)
+                assert np.all(np.linalg.eigvalsh(cov) > 0)
+                assert m.r95_mm is not None and 0 < m.r95_mm <= 0.5
+                err = min(
+                    float(np.linalg.norm(np.subtract(m.entry_point_mm, t.entry_point_mm)))
+                    for t in depth.truth.markers
+                )
+                inside += err <= m.r95_mm
+                total += 1
+    assert inside >= total - 1  # 95 % radii: at most one of eight outside
+
+
+# --- one entry point per frame pair --------------------------------------------------------------
+def test_locate_pair_takes_speckle_from_the_frames_and_refuses_mixed_pairs() -> None:
+    gray, depth, intr = _pair(SCENE, "oneshot")
+    res = locate_pair(gray, depth, intr)  # type: ignore[arg-type]
+    assert len(res.markers) == 2 and res.proposals
+    mixed = DepthFrame(depth.depth, depth.seq, depth.stamp_ns, "static_fast")
+    with pytest.raises(BadFrame, match="oneshot"):
+        locate_pair(gray, mixed, intr)  # type: ignore[arg-type]
+
+
+@pytest.mark.slow
+def test_daemon_on_a_oneshot_take_publishes_oneshot_with_the_poses_of_locate(
+    tmp_path: Path,
+) -> None:
+    take = tmp_path / "take"
+    with camera_for_url(SCENE) as cam, TakeWriter(take, cam.intrinsics, "cam0") as w:
+        for i in range(3):
+            w.write(i, *cam.acquire("oneshot"))
+    out = subprocess.run(
+        [sys.executable, "-m", "ringlocd", "locate", "--source", str(take), "--format", "jsonl"],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    by_index = {d["index"]: d for d in map(json.loads, out.stdout.splitlines())}
+    d = DaemonProcess(f"replay://{take}?pace=fast&loop=1", camera_id="cam0")  # default mode
+    try:
+        d.wait_ready()
+        inbox: queue.Queue[bytes] = queue.Queue()
+        with client(d.port) as s:
+            sub = s.declare_subscriber(
+                "ringloc/cam0/poses", lambda sample: inbox.put(sample.payload.to_bytes())
+            )
+            msgs = [json.loads(inbox.get(timeout=30)) for _ in range(3)]
+            sub.undeclare()
+    finally:
+        d.terminate()
+    # A looping replay keeps its sequence numbers rising, so frames are matched by their poses:
+    # each published frame is, bit for bit, one that locate printed.
+    wanted = [sorted(m["entry_point_mm"] for m in f["markers"]) for f in by_index.values()]
+    assert all(len(w) == 2 for w in wanted)
+    for msg in msgs:
+        assert msg["mode"] == "oneshot"
+        assert sorted(m["entry_point_mm"] for m in msg["markers"]) in wanted
+
+
+def test_robustness_matrix_covers_every_axis_and_one_cell_runs(tmp_path: Path) -> None:
+    names = [c.name for c in robustness.cells()]
+    for axis, levels in AXES.items():
+        assert all(f"{axis}={lv}" in names for lv in levels)
+    assert "mixed=random" in names and "mode=oneshot" in names
+    report = robustness.run(1, 2, tmp_path, progress=False, only="nominal", workers=1)
+    cell = report["cells"]["nominal=-"]
+    assert cell["truth"] == 6 and cell["recall"] is not None and cell["recall"] >= 0.5
+    assert cell["false_positives"] == 0
+    assert (tmp_path / "robustness.json").exists()
+    assert "nominal=-" in robustness.text(report)
