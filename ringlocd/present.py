@@ -31,7 +31,7 @@ def frame_table(index: int, result: FrameResult) -> str:
     if result.markers:
         lines.append(
             f"  {'#':>2}  {'entry point (mm)':<30}  {'normal':<24}  {'height':>6}  "
-            f"{'icp rmse':>8}  method"
+            f"{'icp rmse':>8}  {'r95 mm':>6}  method"
         )
     for i, m in enumerate(result.markers):
         q = m.quality
@@ -40,7 +40,8 @@ def frame_table(index: int, result: FrameResult) -> str:
         lines.append(
             f"  {i:>2}  {_v(m.entry_point_mm, '8.3f'):<30}  {_v(m.normal, '6.3f'):<24}  "
             f"{'-' if height is None else format(height, '6.2f'):>6}  "
-            f"{'-' if rmse is None else format(rmse, '8.3f'):>8}  {q.get('method')}"
+            f"{'-' if rmse is None else format(rmse, '8.3f'):>8}  "
+            f"{'-' if m.r95_mm is None else format(m.r95_mm, '6.3f'):>6}  {q.get('method')}"
         )
     for r in result.rejected:
         x, y, w, h = r.roi

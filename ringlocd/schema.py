@@ -49,6 +49,9 @@ def poses_message(
             "normal": m["normal"],
             "top_centre_mm": m["top_centre_mm"],
             "quality": m["quality"],
+            # The entry point's covariance (mm^2, camera frame) and its 95 % radius.
+            "cov_mm2": m["cov_mm2"],
+            "r95_mm": m["r95_mm"],
         }
         for i, m in zip(ids, d["markers"], strict=True)
     ]

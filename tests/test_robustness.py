@@ -1,4 +1,4 @@
-"""Issue 11: the variation layer, blur-proof radii, each pose's uncertainty, one frame entry point."""
+"""Issue 11: the variation layer, blur-proof radii, each pose's uncertainty, one entry point."""
 
 from __future__ import annotations
 
@@ -192,6 +192,7 @@ def test_daemon_on_a_oneshot_take_publishes_oneshot_with_the_poses_of_locate(
     assert all(len(w) == 2 for w in wanted)
     for msg in msgs:
         assert msg["mode"] == "oneshot"
+        assert all(m["r95_mm"] > 0 and len(m["cov_mm2"]) == 3 for m in msg["markers"])
         assert sorted(m["entry_point_mm"] for m in msg["markers"]) in wanted
 
 

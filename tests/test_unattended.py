@@ -126,10 +126,16 @@ def test_a_disconnect_goes_offline_and_recovers_without_a_restart() -> None:
         offline = _health_until(d, lambda h: h["state"] == "camera_offline")[-1]
         assert "disconnect" in str(offline["reason"])
         before = offline["frames"]["processed"]  # type: ignore[index]
+        # Wait for the recovered state itself: the frame counter rises a moment before the
+        # processing thread sets the state, so reading both at once races on a busy machine.
         back = _health_until(
-            d, lambda h: h["camera"]["online"] and h["frames"]["processed"] > before
+            d,
+            lambda h: (
+                h["camera"]["online"]
+                and h["frames"]["processed"] > before
+                and h["state"] in ("ok", "degraded")
+            ),
         )[-1]  # type: ignore[index]
-        assert back["state"] in ("ok", "degraded")
         assert back["faults"]["camera lost"] >= 1  # type: ignore[index]
         assert d.proc.poll() is None  # the same process: no restart
         code, _, _ = d.terminate()

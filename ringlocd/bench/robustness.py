@@ -29,13 +29,14 @@ from ringlocd.pipeline import locate_pair
 from ringlocd.progress import Progress
 
 NEAR_MM = 450.0  # the MDM target changes here
-TARGETS = {
+COVERAGE = (0.90, 0.99)  # the share of true errors inside the stated r95 that is honest
+TARGETS: dict[str, Any] = {
     "recall": 0.99,
     "false_positives": 0,
     "err_p95_mm": 0.5,
     "mdm_near_mm": 0.07,
     "mdm_far_mm": 0.12,
-    "coverage": (0.90, 0.99),
+    "coverage": COVERAGE,
 }
 MODES = ("static_balance", "dynamic_fast", "oneshot")
 
@@ -164,13 +165,13 @@ def _passes(c: dict[str, Any]) -> dict[str, bool | None]:
         return None if v is None else v <= t
 
     cov = c["coverage"]
-    lo, hi = TARGETS["coverage"]  # type: ignore[misc]
+    lo, hi = COVERAGE
     return {
         "recall": None if c["recall"] is None else c["recall"] >= TARGETS["recall"],
         "false_positives": c["false_positives"] == 0,
-        "err_p95_mm": le(c["err_p95_mm"], TARGETS["err_p95_mm"]),  # type: ignore[arg-type]
-        "mdm_near_mm": le(c["mdm_near_mm"], TARGETS["mdm_near_mm"]),  # type: ignore[arg-type]
-        "mdm_far_mm": le(c["mdm_far_mm"], TARGETS["mdm_far_mm"]),  # type: ignore[arg-type]
+        "err_p95_mm": le(c["err_p95_mm"], TARGETS["err_p95_mm"]),
+        "mdm_near_mm": le(c["mdm_near_mm"], TARGETS["mdm_near_mm"]),
+        "mdm_far_mm": le(c["mdm_far_mm"], TARGETS["mdm_far_mm"]),
         "coverage": None if cov is None else lo <= cov <= hi,
     }
 

@@ -9,6 +9,8 @@ parabola through the three samples around the peak.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import cv2
 import numpy as np
 
@@ -75,18 +77,15 @@ def profile_width(grad: np.ndarray, peak: np.ndarray, step: float) -> np.ndarray
     contiguous stretch above WIDTH_CUT of the peak, corrected for the cut. Robust to the
     piecewise-linear interpolation that makes a three-point curvature meaningless."""
     rows = np.arange(len(peak))
-    top = grad[rows, peak]
-    thr = WIDTH_CUT * top
     n = grad.shape[1]
+    above = grad > (WIDTH_CUT * grad[rows, peak])[:, None]
+    offs = np.arange(n)
     w = np.zeros_like(grad)
-    for direction in (1, -1):
-        alive = np.ones(len(peak), dtype=bool)
-        for d in range(0 if direction == 1 else 1, n):
-            idx = peak + direction * d
-            ok = (idx >= 0) & (idx < n)
-            safe = np.clip(idx, 0, n - 1)
-            alive &= ok & (grad[rows, safe] > thr)
-            w[rows[alive], safe[alive]] = grad[rows[alive], safe[alive]]
+    for idx in (peak[:, None] + offs[None, :], peak[:, None] - offs[None, :]):
+        inside = (idx >= 0) & (idx < n)
+        safe = np.clip(idx, 0, n - 1)
+        run = np.cumprod(inside & above[rows[:, None], safe], axis=1).astype(bool)
+        w[rows[:, None], safe] = np.where(run, grad[rows[:, None], safe], w[rows[:, None], safe])
     x = np.arange(n) * step
     mass = np.maximum(w.sum(axis=1), 1e-12)
     mean = (w * x).sum(axis=1) / mass
@@ -110,13 +109,19 @@ def _disc_profile(radius_px: float, sigma_px: float) -> tuple[np.ndarray, np.nda
     """
     s2 = sigma_px * sigma_px
     rho = np.arange(max(radius_px - 4 * sigma_px, 0.1), radius_px + 4 * sigma_px, STEP_PX / 2)
-    r = np.linspace(0.0, radius_px, max(int(radius_px / 0.05), 20))
+    # Only r within 5 sigma of some rho adds to the gradient there; the rest of the disc adds a
+    # constant. Steps of sigma / 12 keep the peak exact to ~0.01 px.
+    r = np.linspace(max(radius_px - 9 * sigma_px, 0.0), radius_px, 108)
     dr = r[1] - r[0]
     kern = (r[None, :] / s2) * np.exp(-((r[None, :] - rho[:, None]) ** 2) / (2 * s2))
-    inten = (kern * _i0e(r[None, :] * rho[:, None] / s2)).sum(axis=1) * dr
+    # Trapezoid weights: the disc's sharp edge is an end point of the integral.
+    weights = np.full(len(r), dr)
+    weights[[0, -1]] = dr / 2
+    inten = (kern * _i0e(r[None, :] * rho[:, None] / s2)) @ weights
     return rho, -np.gradient(inten, rho)
 
 
+@lru_cache(maxsize=4096)
 def _disc_edge(radius_px: float, sigma_px: float) -> tuple[float, float]:
     """Where the gradient peak of a blurred disc sits (offset from its radius, px, negative:
     inward) and the blur sigma its curvature shows, as ``edge_points`` measures them."""
@@ -143,8 +148,9 @@ def unblur_radii(
     rim, hole = radii_px
     sigma = max(sigma_seen_px, 0.3)
     for _ in range(3):
-        off_rim, seen = _disc_edge(rim, sigma)
+        # Rounded to 0.01 px: the model is smooth on that scale, and the cache then hits.
+        off_rim, seen = _disc_edge(round(rim, 2), round(sigma, 2))
         sigma = max(sigma * sigma_seen_px / max(seen, 1e-6), 0.3)
         rim = radii_px[0] - off_rim
-        hole = radii_px[1] - _disc_edge(hole, sigma)[0]
+        hole = radii_px[1] - _disc_edge(round(hole, 2), round(sigma, 2))[0]
     return (rim, hole), sigma
