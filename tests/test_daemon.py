@@ -27,6 +27,18 @@ pytestmark = pytest.mark.slow
 SIM = "sim://?seed=31&rings=2&distractors=1&tilt_deg=15&clock=virtual"
 
 
+def _unit_stop_timeout_s() -> float:
+    """TimeoutStopSec of the shipped unit: the stop deadline the product has to meet."""
+    unit = (Path(__file__).parents[1] / "systemd" / "ringlocd.service").read_text()
+    for line in unit.splitlines():
+        if line.startswith("TimeoutStopSec="):
+            return float(line.split("=", 1)[1])
+    raise AssertionError("the unit sets no TimeoutStopSec")
+
+
+UNIT_STOP_TIMEOUT_S = _unit_stop_timeout_s()
+
+
 @pytest.fixture(scope="module")
 def daemon() -> Iterator[DaemonProcess]:
     d = DaemonProcess(SIM, camera_id="cam0", extra=("--preview",))
@@ -173,7 +185,9 @@ def test_two_daemons_share_one_network_and_stop_cleanly() -> None:
         for d in (b, a):
             code, took, err = d.terminate()
             assert code == 0, err
-            assert took < 2.0
+            # systemd kills the daemon after TimeoutStopSec; the typical stop time (about a
+            # second, bounded by JOIN_S and one sim render) is a load-dependent figure, not a claim.
+            assert took < UNIT_STOP_TIMEOUT_S, err
             assert "stopped" in err
     finally:
         for d in (a, b):
