@@ -21,7 +21,8 @@ class Intrinsics:
     residual of one frame can reveal it, so it is a calibration fact of the device, and each
     pose's uncertainty carries it (pipeline/uncertainty.py). The default is for a device whose
     registration has not been measured: right to the nearest pixel, the sigma of a uniform
-    +-0.5 px error.
+    +-0.5 px error. ``source`` says where the numbers came from (a calibration, a frame's own
+    transformation, the simulator), so a wrong source shows in camera.json and in health.
     """
 
     width: int
@@ -32,6 +33,7 @@ class Intrinsics:
     cy: float
     depth_scale: float = 1000.0
     registration_px: float = 0.3
+    source: str = ""
 
     @property
     def matrix(self) -> np.ndarray:

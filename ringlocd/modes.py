@@ -61,9 +61,9 @@ _TABLE = (
     QualityMode("static_quality", 8000, 1.0, 1.0, 8, "800P", True, "HIGH_DETAIL", 2.1, 0.3),
     QualityMode("static_balance", 8000, 1.0, 1.0, 6, "800P", True, "HIGH_DETAIL", 1.7, 0.3),
     QualityMode("static_fast", 6000, 1.0, 1.0, 4, "800P", True, "DEFAULT", 1.2, 0.25),
-    QualityMode("dynamic_balance", 3000, 1.0, 0.8, 2, "800P", True, "FAST_ACCURACY", 0.8, 0.2),
-    QualityMode("dynamic_fast", 2000, 1.0, 0.8, 1, "400P", True, "FAST_DENSITY", 0.5, 0.15),
-    QualityMode("oneshot", 3000, 0.3, 1.0, 1, "800P", True, "FAST_ACCURACY", 0.25, 0.0, True),
+    QualityMode("dynamic_balance", 3000, 1.0, 0.8, 2, "800P", True, "ACCURACY", 0.8, 0.2),
+    QualityMode("dynamic_fast", 2000, 1.0, 0.8, 1, "400P", True, "DENSITY", 0.5, 0.15),
+    QualityMode("oneshot", 3000, 0.3, 1.0, 1, "800P", True, "ACCURACY", 0.25, 0.0, True),
 )
 
 MODES: MappingProxyType[str, QualityMode] = MappingProxyType({m.name: m for m in _TABLE})

@@ -71,6 +71,7 @@ def camera_json(intr: Intrinsics, camera_id: str) -> dict[str, Any]:
         "intrinsic_matrix": [float(v) for v in k.T.ravel()],  # column-major, as Open3D writes it
         "depth_scale": intr.depth_scale,
         "registration_px": intr.registration_px,
+        "intrinsics_source": intr.source,
     }
 
 
@@ -105,10 +106,15 @@ def parse_camera_json(path: Path) -> tuple[Intrinsics, str]:
         if "registration_px" in doc
         else Intrinsics.registration_px
     )
+    source = doc.get("intrinsics_source", "")  # optional, as above
+    if not isinstance(source, str):
+        raise BadRecording(path, f"'intrinsics_source' must be a string, got {source!r}")
     camera_id = doc.get("camera_id", "replay")
     if not isinstance(camera_id, str) or not camera_id:
         raise BadRecording(path, f"'camera_id' must be a non-empty string, got {camera_id!r}")
-    intr = Intrinsics(doc["width"], doc["height"], fx, fy, cx, cy, depth_scale, registration)
+    intr = Intrinsics(
+        doc["width"], doc["height"], fx, fy, cx, cy, depth_scale, registration, source[:200]
+    )
     return intr, camera_id
 
 

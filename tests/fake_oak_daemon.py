@@ -11,7 +11,7 @@ from ringlocd.drivers.oak.camera import OakCamera
 from ringlocd.service.config import load_config
 from ringlocd.service.daemon import Daemon
 
-from .fakes.fake_depthai import FakeBackend
+from .fakes.fake_depthai import FakeOak
 
 
 def main() -> int:
@@ -24,7 +24,7 @@ def main() -> int:
         stream=sys.stderr,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
-    backend = FakeBackend(appear_after_s=args.appear_after)
+    backend = FakeOak(appear_after_s=args.appear_after).backend()
     cfg = load_config(
         None,
         source="oak://",

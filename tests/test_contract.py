@@ -16,7 +16,7 @@ from ringlocd.errors import CameraUnavailable, ConfigError
 from ringlocd.modes import MODES
 
 from .conftest import SIM_URL
-from .fakes.fake_depthai import FakeBackend
+from .fakes.fake_depthai import FakeOak
 
 
 @pytest.fixture(params=["sim", "replay", "oak-fake"])
@@ -27,7 +27,7 @@ def camera(request: pytest.FixtureRequest, sim_take: Path) -> Iterator[Camera]:
     elif request.param == "replay":
         cam = camera_for_url(f"replay://{sim_take}?loop=1", clock=VirtualClock())
     else:  # the real OAK driver, with a fake at the depthai boundary
-        cam = OakCamera("oak://", backend=FakeBackend())
+        cam = OakCamera("oak://", backend=FakeOak().backend())
     yield cam
     cam.close()
 

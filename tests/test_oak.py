@@ -7,40 +7,166 @@ import subprocess
 import sys
 import time
 
+import depthai as dai
 import numpy as np
 import pytest
 import zenoh
 from ringlocd.drivers import camera_for_url
+from ringlocd.drivers.oak import camera as oak_camera
+from ringlocd.drivers.oak import depthai_backend
 from ringlocd.drivers.oak.camera import OakCamera, average_depth
+from ringlocd.drivers.oak.depthai_backend import prepare_pipeline
 from ringlocd.drivers.oak.settings import stream_settings
 from ringlocd.drivers.oak.usb import list_cameras, port_path, reset
 
 from ringlocd.cli import main as cli_main
-from ringlocd.errors import CameraUnavailable, ConfigError
+from ringlocd.errors import BadFrame, CameraUnavailable, CaptureTimeout, ConfigError
 from ringlocd.modes import MODES
 
 from .daemon_util import client, endpoint, free_port, get_json
-from .fakes.fake_depthai import FakeBackend
+from .fakes.fake_depthai import FLOOD_PX, PROJECTOR_PX, SCENE_MM, FakeOak
 from .fakes.fake_usb import FakeUsbBackend, FakeUsbDevice
 
 
 def test_gray_and_depth_get_only_frames_exposed_under_their_own_light() -> None:
-    backend = FakeBackend()
-    with OakCamera("oak://", backend=backend) as cam:
+    oak = FakeOak()
+    with OakCamera("oak://", backend=oak.backend()) as cam:
         for name in ("static_fast", "dynamic_fast"):
             mode = MODES[name]
             gray = cam.capture_gray(mode)
-            assert gray.image[0, 0] == 0  # projector off for the gray image ...
-            assert gray.image[0, 1] == round(100 * mode.flood)  # ... and the flood on
+            assert gray.image[PROJECTOR_PX] == 0  # projector off for the gray image ...
+            assert gray.image[FLOOD_PX] == round(100 * mode.flood)  # ... and the flood on
             depth = cam.capture_depth(mode)
             assert depth.depth.shape == (800, 1280)
             assert (depth.depth[100:] > 0).mean() > 0.95  # projector-lit frames only
+            assert np.all(np.abs(depth.depth[100:].astype(int) - SCENE_MM) <= 3)
         one_gray, one_depth = cam.capture_oneshot("oneshot")
-        assert one_gray.image[0, 0] == 255  # oneshot: the dots are on the gray image
+        assert one_gray.image[PROJECTOR_PX] == 255  # oneshot: the dots are on the gray image
         assert one_gray.seq == one_depth.seq and one_gray.stamp_ns == one_depth.stamp_ns
         assert cam.discarded > 0  # frames in flight at a switch were dropped, not used
-    calls = [c for link in backend.links for c in link.illumination_calls]
+    calls = [c for dev in oak.devices for c in dev.illumination_calls]
     assert calls[:2] == [(0.0, 1.0), (1.0, 0.0)]  # gray: flood only; depth: projector only
+
+
+def test_without_settle_frames_the_light_delay_spoils_the_gray_image(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # The fake's emitters change 40 ms late, like a real LED driver: the settle wait is needed.
+    monkeypatch.setattr(oak_camera, "SETTLE_FRAMES", 0)
+    spoiled = 0
+    with OakCamera("oak://", backend=FakeOak(light_delay_s=0.04).backend()) as cam:
+        for _ in range(3):
+            cam.capture_depth("static_fast")  # projector on ...
+            spoiled += int(
+                cam.capture_gray("static_fast").image[PROJECTOR_PX] == 255
+            )  # ... still on?
+    assert spoiled > 0
+
+
+def test_v3_settings_reach_depthai_as_meant() -> None:
+    """Each fix of issue 12, on depthai's own config objects inside the running driver."""
+    assert dai.StereoDepthConfig().getConfidenceThreshold() == 55  # v3's scale: keep over 55
+    oak = FakeOak()
+    with OakCamera("oak://", backend=oak.backend()) as cam:
+        for name in MODES:
+            cam.acquire(name)
+            pipeline = oak.devices[-1].pipeline
+            assert pipeline is not None and pipeline.stereo is not None
+            cfg = pipeline.stereo.initialConfig
+            assert cfg.getConfidenceThreshold() == stream_settings(MODES[name]).confidence <= 55
+            assert cfg.postProcessing.decimationFilter.decimationFactor == 1  # over the preset
+            assert not cfg.postProcessing.temporalFilter.enable
+            assert pipeline.stereo.aligned  # RECTIFIED_LEFT, not the CAM_B socket
+            assert pipeline.getAutoCalibrationMode() == dai.Pipeline.AutoCalibrationMode.OFF
+            assert oak.devices[-1].max_reconnection_attempts == 0
+            preset = MODES[name].stereo_preset
+            assert preset in dai.node.StereoDepth.PresetMode.__members__
+            assert not preset.startswith("FAST_")  # deprecated in v3
+    assert oak.calibration_writes == 0 and oak.connects >= 3
+
+
+def test_depthai_defaults_would_spoil_the_capture() -> None:
+    """The fake keeps depthai's habits: what the fixes prevent does happen without them."""
+    oak = FakeOak(autocal_s=0.0)
+    with OakCamera("oak://", backend=oak.backend()) as cam:
+        cam.capture_depth("static_fast")
+        stereo = oak.devices[-1].pipeline.stereo  # type: ignore[union-attr]
+        assert stereo is not None
+        stereo.initialConfig.setConfidenceThreshold(200)  # v2's value, read the v3 way
+        with pytest.raises(BadFrame, match="has no valid pixel"):  # depth all but empty
+            cam.capture_depth("static_fast")
+        stereo.initialConfig.setConfidenceThreshold(55)
+        stereo.initialConfig.postProcessing.decimationFilter.decimationFactor = 2  # the preset's
+        with pytest.raises(BadFrame, match="depth frame is 640x400, expected 1280x800"):
+            cam.capture_depth("static_fast")
+    host = dai.Pipeline(False)
+    assert host.getAutoCalibrationMode() == dai.Pipeline.AutoCalibrationMode.ON_START
+    prepare_pipeline(host)  # on depthai's own pipeline object
+    assert host.getAutoCalibrationMode() == dai.Pipeline.AutoCalibrationMode.OFF
+
+
+def test_depth_lies_on_the_gray_grid() -> None:
+    with OakCamera("oak://", backend=FakeOak().backend()) as cam:
+        gray, depth = cam.acquire("static_fast")
+    dark_rows = np.flatnonzero((gray.image[2:, 16:] < 10).all(axis=1)) + 2
+    empty_rows = np.flatnonzero((depth.depth == 0).all(axis=1))
+    assert dark_rows.max() == empty_rows.max()  # the matte strip ends on the same row
+
+
+def test_intrinsics_are_the_rectified_left_frames_own() -> None:
+    for first in ("static_fast", "dynamic_fast"):  # 800P, and 400P scaled back to 800P
+        with OakCamera("oak://", backend=FakeOak().backend()) as cam:
+            cam.acquire(first)
+            intr = cam.intrinsics
+        assert (intr.fx, intr.fy, intr.cx, intr.cy) == (880.0, 880.0, 639.5, 399.5)  # CAM_C's
+        assert intr.source == "rectified-left frame transformation"
+
+
+def test_unplug_is_a_lost_device_at_once_and_reopen_rebuilds() -> None:
+    oak = FakeOak()  # left to depthai, the streams would idle for 10 s
+    cam = OakCamera("oak://", backend=oak.backend())
+    cam.open()
+    cam.acquire("dynamic_fast")
+    oak.unplug()
+    t0 = time.monotonic()
+    with pytest.raises(CameraUnavailable, match="lost"):
+        cam.acquire("dynamic_fast")
+    assert time.monotonic() - t0 < 2.0 and not cam.online
+    with pytest.raises(CameraUnavailable, match="no OAK device found"):
+        cam.open()
+    oak.plug()
+    cam.open()
+    gray, _ = cam.acquire("dynamic_fast")
+    assert cam.online and oak.connects == 3  # open, rebuild for the mode, reopen in it
+    assert gray.seq > 2  # our sequence keeps counting across the rebuild
+    cam.close()
+
+
+def test_with_v3_reconnection_an_unplug_would_look_like_a_slow_camera(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr(depthai_backend, "MAX_RECONNECTION_ATTEMPTS", 3)  # depthai's way
+    oak = FakeOak(reconnect_idle_s=30.0)
+    with OakCamera("oak://", backend=oak.backend()) as cam:
+        cam.acquire("dynamic_fast")
+        oak.unplug()
+        with pytest.raises(CaptureTimeout):
+            cam.acquire("dynamic_fast")
+        assert cam.online  # the loss went unnoticed: what MAX_RECONNECTION_ATTEMPTS = 0 prevents
+
+
+def test_each_mode_maps_to_device_settings_and_a_mode_change_rebuilds() -> None:
+    assert stream_settings(MODES["dynamic_fast"]).stereo_width == 640
+    assert stream_settings(MODES["static_quality"]).extended_disparity
+    assert stream_settings(MODES["static_quality"]).preset == "HIGH_DETAIL"
+    assert stream_settings(MODES["dynamic_balance"]).median == "KERNEL_5x5"
+    oak = FakeOak()
+    with OakCamera("oak://", backend=oak.backend()) as cam:
+        cam.acquire("static_balance")
+        cam.acquire("static_balance")
+        assert oak.connects == 1
+        cam.acquire("dynamic_fast")
+        assert oak.connects == 2
 
 
 def test_depth_averaging_needs_a_majority_of_valid_samples() -> None:
@@ -53,59 +179,34 @@ def test_depth_averaging_needs_a_majority_of_valid_samples() -> None:
     assert average_depth(frames).tolist() == [[402, 0, 301]]
 
 
-def test_each_mode_maps_to_device_settings_and_a_mode_change_rebuilds() -> None:
-    assert stream_settings(MODES["dynamic_fast"]).stereo_width == 640
-    assert stream_settings(MODES["static_quality"]).extended_disparity
-    assert stream_settings(MODES["static_quality"]).preset == "HIGH_DETAIL"
-    assert stream_settings(MODES["dynamic_balance"]).median == "KERNEL_5x5"
-    backend = FakeBackend()
-    with OakCamera("oak://", backend=backend) as cam:
-        cam.acquire("static_balance")
-        cam.acquire("static_balance")
-        assert backend.connects == 1
-        cam.acquire("dynamic_fast")
-        assert backend.connects == 2
-
-
-def test_unplug_raises_camera_unavailable_and_reopen_rebuilds() -> None:
-    backend = FakeBackend()
-    cam = OakCamera("oak://", backend=backend)
-    cam.open()
-    cam.acquire("dynamic_fast")
-    backend.unplug()
-    with pytest.raises(CameraUnavailable, match="X_LINK_ERROR"):
-        cam.acquire("dynamic_fast")
-    assert not cam.online
-    with pytest.raises(CameraUnavailable, match="no OAK device found"):
-        cam.open()
-    backend.plug()
-    cam.open()
-    gray, _ = cam.acquire("dynamic_fast")
-    assert cam.online and backend.connects == 3  # open, rebuild for the mode, reopen in it
-    assert gray.seq > 2  # our sequence keeps counting across the rebuild
-    cam.close()
-
-
 def test_a_device_stuck_on_usb_gets_a_usb_reset() -> None:
     bus = FakeUsbBackend([FakeUsbDevice(bus=2, port_numbers=(3,), idProduct=0xF63B, speed=4)])
-    cam = OakCamera("oak://", backend=FakeBackend(present=False), usb_backend=bus)
+    cam = OakCamera("oak://", backend=FakeOak(present=False).backend(), usb_backend=bus)
     with pytest.raises(CameraUnavailable, match=r"USB 2\.3 .* USB reset issued"):
         cam.open()
     assert bus.devices[0].resets == [1]
     with pytest.raises(CameraUnavailable, match="USB reset already issued"):
         cam.open()  # the back-off retries soon after: no second reset for a while
     assert bus.devices[0].resets == [1]
-    empty = OakCamera("oak://", backend=FakeBackend(present=False), usb_backend=FakeUsbBackend([]))
+    empty = OakCamera(
+        "oak://", backend=FakeOak(present=False).backend(), usb_backend=FakeUsbBackend([])
+    )
     with pytest.raises(CameraUnavailable, match="no OAK device found"):
         empty.open()
+    failing = FakeUsbBackend(
+        [FakeUsbDevice(bus=2, port_numbers=(3,), idProduct=0xF63D, speed=4, reset_fails=True)]
+    )
+    cam = OakCamera("oak://", backend=FakeOak(present=False).backend(), usb_backend=failing)
+    with pytest.raises(CameraUnavailable, match=r"USB reset failed: .*Entity not found"):
+        cam.open()
 
 
 def test_device_selection_by_id_or_port_path() -> None:
     for wanted in ("14442C10D13EABCE00", "1.3", "2.3"):  # the bus may change when it boots
-        with OakCamera(f"oak://{wanted}", wanted, backend=FakeBackend()) as cam:
+        with OakCamera(f"oak://{wanted}", wanted, backend=FakeOak().backend()) as cam:
             assert cam.device is not None and cam.device.name == "1.3"
     with pytest.raises(CameraUnavailable, match=r"device NOPE not found; present: 14442C"):
-        OakCamera("oak://NOPE", "NOPE", backend=FakeBackend()).open()
+        OakCamera("oak://NOPE", "NOPE", backend=FakeOak().backend()).open()
     with pytest.raises(ConfigError, match="oak:// takes no parameters"):
         camera_for_url("oak://?fps=60")
 

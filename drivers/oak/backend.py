@@ -32,7 +32,7 @@ class RawFrame:
 
     data: np.ndarray
     sequence: int  # the device's own frame counter
-    host_s: float  # host-synced time of the exposure (time.monotonic() clock)
+    host_s: float  # host-synced start of the exposure (time.monotonic() clock)
     device_s: float  # the device's own clock
 
 
@@ -49,11 +49,22 @@ class StreamSettings:
     subpixel_bits: int
     median: str  # MEDIAN_OFF, KERNEL_3x3, KERNEL_5x5, KERNEL_7x7
     spatial_filter: bool
-    temporal_filter: bool
-    confidence: int  # 0..255, lower keeps fewer pixels
+    confidence: int  # v3 scale 0..255: disparities more confident than this are kept
     exposure_us: int
     iso: int
     fps: float
+
+
+@dataclass(frozen=True)
+class LinkIntrinsics:
+    """Pinhole intrinsics of the rectified left image at the output size, and where they came
+    from (recorded in camera.json and health, so a wrong source is visible)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    source: str
 
 
 class OakLink(Protocol):
@@ -61,8 +72,8 @@ class OakLink(Protocol):
 
     settings: StreamSettings
 
-    def intrinsics(self) -> tuple[float, float, float, float]:
-        """fx, fy, cx, cy of the rectified left image at the output size."""
+    def intrinsics(self) -> LinkIntrinsics:
+        """The rectified left image's intrinsics at the output size."""
         ...
 
     def set_illumination(self, projector: float, flood: float) -> None:

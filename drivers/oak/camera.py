@@ -26,7 +26,7 @@ from ringlocd.drivers.oak import usb
 from ringlocd.drivers.oak.backend import DeviceLost, DeviceRecord, OakBackend, OakLink, RawFrame
 from ringlocd.drivers.oak.settings import SETTLE_FRAMES, stream_settings
 
-from ringlocd.errors import CameraUnavailable, CaptureTimeout
+from ringlocd.errors import BadFrame, CameraUnavailable, CaptureTimeout
 from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
 from ringlocd.modes import DEFAULT_MODE, QualityMode, get_mode
 
@@ -91,7 +91,13 @@ class OakCamera(Camera):
                     "but does not answer (USB reset already issued)"
                 )
             self._last_reset = time.monotonic()
-            usb.reset(path, self._usb_backend)
+            try:
+                usb.reset(path, self._usb_backend)
+            except OSError as exc:  # usb.core.USBError too: e.g. the device re-enumerating
+                return CameraUnavailable(
+                    f"{self.url}: the device at USB {path} is on the bus but does not answer, "
+                    f"and its USB reset failed: {exc}"
+                )
             return CameraUnavailable(
                 f"{self.url}: the device at USB {path} is on the bus but "
                 "does not answer; USB reset issued"
@@ -123,9 +129,9 @@ class OakCamera(Camera):
         except (DeviceLost, RuntimeError) as exc:
             raise CameraUnavailable(f"{self.url}: cannot start the device: {exc}") from None
         self._link, self.device, self._last_mode = link, device, mode
-        fx, fy, cx, cy = link.intrinsics()
+        k = link.intrinsics()
         s = link.settings
-        self._intr = Intrinsics(s.width, s.height, fx, fy, cx, cy, 1000.0)
+        self._intr = Intrinsics(s.width, s.height, k.fx, k.fy, k.cx, k.cy, 1000.0, source=k.source)
         if link.usb_speed() not in ("super", "super_plus"):
             log.warning(
                 "%s: running at USB %s speed; use a USB3 port and cable", self.url, link.usb_speed()
@@ -246,11 +252,19 @@ class OakCamera(Camera):
         )
 
     def _to_grid(self, depth: np.ndarray) -> np.ndarray:
-        """Depth on the output grid: 400P depth is repeated 2x2 (it is aligned already)."""
+        """Depth on the output grid. Only the 400P stereo grid is resized (repeated 2x2, aligned
+        already); depth of any other size (a decimating preset, say) is refused, never resized."""
+        s = self._link.settings if self._link is not None else None
         h, w = self._intrinsics().shape
-        if depth.shape != (h, w) and h % depth.shape[0] == 0 and w % depth.shape[1] == 0:
+        if depth.shape == (h, w):
+            return np.ascontiguousarray(depth, np.uint16)
+        if s is not None and depth.shape == (s.stereo_height, s.stereo_width):
             depth = np.repeat(np.repeat(depth, h // depth.shape[0], 0), w // depth.shape[1], 1)
-        return np.ascontiguousarray(depth, np.uint16)
+            return np.ascontiguousarray(depth, np.uint16)
+        raise BadFrame(
+            f"{self.url}: depth frame is {depth.shape[1]}x{depth.shape[0]}, expected {w}x{h}"
+            + (f" or the stereo grid {s.stereo_width}x{s.stereo_height}" if s else "")
+        )
 
     def _capture_gray(self, mode: QualityMode) -> GrayFrame:
         out = self._guard(lambda: self._gray(mode))

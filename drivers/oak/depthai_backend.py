@@ -4,17 +4,34 @@ v3, not v2: a pipeline is bound to a device (``dai.Pipeline(dai.Device(info))``)
 queues directly (``output.createOutputQueue``), and the emitters are set in 0..1 with
 ``setIrLaserDotProjectorIntensity`` / ``setIrFloodLightIntensity``. Mono cameras are CAM_B (left)
 and CAM_C (right); depth is aligned to the rectified left image, whose frames are the gray image.
+settings.py says which v3 defaults we override and why.
+
+What touches a device (``dai.Device``, ``dai.Pipeline`` and the device list) is injected through
+:class:`DaiApi`, so tests run this module itself against a fake device while the configuration
+objects, enums, queues and frames stay depthai's own.
 """
 
 from __future__ import annotations
 
 import datetime
 import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from typing import Any
 
+import cv2
 import depthai as dai
 import numpy as np
-from ringlocd.drivers.oak.backend import DeviceLost, DeviceRecord, RawFrame, StreamSettings
+from ringlocd.drivers.oak.backend import (
+    DeviceLost,
+    DeviceRecord,
+    LinkIntrinsics,
+    RawFrame,
+    StreamSettings,
+)
+from ringlocd.drivers.oak.settings import DECIMATION, MAX_RECONNECTION_ATTEMPTS
+
+from ringlocd.errors import BadFrame
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +52,9 @@ _SPEEDS = {
 # What a lost device looks like in depthai 3.x: a closed queue, an XLink error, or a RuntimeError
 # whose text carries the XLink status.
 _LOST_MARKERS = ("X_LINK", "Communication exception", "closed", "Closed connection")
+FIRST_FRAME_S = 3.0  # how long connect waits for the first gray frame (its intrinsics)
+START = dai.CameraExposureOffset.START
+RECTIFIED_LEFT = dai.StereoDepthConfig.AlgorithmControl.DepthAlign.RECTIFIED_LEFT
 
 
 def _lost(exc: BaseException) -> bool:
@@ -43,21 +63,68 @@ def _lost(exc: BaseException) -> bool:
     )
 
 
+def _all_devices() -> list[Any]:
+    return list(dai.Device.getAllAvailableDevices())
+
+
+@dataclass(frozen=True)
+class DaiApi:
+    """The parts of depthai that reach a device: the real ones, or a test's fake device."""
+
+    device: Callable[[Any], Any] = dai.Device
+    pipeline: Callable[[Any], Any] = dai.Pipeline
+    all_devices: Callable[[], list[Any]] = field(default=_all_devices)
+
+
+def prepare_pipeline(pipeline: Any) -> None:
+    """Pipeline-wide settings: no auto-calibration (settings.py says why)."""
+    pipeline.setAutoCalibrationMode(dai.Pipeline.AutoCalibrationMode.OFF)
+
+
+def configure_stereo(cfg: dai.StereoDepthConfig, s: StreamSettings) -> None:
+    """Apply our settings over the preset's on a (real) StereoDepthConfig."""
+    cfg.setConfidenceThreshold(s.confidence)
+    cfg.setSubpixel(True)
+    cfg.setSubpixelFractionalBits(s.subpixel_bits)
+    cfg.setMedianFilter(getattr(dai.StereoDepthConfig.MedianFilter, s.median))
+    post = cfg.postProcessing
+    post.decimationFilter.decimationFactor = DECIMATION
+    post.spatialFilter.enable = s.spatial_filter
+    post.temporalFilter.enable = False
+
+
+def scale_intrinsics(
+    k: Any, size: tuple[int, int], out: tuple[int, int]
+) -> tuple[float, float, float, float]:
+    """fx, fy, cx, cy of a 3x3 matrix for a ``size`` (w, h) image, at ``out`` (w, h).
+
+    By the plain size ratio, as depthai scales them (getCameraIntrinsics at 640x400 gives cx
+    319.75 for 639.5 at 1280x800): 400P is the sensor binned 2x2 and our upsampling puts each
+    binned pixel back over its four, so scaling back the same way gives the 800P numbers.
+    """
+    sx, sy = out[0] / size[0], out[1] / size[1]
+    return float(k[0][0]) * sx, float(k[1][1]) * sy, float(k[0][2]) * sx, float(k[1][2]) * sy
+
+
 class DepthaiLink:
     """A started pipeline: rectified left (gray) and depth queues, and the emitters."""
 
-    def __init__(self, device_info: Any, settings: StreamSettings) -> None:
+    def __init__(self, device_info: Any, settings: StreamSettings, api: DaiApi) -> None:
         self.settings = settings
-        self._device = dai.Device(device_info)
+        self._device = api.device(device_info)
         try:
-            self._pipeline, self._gray_q, self._depth_q = self._build(settings)
+            # Set before anything can fail: a device that drops out must end this link at once.
+            self._device.setMaxReconnectionAttempts(MAX_RECONNECTION_ATTEMPTS)
+            self._pipeline, self._gray_q, self._depth_q = self._build(api, settings)
             self._pipeline.start()
+            self._intr = self._read_intrinsics()
         except Exception:
             self._device.close()
             raise
 
-    def _build(self, s: StreamSettings) -> tuple[Any, Any, Any]:
-        p = dai.Pipeline(self._device)
+    def _build(self, api: DaiApi, s: StreamSettings) -> tuple[Any, Any, Any]:
+        p = api.pipeline(self._device)
+        prepare_pipeline(p)
         size = (s.stereo_width, s.stereo_height)
         left = p.create(dai.node.Camera).build(dai.CameraBoardSocket.CAM_B)
         right = p.create(dai.node.Camera).build(dai.CameraBoardSocket.CAM_C)
@@ -68,27 +135,35 @@ class DepthaiLink:
             right.requestOutput(size, type=dai.ImgFrame.Type.GRAY8, fps=s.fps),
             presetMode=getattr(dai.node.StereoDepth.PresetMode, s.preset),
         )
-        stereo.setDepthAlign(dai.CameraBoardSocket.CAM_B)
+        stereo.setDepthAlign(RECTIFIED_LEFT)  # not a camera socket: CAM_B is the unrectified left
         stereo.setRectification(True)
         stereo.setExtendedDisparity(s.extended_disparity)
         stereo.setLeftRightCheck(True)
-        cfg = stereo.initialConfig
-        cfg.setConfidenceThreshold(s.confidence)
-        cfg.setSubpixel(True)
-        cfg.setSubpixelFractionalBits(s.subpixel_bits)
-        cfg.setMedianFilter(getattr(dai.StereoDepthConfig.MedianFilter, s.median))
-        cfg.postProcessing.spatialFilter.enable = s.spatial_filter
-        cfg.postProcessing.temporalFilter.enable = s.temporal_filter
+        configure_stereo(stereo.initialConfig, s)
         gray_q = stereo.rectifiedLeft.createOutputQueue(maxSize=4, blocking=False)
         depth_q = stereo.depth.createOutputQueue(maxSize=8, blocking=False)
         return p, gray_q, depth_q
 
-    def intrinsics(self) -> tuple[float, float, float, float]:
+    def _read_intrinsics(self) -> LinkIntrinsics:
+        """From the first rectified-left frame's own transformation; else from CAM_C.
+
+        The rectified left image has the *right* camera's intrinsics (CalibrationHandler: "Left
+        Rectification = Intrinsics_right * R * inv(Intrinsics_left)"), never CAM_B's.
+        """
         s = self.settings
-        k = self._device.readCalibration().getCameraIntrinsics(
-            dai.CameraBoardSocket.CAM_B, s.width, s.height
-        )
-        return float(k[0][0]), float(k[1][1]), float(k[0][2]), float(k[1][2])
+        out = (s.width, s.height)
+        msg = self._get(self._gray_q, FIRST_FRAME_S)
+        t = msg.getTransformation() if msg is not None else None
+        if t is not None and t.isValid():
+            fx, fy, cx, cy = scale_intrinsics(t.getIntrinsicMatrix(), t.getSize(), out)
+            return LinkIntrinsics(fx, fy, cx, cy, "rectified-left frame transformation")
+        log.warning("no rectified-left frame transformation; intrinsics from the CAM_C calibration")
+        k = self._device.readCalibration().getCameraIntrinsics(dai.CameraBoardSocket.CAM_C, *out)
+        fx, fy, cx, cy = scale_intrinsics(k, out, out)
+        return LinkIntrinsics(fx, fy, cx, cy, "calibration CAM_C (the rectified left's camera)")
+
+    def intrinsics(self) -> LinkIntrinsics:
+        return self._intr
 
     def set_illumination(self, projector: float, flood: float) -> None:
         try:
@@ -101,35 +176,44 @@ class DepthaiLink:
         if not (ok_p and ok_f):
             raise DeviceLost("no IR driver answered (is this an OAK-D Pro?)")
 
-    def _next(self, queue: Any, timeout_s: float) -> RawFrame | None:
+    def _get(self, queue: Any, timeout_s: float) -> Any:
         try:
             msg = queue.get(datetime.timedelta(seconds=timeout_s))
         except Exception as exc:
             if _lost(exc):
                 raise DeviceLost(str(exc)) from None
             raise
+        # A quiet queue on a closed device is a lost device, not a slow one.
+        if msg is None and (self._device.isClosed() or not self._pipeline.isRunning()):
+            raise DeviceLost("the device closed" if self._device.isClosed() else "pipeline stopped")
+        return msg
+
+    def _next(self, queue: Any, timeout_s: float) -> RawFrame | None:
+        msg = self._get(queue, timeout_s)
         if msg is None:
-            if not self._pipeline.isRunning():
-                raise DeviceLost("the pipeline stopped")
             return None
-        data = np.asarray(msg.getFrame())
         return RawFrame(
-            data,
+            np.asarray(msg.getFrame()),
             int(msg.getSequenceNum()),
-            msg.getTimestamp().total_seconds(),
-            msg.getTimestampDevice().total_seconds(),
+            # The start of the exposure, so the settle test asks what light the frame began under.
+            msg.getTimestamp(START).total_seconds(),
+            msg.getTimestampDevice(START).total_seconds(),
         )
 
     def next_gray(self, timeout_s: float) -> RawFrame | None:
         frame = self._next(self._gray_q, timeout_s)
         s = self.settings
-        if frame is not None and frame.data.shape != (s.height, s.width):
-            # 400P modes match on 640x400; the gray image stays on the 800P grid of the contract
-            import cv2
-
-            big = cv2.resize(frame.data, (s.width, s.height), interpolation=cv2.INTER_LINEAR)
-            frame = RawFrame(big, frame.sequence, frame.host_s, frame.device_s)
-        return frame
+        if frame is None or frame.data.shape == (s.height, s.width):
+            return frame
+        if frame.data.shape != (s.stereo_height, s.stereo_width):
+            raise BadFrame(
+                f"rectified-left frame {frame.sequence} is {frame.data.shape[1]}x"
+                f"{frame.data.shape[0]}, expected {s.width}x{s.height} or the stereo grid "
+                f"{s.stereo_width}x{s.stereo_height}"
+            )
+        # 400P modes match on 640x400; the gray image stays on the 800P grid of the contract.
+        big = cv2.resize(frame.data, (s.width, s.height), interpolation=cv2.INTER_LINEAR)
+        return RawFrame(big, frame.sequence, frame.host_s, frame.device_s)
 
     def next_depth(self, timeout_s: float) -> RawFrame | None:
         return self._next(self._depth_q, timeout_s)
@@ -146,11 +230,14 @@ class DepthaiLink:
 
 
 class DepthaiBackend:
-    """Discovery and connection through depthai."""
+    """Discovery and connection through depthai (or, in tests, a fake device behind DaiApi)."""
+
+    def __init__(self, api: DaiApi | None = None) -> None:
+        self._api = api or DaiApi()
 
     def list_devices(self) -> list[DeviceRecord]:
         out = []
-        for info in dai.Device.getAllAvailableDevices():
+        for info in self._api.all_devices():
             state = _STATES.get(info.state.name, info.state.name.lower())
             out.append(DeviceRecord(info.name, info.deviceId, state))
         return out
@@ -158,7 +245,7 @@ class DepthaiBackend:
     def connect(self, device: DeviceRecord, settings: StreamSettings) -> DepthaiLink:
         info = dai.DeviceInfo(device.device_id or device.name)
         try:
-            return DepthaiLink(info, settings)
+            return DepthaiLink(info, settings, self._api)
         except Exception as exc:
             if _lost(exc):
                 raise DeviceLost(str(exc)) from None

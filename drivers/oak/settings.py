@@ -2,6 +2,21 @@
 the preset, extended disparity, the frames averaged and the exposure; this adds what only the
 device needs. 400P halves the stereo grid; at 400 mm, 800P needs extended disparity (without it
 the minimum depth is about 700 mm).
+
+What depthai v3 would otherwise decide for us, and why we set it (depthai_backend.py applies it):
+
+- **Confidence.** In v3 a disparity is kept when its confidence is *over* the threshold (255 is
+  the most confident; the default is 55). v2 counted the other way, so v2's 200 is v3's 55.
+- **Decimation 1.** The DEFAULT and HIGH_DETAIL presets decimate by 2; 800P depth would arrive as
+  640x400. Depth of any other size than the mode's stereo grid is refused (BadFrame).
+- **Temporal filter off.** It carries depth from frames of the previous illumination forward; the
+  driver averages the mode's frames itself (camera.py).
+- **Alignment** to the rectified left image, the frame the gray image comes from.
+- **Auto-calibration off.** v3's default (ON_START) runs 2.5-25 s at every pipeline build (every
+  mode change) and may write a user calibration to the device.
+- **No reconnection.** v3 retries a lost device for up to 10 s while the streams just go idle,
+  and a device that comes back has rebooted (emitters off, sequence numbers at zero). We stop at
+  the loss instead, and the daemon's reopen rebuilds everything.
 """
 
 from __future__ import annotations
@@ -14,10 +29,16 @@ OUTPUT = (1280, 800)  # every mode delivers on the 800P rectified-left grid (the
 STEREO_GRID = {"800P": (1280, 800), "400P": (640, 400)}
 FPS = 30.0
 ISO = 400
-# Frames exposed after an illumination switch is commanded: the LED driver settles within one
-# frame, so the first frame that *started* after the switch is clean. At 30 fps that costs about
-# two frame periods (~67 ms) per switch, which the mode table's gray_s and depth_s include.
+# Frames exposed after an illumination switch is commanded: a frame is clean when its exposure
+# *started* this many frame periods after the command (the LED driver's settling and the command's
+# trip over XLink fit in it). At 30 fps that costs about two frame periods (~67 ms) per switch,
+# which the mode table's gray_s and depth_s include.
 SETTLE_FRAMES = 2
+# v3 confidence (over the threshold is kept). Static modes keep what v2's 200 kept; dynamic modes,
+# whose single frames are not averaged, are more lenient, as v2's 230 was.
+CONFIDENCE = {"static": 55, "dynamic": 25}
+DECIMATION = 1
+MAX_RECONNECTION_ATTEMPTS = 0
 
 
 def stream_settings(mode: QualityMode) -> StreamSettings:
@@ -34,8 +55,7 @@ def stream_settings(mode: QualityMode) -> StreamSettings:
         subpixel_bits=5 if static else 3,
         median="MEDIAN_OFF" if static else "KERNEL_5x5",  # the median works only with 3 bits
         spatial_filter=static,
-        temporal_filter=mode.depth_frames > 1,
-        confidence=200 if static else 230,
+        confidence=CONFIDENCE["static" if static else "dynamic"],
         exposure_us=mode.gray_exposure_us,
         iso=ISO,
         fps=FPS,

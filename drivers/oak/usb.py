@@ -1,8 +1,9 @@
 """Movidius (OAK) devices on the USB bus, seen through pyusb: state, speed, permissions, reset.
 
 VID 0x03e7; PID 0x2485 is an unbooted device, 0xf63b a booted one (running our pipeline), 0xf63c
-the bootloader. A device below SuperSpeed is a health warning (USB2 halves the frame rate the
-stereo pair can deliver). Permission problems mean the udev rule is missing.
+the bootloader, 0xf63d a device booted from its flash. A device below SuperSpeed is a health
+warning (USB2 halves the frame rate the stereo pair can deliver). Permission problems mean the
+udev rule is missing.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import usb.core
 import usb.util
 
 VENDOR = 0x03E7
-PRODUCTS = {0x2485: "unbooted", 0xF63B: "booted", 0xF63C: "bootloader"}
+PRODUCTS = {0x2485: "unbooted", 0xF63B: "booted", 0xF63C: "bootloader", 0xF63D: "flash_booted"}
 SPEEDS = {0: "unknown", 1: "low", 2: "full", 3: "high", 4: "super", 5: "super_plus"}
 UDEV_RULE = "systemd/80-ringlocd-oak.rules"
 UDEV_HINT = (
@@ -76,7 +77,7 @@ def list_cameras(backend: Any = None) -> list[UsbCamera]:
             continue
         speed = SPEEDS.get(int(dev.speed or 0), "unknown")
         ok, problem = _access(dev)
-        slow = state == "booted" and speed in ("low", "full", "high")
+        slow = state in ("booted", "flash_booted") and speed in ("low", "full", "high")
         if slow and problem is None:
             problem = f"running at USB {speed} speed (USB2): use a USB3 port and cable"
         out.append(

@@ -34,7 +34,9 @@ from ringlocd.frames import Intrinsics
 from ringlocd.modes import QualityMode
 
 # --- the simulated device (one place for its physical constants) ------------------------------
-INTRINSICS = Intrinsics(width=1280, height=800, fx=880.0, fy=880.0, cx=639.5, cy=399.5)
+INTRINSICS = Intrinsics(
+    width=1280, height=800, fx=880.0, fy=880.0, cx=639.5, cy=399.5, source="simulator"
+)
 BASELINE_MM = 75.0  # OAK-D Pro stereo baseline; the right camera sits at +x
 PROJECTOR_X_MM = 37.5  # the dot projector sits between the two mono cameras
 DISPARITY_SIGMA_PX = 0.2  # sub-pixel matching noise of one stereo frame

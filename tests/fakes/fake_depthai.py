@@ -1,117 +1,85 @@
-"""A fake at the depthai boundary that behaves like the real device's queues.
+"""A fake OAK-D Pro *device* under the real depthai package, with depthai 3.12's habits.
 
-Frames come from a stereo sensor running at ``settings.fps``: frame k is exposed at t0 + k/fps
-under the illumination in force when its exposure *started*, so frames already in flight when
-the emitters change carry the old light, as on the device. Output queues hold the last four
-frames (non-blocking, like ``createOutputQueue(maxSize=4, blocking=False)``); a slow reader
-loses the oldest. Gray pixel (0, 0) is 255 when the projector lit the exposure and (0, 1) is the
-flood level in percent, so tests can see which light a frame had. Depth is mostly invalid without
-the projector, as stereo on a textureless scene is. ``unplug()`` makes every call fail the way a
-lost device does (DeviceLost); ``plug()`` brings it back.
+Only what reaches hardware is fake: ``dai.Device``, ``dai.Pipeline`` and the device list, handed to
+``drivers/oak/depthai_backend.py`` through its ``DaiApi``. Everything else the driver touches is
+depthai's own: ``StereoDepthConfig``, ``CameraControl``, ``CalibrationHandler``, ``ImgFrame``,
+``ImgTransformation``, the enums and the exceptions. So a setting depthai would take differently
+from what we meant shows up here as it would on the device:
+
+- **confidence** in v3's sense: a disparity is kept when its confidence is over the threshold;
+  projector-lit pixels score 60-190, textureless ones 0-60 (and those that pass match wrongly,
+  at 300 mm instead of the scene's 400);
+- **presets**: DEFAULT and HIGH_DETAIL decimate depth by 2, as in 3.12;
+- **temporal filter**: when enabled it blends each depth frame with the previous output, so
+  frames of the previous illumination carry forward;
+- **alignment**: depth aligned to anything but RECTIFIED_LEFT lands 6 rows off the gray grid;
+- **auto-calibration**: 3.12's default ON_START costs ``autocal_s`` at every pipeline start and
+  counts a calibration write;
+- **reconnection**: unless max reconnection attempts is 0, an unplugged device's queues go idle
+  for ``reconnect_idle_s``; if it is back by then it has rebooted (emitters off, sequence numbers
+  from 0), else its queues close;
+- **light**: an emitter change takes effect ``light_delay_s`` late, and a frame shows the light
+  in force when its exposure *started* (the timestamp is its end, as depthai's is);
+- **400P**: the rectified left image comes at the stereo grid's size.
+
+Frames are made when read (the newest the queue would hold, at ``fps``), not by a thread. Gray
+pixel (0, 2) of the output grid (PROJECTOR_PX) is 255 when the projector lit the exposure and
+(0, 12) (FLOOD_PX) the flood level in percent, so tests can see which light a frame had. The
+top twentieth of the image is a black matte strip (dark in gray, no depth), so tests can see
+whether depth is on the gray grid.
 """
 
 from __future__ import annotations
 
+import datetime
 import threading
 import time
+from typing import Any
 
+import depthai as dai
 import numpy as np
-from ringlocd.drivers.oak.backend import DeviceLost, DeviceRecord, RawFrame, StreamSettings
+from ringlocd.drivers.oak.depthai_backend import DaiApi, DepthaiBackend
 
-QUEUE_SIZE = 4
-
-
-class FakeLink:
-    def __init__(self, backend: FakeBackend, settings: StreamSettings, generation: int) -> None:
-        self.settings = settings
-        self._backend = backend
-        self._gen = generation  # an unplug bumps the backend's generation: this link is dead
-        self._t0 = time.monotonic()
-        self._light: list[tuple[float, float, float]] = [(self._t0 - 1.0, 0.0, 0.0)]
-        self._cursor = {"gray": 0, "depth": 0}
-        self._rng = np.random.default_rng(0)
-        self.closed = False
-        self.illumination_calls: list[tuple[float, float]] = []
-
-    def _alive(self) -> None:
-        if self.closed or not self._backend.present or self._backend.generation != self._gen:
-            raise DeviceLost("Couldn't read data from stream (X_LINK_ERROR)")
-
-    def intrinsics(self) -> tuple[float, float, float, float]:
-        self._alive()
-        return (880.0, 880.0, 639.5, 399.5)
-
-    def set_illumination(self, projector: float, flood: float) -> None:
-        self._alive()
-        self.illumination_calls.append((projector, flood))
-        self._light.append((time.monotonic(), projector, flood))
-
-    def _light_at(self, t: float) -> tuple[float, float]:
-        p = f = 0.0
-        for since, proj, fl in self._light:
-            if since <= t:
-                p, f = proj, fl
-        return p, f
-
-    def _next(self, stream: str, timeout_s: float) -> RawFrame | None:
-        self._alive()
-        period = 1.0 / self.settings.fps
-        now = time.monotonic()
-        newest = int((now - self._t0) / period)
-        k = max(self._cursor[stream], newest - QUEUE_SIZE + 1)  # older frames fell out
-        t_k = self._t0 + k * period
-        if t_k > now + timeout_s:
-            time.sleep(timeout_s)
-            return None
-        if t_k > now:
-            time.sleep(t_k - now)
-        self._alive()
-        self._cursor[stream] = k + 1
-        projector, flood = self._light_at(t_k)
-        return RawFrame(self._image(stream, projector, flood), k, t_k, t_k - self._t0 + 100.0)
-
-    def _image(self, stream: str, projector: float, flood: float) -> np.ndarray:
-        s = self.settings
-        if stream == "gray":
-            img = self._rng.integers(20, 60, (s.height, s.width), dtype=np.uint8)
-            img += np.uint8(round(120 * flood))
-            img[0, 0] = 255 if projector > 0 else 0
-            img[0, 1] = round(100 * flood)
-            return img
-        h, w = s.stereo_height, s.stereo_width
-        depth = (400 + self._rng.normal(0, 0.5, (h, w))).round().astype(np.uint16)
-        depth[: h // 20] = 0  # a black matte strip: never matched
-        if projector <= 0:
-            depth[self._rng.random((h, w)) < 0.9] = 0  # no texture: most pixels unmatched
-        return depth
-
-    def next_gray(self, timeout_s: float) -> RawFrame | None:
-        return self._next("gray", timeout_s)
-
-    def next_depth(self, timeout_s: float) -> RawFrame | None:
-        return self._next("depth", timeout_s)
-
-    def usb_speed(self) -> str:
-        return self._backend.speed
-
-    def close(self) -> None:
-        self.closed = True
+CAM_B_K = [[871.0, 0.0, 652.0], [0.0, 871.0, 390.5], [0.0, 0.0, 1.0]]  # unrectified left
+CAM_C_K = [[880.0, 0.0, 639.5], [0.0, 880.0, 399.5], [0.0, 0.0, 1.0]]  # right = rectified left
+DEVICE_ID = "14442C10D13EABCE00"
+DECIMATING_PRESETS = ("DEFAULT", "HIGH_DETAIL")
+MISALIGNED_ROWS = 6
+SCENE_MM = 400
+PROJECTOR_PX = (0, 2)  # where, on the 1280x800 output grid, the gray image shows the light
+FLOOD_PX = (0, 12)
 
 
-class FakeBackend:
-    """Discovery and connection of one fake OAK-D Pro."""
+def _closed() -> Exception:
+    return dai.MessageQueue.QueueException("MessageQueue was closed")
+
+
+class FakeOak:
+    """One fake OAK-D Pro on the bus: plug it, unplug it, and see what the driver did to it."""
 
     def __init__(
-        self, present: bool = True, appear_after_s: float | None = None, speed: str = "super"
+        self,
+        present: bool = True,
+        appear_after_s: float | None = None,
+        speed: str = "SUPER",
+        light_delay_s: float = 0.02,
+        reconnect_idle_s: float = 10.0,
+        autocal_s: float = 2.5,
     ) -> None:
         self.present = present
         self.speed = speed
-        self.generation = 0
+        self.light_delay_s = light_delay_s
+        self.reconnect_idle_s = reconnect_idle_s
+        self.autocal_s = autocal_s
+        self.generation = 0  # an unplug ends every device handle opened before it
         self.connects = 0
-        self.links: list[FakeLink] = []
+        self.calibration_writes = 0
+        self.devices: list[FakeDevice] = []
         if appear_after_s is not None:
             self.present = False
-            threading.Timer(appear_after_s, self.plug).start()
+            timer = threading.Timer(appear_after_s, self.plug)
+            timer.daemon = True
+            timer.start()
 
     def unplug(self) -> None:
         self.present = False
@@ -120,13 +88,305 @@ class FakeBackend:
     def plug(self) -> None:
         self.present = True
 
-    def list_devices(self) -> list[DeviceRecord]:
-        return [DeviceRecord("1.3", "14442C10D13EABCE00", "unbooted")] if self.present else []
+    def api(self) -> DaiApi:
+        return DaiApi(device=self._device, pipeline=FakePipeline, all_devices=self._list)
 
-    def connect(self, device: DeviceRecord, settings: StreamSettings) -> FakeLink:
+    def backend(self) -> DepthaiBackend:
+        """The real depthai backend, on this fake device."""
+        return DepthaiBackend(self.api())
+
+    def _list(self) -> list[Any]:
         if not self.present:
-            raise RuntimeError("Cannot find any device with given deviceInfo")
+            return []
+        info = dai.DeviceInfo("1.3")
+        info.deviceId = DEVICE_ID
+        info.state = dai.XLinkDeviceState.X_LINK_UNBOOTED
+        return [info]
+
+    def _device(self, info: Any) -> FakeDevice:
+        if not self.present:
+            raise RuntimeError(f"Cannot find any device with given deviceInfo ({info.name})")
         self.connects += 1
-        link = FakeLink(self, settings, self.generation)
-        self.links.append(link)
-        return link
+        dev = FakeDevice(self)
+        self.devices.append(dev)
+        return dev
+
+
+class FakeDevice:
+    """``dai.Device`` as the driver uses it."""
+
+    def __init__(self, oak: FakeOak) -> None:
+        self.oak = oak
+        self._gen = oak.generation
+        self._closed = False
+        self.max_reconnection_attempts: int | None = None  # None: depthai's default (retry)
+        self._light: list[tuple[float, float, float]] = [(-1e9, 0.0, 0.0)]  # (from, proj, flood)
+        self.illumination_calls: list[tuple[float, float]] = []
+        self._lost_at: float | None = None
+        self._reboot_at: float | None = None  # frames restart (sequence 0) from here
+        self.pipeline: FakePipeline | None = None
+
+    # --- connection state ---------------------------------------------------------------------
+    def _state(self) -> str:
+        """open, idle (v3 reconnecting), or closed; an unplug is noticed lazily, on use."""
+        if self._closed:
+            return "closed"
+        if self.oak.generation != self._gen and self._lost_at is None:
+            self._lost_at = time.monotonic()
+        if self._lost_at is None:
+            return "open"
+        if self.max_reconnection_attempts == 0:
+            self._closed = True
+            return "closed"
+        if time.monotonic() - self._lost_at < self.oak.reconnect_idle_s:
+            return "idle"
+        if self.oak.present:  # it came back: rebooted, emitters off, counters from zero
+            self._gen, self._lost_at = self.oak.generation, None
+            self._reboot_at = time.monotonic()
+            self._light.append((time.monotonic(), 0.0, 0.0))
+            return "open"
+        self._closed = True
+        return "closed"
+
+    def setMaxReconnectionAttempts(self, attempts: int, callback: Any = None) -> None:
+        self.max_reconnection_attempts = int(attempts)
+
+    def isClosed(self) -> bool:
+        return self._state() == "closed"
+
+    def close(self) -> None:
+        self._closed = True
+
+    def readCalibration(self) -> dai.CalibrationHandler:
+        cal = dai.CalibrationHandler()
+        cal.setCameraIntrinsics(dai.CameraBoardSocket.CAM_B, CAM_B_K, 1280, 800)
+        cal.setCameraIntrinsics(dai.CameraBoardSocket.CAM_C, CAM_C_K, 1280, 800)
+        return cal
+
+    def getUsbSpeed(self) -> dai.UsbSpeed:
+        return getattr(dai.UsbSpeed, self.oak.speed)
+
+    # --- emitters -----------------------------------------------------------------------------
+    def _set(self, projector: float | None, flood: float | None) -> bool:
+        if self._state() == "closed":
+            raise RuntimeError("Communication exception - possible device error/misconfiguration")
+        _, p, f = self._light[-1]
+        p = p if projector is None else projector
+        f = f if flood is None else flood
+        self._light.append((time.monotonic() + self.oak.light_delay_s, p, f))
+        return True
+
+    def setIrLaserDotProjectorIntensity(self, intensity: float) -> bool:
+        self.illumination_calls.append((intensity, self._light[-1][2]))
+        return self._set(intensity, None)
+
+    def setIrFloodLightIntensity(self, intensity: float) -> bool:
+        self.illumination_calls[-1] = (self.illumination_calls[-1][0], intensity)
+        return self._set(None, intensity)
+
+    def light_at(self, t: float) -> tuple[float, float]:
+        p = f = 0.0
+        for since, proj, fl in self._light:
+            if since <= t:
+                p, f = proj, fl
+        return p, f
+
+
+class FakePipeline:
+    """``dai.Pipeline(device)``: nodes, auto-calibration, start and stop."""
+
+    def __init__(self, device: FakeDevice) -> None:
+        self.device = device
+        device.pipeline = self
+        self._host = dai.Pipeline(False)  # depthai's own auto-calibration setting and enum
+        self.cameras: list[FakeCamera] = []
+        self.stereo: FakeStereo | None = None
+        self._running = False
+        self.t0 = 0.0
+
+    def setAutoCalibrationMode(self, mode: Any) -> None:
+        self._host.setAutoCalibrationMode(mode)
+
+    def getAutoCalibrationMode(self) -> Any:
+        return self._host.getAutoCalibrationMode()
+
+    def create(self, kind: Any) -> Any:
+        if kind is dai.node.Camera:
+            self.cameras.append(FakeCamera(self))
+            return self.cameras[-1]
+        if kind is dai.node.StereoDepth:
+            self.stereo = FakeStereo(self)
+            return self.stereo
+        raise RuntimeError(f"the fake OAK has no {kind}")
+
+    def start(self) -> None:
+        if self.getAutoCalibrationMode() != dai.Pipeline.AutoCalibrationMode.OFF:
+            self.device.oak.calibration_writes += 1
+            time.sleep(self.device.oak.autocal_s)
+        self.t0 = time.monotonic()
+        self._running = True
+
+    def stop(self) -> None:
+        self._running = False
+
+    def isRunning(self) -> bool:
+        return self._running and self.device._state() != "closed"
+
+
+class FakeCamera:
+    def __init__(self, pipeline: FakePipeline) -> None:
+        self.pipeline = pipeline
+        self.initialControl = dai.CameraControl()
+        self.socket: Any = None
+        self.fps = 30.0
+
+    def build(self, socket: Any) -> FakeCamera:
+        self.socket = socket
+        return self
+
+    def requestOutput(self, size: tuple[int, int], type: Any, fps: float) -> tuple[int, int]:
+        self.fps = float(fps)
+        return size
+
+
+class FakeOutput:
+    def __init__(self, stereo: FakeStereo, stream: str) -> None:
+        self.stereo = stereo
+        self.stream = stream
+
+    def createOutputQueue(self, maxSize: int, blocking: bool) -> FakeQueue:
+        return FakeQueue(self.stereo, self.stream, maxSize)
+
+
+class FakeStereo:
+    def __init__(self, pipeline: FakePipeline) -> None:
+        self.pipeline = pipeline
+        self.initialConfig = dai.StereoDepthConfig()
+        self.align_camera: Any = None
+        self.size = (1280, 800)
+        self.preset: Any = None
+        self.rectification = self.extended = self.lr_check = False
+        self.rectifiedLeft = FakeOutput(self, "gray")
+        self.depth = FakeOutput(self, "depth")
+        self._previous: np.ndarray | None = None
+        self._rng = np.random.default_rng(0)
+
+    def build(self, left: tuple[int, int], right: tuple[int, int], presetMode: Any) -> FakeStereo:
+        self.size, self.preset = left, presetMode
+        if presetMode.name in DECIMATING_PRESETS:
+            self.initialConfig.postProcessing.decimationFilter.decimationFactor = 2
+        return self
+
+    def setDepthAlign(self, align: Any) -> None:
+        if isinstance(align, dai.CameraBoardSocket):
+            self.align_camera = align
+        else:
+            self.initialConfig.algorithmControl.depthAlign = align
+            self.align_camera = None
+
+    def setRectification(self, on: bool) -> None:
+        self.rectification = on
+
+    def setExtendedDisparity(self, on: bool) -> None:
+        self.extended = on
+
+    def setLeftRightCheck(self, on: bool) -> None:
+        self.lr_check = on
+
+    @property
+    def aligned(self) -> bool:
+        rectified_left = dai.StereoDepthConfig.AlgorithmControl.DepthAlign.RECTIFIED_LEFT
+        return self.align_camera is None and (
+            self.initialConfig.algorithmControl.depthAlign == rectified_left
+        )
+
+    # --- images ---------------------------------------------------------------------------------
+    def image(self, stream: str, projector: float, flood: float) -> np.ndarray:
+        w, h = self.size
+        strip = h // 20
+        if stream == "gray":
+            img = self._rng.integers(20, 60, (h, w), dtype=np.uint8)
+            img += np.uint8(round(120 * flood))
+            img[:strip] = 5
+            b = w // 160  # marker blocks scale with the grid, so 400P upsampled still shows them
+            img[:2, :b] = 255 if projector > 0 else 0
+            img[:2, b : 2 * b] = round(100 * flood)
+            return img
+        cfg = self.initialConfig
+        lit = projector > 0
+        depth = (SCENE_MM + self._rng.normal(0, 0.5, (h, w))) if lit else np.full((h, w), 300.0)
+        conf = self._rng.uniform(60, 190, (h, w)) if lit else self._rng.uniform(0, 60, (h, w))
+        valid = conf > cfg.getConfidenceThreshold()  # v3: over the threshold is kept
+        valid[: strip if self.aligned else strip + MISALIGNED_ROWS] = False
+        depth = np.where(valid, depth, 0.0)
+        if cfg.postProcessing.temporalFilter.enable and self._previous is not None:
+            prev = self._previous
+            both = (depth > 0) & (prev > 0)
+            depth = np.where(both, 0.4 * depth + 0.6 * prev, np.where(depth > 0, depth, prev))
+        self._previous = depth
+        d = max(1, int(cfg.postProcessing.decimationFilter.decimationFactor))
+        return np.rint(depth[::d, ::d]).astype(np.uint16)
+
+
+class FakeQueue:
+    """An output queue of ``maxSize`` non-blocking: the newest frames; a slow reader loses the
+    oldest. Frames are depthai ``ImgFrame`` objects."""
+
+    def __init__(self, stereo: FakeStereo, stream: str, size: int) -> None:
+        self.stereo = stereo
+        self.stream = stream
+        self.size = size
+        self._cursor = 0
+        self._epoch: float | None = None
+
+    def get(self, timeout: datetime.timedelta) -> dai.ImgFrame | None:
+        pipeline = self.stereo.pipeline
+        dev = pipeline.device
+        wait = timeout.total_seconds()
+        state = dev._state()
+        if state == "closed":
+            raise _closed()
+        if state == "idle":  # v3 reconnecting: the stream just goes quiet
+            time.sleep(wait)
+            return None
+        epoch = dev._reboot_at or pipeline.t0
+        if epoch != self._epoch:
+            self._epoch, self._cursor = epoch, 0
+        period = 1.0 / pipeline.cameras[0].fps
+        now = time.monotonic()
+        newest = int((now - epoch) / period) - 1  # frame k's exposure ends at epoch + (k+1)/fps
+        k = max(self._cursor, newest - self.size + 1)
+        end = epoch + (k + 1) * period
+        if end > now + wait:
+            time.sleep(wait)
+            return None
+        if end > now:
+            time.sleep(end - now)
+        if dev._state() == "closed":
+            raise _closed()
+        self._cursor = k + 1
+        return self._frame(k, end, period)
+
+    def _frame(self, k: int, end: float, period: float) -> dai.ImgFrame:
+        pipeline = self.stereo.pipeline
+        exposure = pipeline.cameras[0].initialControl.getExposureTime()
+        projector, flood = pipeline.device.light_at(end - exposure.total_seconds())
+        data = self.stereo.image(self.stream, projector, flood)
+        frame = dai.ImgFrame()
+        frame.setType(dai.ImgFrame.Type.GRAY8 if self.stream == "gray" else dai.ImgFrame.Type.RAW16)
+        frame.setWidth(data.shape[1])
+        frame.setHeight(data.shape[0])
+        frame.setFrame(data)
+        frame.setSequenceNum(k)
+        settings = frame.cam
+        settings.exposureTimeUs = int(exposure.total_seconds() * 1e6)
+        frame.cam = settings
+        frame.setTimestamp(datetime.timedelta(seconds=end))
+        frame.setTimestampDevice(datetime.timedelta(seconds=end - pipeline.t0 + 100.0))
+        w, h = self.stereo.size
+        k_rect = [
+            [v * (w / 1280 if i == 0 else h / 800) for v in row] for i, row in enumerate(CAM_C_K)
+        ]
+        k_rect[2] = [0.0, 0.0, 1.0]
+        frame.setTransformation(dai.ImgTransformation(data.shape[1], data.shape[0], k_rect))
+        return frame

@@ -32,6 +32,7 @@ class FakeUsbDevice:
     iSerialNumber: int = 3
     bNumConfigurations: int = 1
     resets: list[int] = field(default_factory=list)
+    reset_fails: bool = False  # libusb's answer while the device re-enumerates
 
     @property
     def port_number(self) -> int:
@@ -78,3 +79,5 @@ class FakeUsbBackend(usb.backend.IBackend):  # type: ignore[misc]
 
     def reset_device(self, handle: FakeUsbDevice) -> None:
         handle.resets.append(1)
+        if handle.reset_fails:
+            raise usb.core.USBError("Entity not found", errno=errno.ENODEV)
