@@ -24,6 +24,11 @@ Frames
     own CLOCK_REALTIME stamp in ns, the device time where the device has one, and a sequence
     number that never goes backwards. Live cameras count every capture; replay re-emits the
     take's frame index, which the gray and depth of one pair share.
+``facts()`` and ``measure_switch(mode)``
+    What only a device can say about itself, for ``ringlocd check``: USB speed, calibration,
+    chip temperature, clock offset, frames discarded at light switches, and the measured number
+    of frames until the gray level settles after a switch. None where a source has no such
+    thing (the simulator has no USB; a take has no emitters).
 Errors
     CameraUnavailable (not open, unplugged), CaptureTimeout (deadline passed), BadFrame (the
     backend produced something that breaks this contract), EndOfStream (a take ran out),
@@ -35,6 +40,7 @@ from __future__ import annotations
 
 import abc
 import logging
+from dataclasses import dataclass
 from types import TracebackType
 
 import numpy as np
@@ -44,6 +50,17 @@ from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
 from ringlocd.modes import QualityMode, get_mode
 
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class DeviceFacts:
+    """What a device says about itself; None where a source has no such thing."""
+
+    usb_speed: str | None = None  # "super", "high" (USB2), ...
+    calibration: str | None = None  # "present (...)" or "absent"
+    chip_temperature_c: float | None = None
+    clock_offset_ms: float | None = None  # host-synced minus device clock, at the last frame
+    discarded_frames: int | None = None  # frames in flight at a light switch, dropped so far
 
 
 class Camera(abc.ABC):
@@ -107,6 +124,16 @@ class Camera(abc.ABC):
         """Intrinsics of the gray grid (and so of the registered depth)."""
         self._require_online()
         return self._intrinsics()
+
+    def facts(self) -> DeviceFacts:
+        """What the device says about itself (all None for sources that are not devices)."""
+        return DeviceFacts()
+
+    def measure_switch(self, mode: str | QualityMode) -> int | None:
+        """Frames, from the first exposed after a switch to the gray step's light, until the gray
+        level settles; None for sources without emitters."""
+        get_mode(mode)
+        return None
 
     # --- acquisition -----------------------------------------------------------------------------
     def capture_gray(self, mode: str | QualityMode) -> GrayFrame:

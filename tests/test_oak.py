@@ -48,6 +48,15 @@ def test_gray_and_depth_get_only_frames_exposed_under_their_own_light() -> None:
     assert calls[:2] == [(0.0, 1.0), (1.0, 0.0)]  # gray: flood only; depth: projector only
 
 
+def test_oneshot_pairs_meet_on_one_exposure_however_slow_the_host() -> None:
+    # The fake makes each frame when it is read, so reading the stale frames costs real time,
+    # as a loaded host does: the gray queue may have dropped the depth frame's match by then.
+    with OakCamera("oak://", backend=FakeOak().backend()) as cam:
+        for _ in range(4):
+            gray, depth = cam.capture_oneshot("oneshot")
+            assert gray.seq == depth.seq and gray.image[PROJECTOR_PX] == 255
+
+
 def test_without_settle_frames_the_light_delay_spoils_the_gray_image(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:

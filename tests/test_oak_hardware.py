@@ -7,6 +7,8 @@ import pytest
 from ringlocd.drivers import camera_for_url
 from ringlocd.drivers.oak.usb import list_cameras
 
+from ringlocd.check import check_camera, passed
+from ringlocd.modes import MODES
 from ringlocd.pipeline import locate_frame
 
 pytestmark = pytest.mark.hardware
@@ -40,3 +42,10 @@ def test_a_ring_in_view_is_located() -> None:
         gray, depth = cam.acquire("static_quality")
         result = locate_frame(gray.image, depth.depth, cam.intrinsics)
     assert result.markers, [r.reason for r in result.rejected]
+
+
+def test_the_first_day_check_passes_on_the_real_camera() -> None:
+    items = check_camera(camera_for_url("oak://"), list(MODES.values()), 4, progress=False)
+    assert passed(items), [(i.mode, i.name, i.reason) for i in items if i.status != "pass"]
+    sources = {i.value["source"] for i in items if i.name == "intrinsics"}
+    assert sources == {"rectified-left frame transformation"}, sources

@@ -92,6 +92,14 @@ class OakLink(Protocol):
         """``super``, ``high`` (USB2), ... as depthai reports it."""
         ...
 
+    def calibration(self) -> str:
+        """``present (...)`` with what the EEPROM says of its date, or ``absent``."""
+        ...
+
+    def chip_temperature_c(self) -> float:
+        """The chip's average temperature."""
+        ...
+
     def close(self) -> None:
         """Stop the pipeline and release the device (idempotent, never raises)."""
         ...

@@ -18,10 +18,10 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
-from ringlocd.drivers.base import Camera
+from ringlocd.drivers.base import Camera, DeviceFacts
 from ringlocd.drivers.oak import usb
 from ringlocd.drivers.oak.backend import DeviceLost, DeviceRecord, OakBackend, OakLink, RawFrame
 from ringlocd.drivers.oak.settings import SETTLE_FRAMES, stream_settings
@@ -31,9 +31,11 @@ from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
 from ringlocd.modes import DEFAULT_MODE, QualityMode, get_mode
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 TIMEOUT_MARGIN_S = 1.0  # beyond a step's expected time before a capture counts as stalled
 USB_RESET_EVERY_S = 60.0  # a stuck device gets at most one USB reset in this long
+SWITCH_PROBE_FRAMES = 8  # gray frames watched after a light switch (ringlocd check)
 
 
 def default_backend() -> OakBackend:
@@ -66,6 +68,7 @@ class OakCamera(Camera):
         self._seq = 0
         self.device: DeviceRecord | None = None
         self.discarded = 0  # frames dropped because they carried the previous illumination
+        self._clock_offset_s: float | None = None  # host-synced minus device time, last frame
         self._last_mode = get_mode(DEFAULT_MODE)
         self._last_reset = -1e9
 
@@ -196,6 +199,7 @@ class OakCamera(Camera):
 
     def _stamp(self, frame: RawFrame) -> tuple[int, int]:
         """CLOCK_REALTIME ns of a host-synced monotonic time, and the device time in ns."""
+        self._clock_offset_s = frame.host_s - frame.device_s
         age_ns = round((time.monotonic() - frame.host_s) * 1e9)
         return time.time_ns() - age_ns, round(frame.device_s * 1e9)
 
@@ -203,13 +207,52 @@ class OakCamera(Camera):
         self._seq += 1  # our own count: the device's restarts when the pipeline is rebuilt
         return self._seq
 
-    def _guard(
-        self, step: Callable[[], GrayFrame | DepthFrame | tuple[GrayFrame, DepthFrame]]
-    ) -> GrayFrame | DepthFrame | tuple[GrayFrame, DepthFrame]:
+    def _guard(self, step: Callable[[], T]) -> T:
         try:
             return step()
         except DeviceLost as exc:
             raise self._lost(str(exc)) from None
+
+    # --- what the device says about itself (ringlocd check) ---------------------------------
+    def facts(self) -> DeviceFacts:
+        self._require_online()
+        assert self._link is not None
+        link = self._link
+        return self._guard(
+            lambda: DeviceFacts(
+                usb_speed=link.usb_speed(),
+                calibration=link.calibration(),
+                chip_temperature_c=link.chip_temperature_c(),
+                clock_offset_ms=None
+                if self._clock_offset_s is None
+                else round(self._clock_offset_s * 1e3, 3),
+                discarded_frames=self.discarded,
+            )
+        )
+
+    def measure_switch(self, mode: str | QualityMode) -> int | None:
+        """Switch from the depth step's light to the gray step's and watch the raw gray level:
+        the frames, from the first one exposed after the command, until it stays settled."""
+        row = get_mode(mode)
+        self._require_online()
+        return settle_frames(self._guard(lambda: self._switch_levels(row)))
+
+    def _switch_levels(self, mode: QualityMode) -> list[float]:
+        link = self._ready(mode)
+        link.set_illumination(mode.projector, 0.0)
+        time.sleep(4 / link.settings.fps)  # well under the depth step's light
+        link.set_illumination(0.0, mode.flood)
+        commanded = time.monotonic()
+        deadline = commanded + 2.0
+        levels: list[float] = []
+        while len(levels) < SWITCH_PROBE_FRAMES and time.monotonic() < deadline:
+            frame = link.next_gray(0.5)
+            if frame is not None and frame.host_s >= commanded:
+                h, w = frame.data.shape
+                levels.append(float(frame.data[h // 4 : 3 * h // 4, w // 4 : 3 * w // 4].mean()))
+        if len(levels) < SWITCH_PROBE_FRAMES:
+            raise CaptureTimeout(f"{self.url}: too few gray frames to measure the light switch")
+        return levels
 
     # --- captures --------------------------------------------------------------------------------
     def _gray(self, mode: QualityMode) -> GrayFrame:
@@ -236,14 +279,14 @@ class OakCamera(Camera):
         after = self._switch(link, mode.projector, mode.flood)
         deadline = time.monotonic() + mode.acquisition_s + TIMEOUT_MARGIN_S
         (depth,) = self._clean_frames(link.next_depth, after, 1, deadline, "depth")
-        gray = None
-        while gray is None or gray.sequence < depth.sequence:  # the same exposure as the depth
-            (gray,) = self._clean_frames(link.next_gray, after, 1, deadline, "gray")
-        if gray.sequence != depth.sequence:
-            raise CaptureTimeout(
-                f"{self.url}: gray {gray.sequence} and depth {depth.sequence} "
-                "are not from one exposure"
-            )
+        (gray,) = self._clean_frames(link.next_gray, after, 1, deadline, "gray")
+        # The same exposure on both streams: step the one that is behind until the sequence
+        # numbers meet. A slow host may find the other queue has already dropped the match.
+        while gray.sequence != depth.sequence:
+            if gray.sequence < depth.sequence:
+                (gray,) = self._clean_frames(link.next_gray, after, 1, deadline, "gray")
+            else:
+                (depth,) = self._clean_frames(link.next_depth, after, 1, deadline, "depth")
         stamp, dev = self._stamp(depth)
         seq = self._next_seq()
         return (
@@ -267,19 +310,21 @@ class OakCamera(Camera):
         )
 
     def _capture_gray(self, mode: QualityMode) -> GrayFrame:
-        out = self._guard(lambda: self._gray(mode))
-        assert isinstance(out, GrayFrame)
-        return out
+        return self._guard(lambda: self._gray(mode))
 
     def _capture_depth(self, mode: QualityMode) -> DepthFrame:
-        out = self._guard(lambda: self._depth(mode))
-        assert isinstance(out, DepthFrame)
-        return out
+        return self._guard(lambda: self._depth(mode))
 
     def _capture_oneshot(self, mode: QualityMode) -> tuple[GrayFrame, DepthFrame]:
-        out = self._guard(lambda: self._oneshot(mode))
-        assert isinstance(out, tuple)
-        return out
+        return self._guard(lambda: self._oneshot(mode))
+
+
+def settle_frames(levels: list[float], tolerance: float = 0.05) -> int:
+    """How many leading values differ from the last by more than ``tolerance`` (relative), up
+    to the last one that does: the frames before the level stays settled."""
+    final = levels[-1]
+    off = [abs(v - final) > tolerance * max(abs(final), 1.0) for v in levels]
+    return max((i + 1 for i, o in enumerate(off) if o), default=0)
 
 
 def average_depth(frames: list[np.ndarray]) -> np.ndarray:

@@ -221,6 +221,19 @@ class DepthaiLink:
     def usb_speed(self) -> str:
         return _SPEEDS.get(self._device.getUsbSpeed().name, "unknown")
 
+    def calibration(self) -> str:
+        if not self._device.isCalibrationAvailable():
+            return "absent"
+        # The EEPROM keeps the factory batch time, not a calibration date of its own.
+        batch = int(self._device.readCalibration().getEepromData().batchTime)
+        if batch <= 0:
+            return "present (the EEPROM records no date)"
+        day = datetime.datetime.fromtimestamp(batch, datetime.UTC).date()
+        return f"present (factory batch of {day})"
+
+    def chip_temperature_c(self) -> float:
+        return float(self._device.getChipTemperature().average)
+
     def close(self) -> None:
         for step in (self._pipeline.stop, self._device.close):
             try:

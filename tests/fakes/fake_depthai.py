@@ -65,8 +65,10 @@ class FakeOak:
         light_delay_s: float = 0.02,
         reconnect_idle_s: float = 10.0,
         autocal_s: float = 2.5,
+        temperature_c: float = 46.5,
     ) -> None:
         self.present = present
+        self.temperature_c = temperature_c
         self.speed = speed
         self.light_delay_s = light_delay_s
         self.reconnect_idle_s = reconnect_idle_s
@@ -165,6 +167,14 @@ class FakeDevice:
 
     def getUsbSpeed(self) -> dai.UsbSpeed:
         return getattr(dai.UsbSpeed, self.oak.speed)
+
+    def isCalibrationAvailable(self) -> bool:
+        return True
+
+    def getChipTemperature(self) -> dai.ChipTemperature:
+        t = dai.ChipTemperature()
+        t.average = self.oak.temperature_c
+        return t
 
     # --- emitters -----------------------------------------------------------------------------
     def _set(self, projector: float | None, flood: float | None) -> bool:

@@ -1,0 +1,287 @@
+"""``ringlocd check``: the first-day check of a camera, per quality mode, as pass/warn/fail lines.
+
+An integrator runs it the day the camera arrives; ops run it after a service visit or a move. It
+works on any source (``oak://``, ``sim://``, ``replay://``), through the camera contract only:
+what a source cannot say (the simulator has no USB, a take no emitters) is ``n/a``, which does
+not fail the check. The exit status is 0 when every line passed or is n/a, and 1 otherwise.
+
+The bounds are operating guidance, each with its reason next to it:
+
+- **depth fill** in the central quarter of the image (the middle half of each axis) with the
+  projector on: skin and rings at 300-700 mm match almost everywhere there, so under 80% the
+  projector, the exposure or the distance is off, and under 50% no ring can be located;
+- **rate**: acquisitions per second, from the frames' own stamps, against the mode table's
+  1 / acquisition_s: under 80% the USB link or the host is too slow for the mode;
+- **light switch**: the frames until the gray level settles must fit in the driver's settle
+  wait (drivers/oak/settings.py, SETTLE_FRAMES), or gray images carry the projector's dots;
+- **chip temperature**: the Myriad X is rated to 105 C at the junction: warn from 80, fail
+  from 95;
+- **clock**: the offset of the device clock to the host-synced time must not drift by more than
+  1 ms per second over the run, or stamps stop meaning the time of exposure;
+- **intrinsics**: a horizontal field of view of 60-95 deg (OAK-D Pro mono: about 72-80) and a
+  principal point within 10% of the image centre; anything else is not this camera's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from ringlocd.drivers import Camera, camera_for_url
+from ringlocd.errors import BadFrame, CameraError
+from ringlocd.frames import DepthFrame, GrayFrame
+from ringlocd.modes import MODES, QualityMode, get_mode
+from ringlocd.progress import Progress
+
+FILL = (0.8, 0.5)  # pass from, warn from (share of valid depth in the central quarter)
+RATE = (0.8, 0.5)  # pass from, warn from (share of the mode table's rate)
+TEMPERATURE_C = (80.0, 95.0)  # warn from, fail from
+DRIFT_MS_PER_S = 1.0
+HFOV_DEG = (60.0, 95.0)
+CENTRE_SHARE = 0.10
+STATUSES = ("pass", "n/a", "warn", "fail")
+
+
+@dataclass(frozen=True)
+class Item:
+    """One line of the check."""
+
+    mode: str
+    name: str
+    status: str  # pass, n/a, warn or fail
+    value: Any
+    reason: str
+
+
+def _graded(value: float, good: float, fair: float) -> str:
+    return "pass" if value >= good else "warn" if value >= fair else "fail"
+
+
+def _capture(camera: Camera, mode: QualityMode, frames: int) -> list[tuple[GrayFrame, DepthFrame]]:
+    return [camera.acquire(mode) for _ in range(frames)]
+
+
+def _fill(depth: DepthFrame) -> float:
+    h, w = depth.depth.shape
+    centre = depth.depth[h // 4 : 3 * h // 4, w // 4 : 3 * w // 4]
+    return float((centre > 0).mean())
+
+
+def _intrinsics_items(camera: Camera, mode: str) -> list[Item]:
+    k = camera.intrinsics
+    hfov = math.degrees(2 * math.atan(k.width / 2 / k.fx))
+    off = max(abs(k.cx - (k.width - 1) / 2) / k.width, abs(k.cy - (k.height - 1) / 2) / k.height)
+    value = {"fx": k.fx, "fy": k.fy, "cx": k.cx, "cy": k.cy, "source": k.source or None}
+    if not HFOV_DEG[0] <= hfov <= HFOV_DEG[1] or off > CENTRE_SHARE:
+        status = "fail"
+        reason = (
+            f"horizontal FOV {hfov:.1f} deg, principal point {off:.0%} off centre: "
+            "not an OAK-D Pro mono calibration"
+        )
+    elif not k.source:
+        status, reason = "warn", f"HFOV {hfov:.1f} deg; their source is not recorded"
+    else:
+        status, reason = "pass", f"HFOV {hfov:.1f} deg, from {k.source}"
+    return [Item(mode, "intrinsics", status, value, reason)]
+
+
+def _frame_items(mode: QualityMode, pairs: list[tuple[GrayFrame, DepthFrame]]) -> list[Item]:
+    depth = pairs[-1][1]
+    out = [
+        Item(
+            mode.name,
+            "depth size",
+            "pass",
+            f"{depth.depth.shape[1]}x{depth.depth.shape[0]}",
+            f"{depth.depth.shape[1]}x{depth.depth.shape[0]}, on the gray grid",
+        )
+    ]
+    fill = min(_fill(d) for _, d in pairs)
+    out.append(
+        Item(
+            mode.name,
+            "depth fill",
+            _graded(fill, *FILL),
+            round(fill, 3),
+            f"{fill:.0%} valid in the central quarter, worst of {len(pairs)} frames "
+            f"(pass from {FILL[0]:.0%})",
+        )
+    )
+    stamps = [d.stamp_ns for _, d in pairs]
+    if len(stamps) < 2 or stamps[-1] <= stamps[0]:
+        out.append(Item(mode.name, "rate", "n/a", None, "needs 2 frames with rising stamps"))
+    else:
+        rate = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e9)
+        share = rate * mode.acquisition_s
+        out.append(
+            Item(
+                mode.name,
+                "rate",
+                _graded(share, *RATE),
+                round(rate, 3),
+                f"{rate:.2f}/s, {share:.0%} of the mode's {1 / mode.acquisition_s:.2f}/s",
+            )
+        )
+    out.append(_clock_item(mode.name, pairs))
+    return out
+
+
+def _clock_item(mode: str, pairs: list[tuple[GrayFrame, DepthFrame]]) -> Item:
+    rows = [(d.stamp_ns, d.device_ns) for _, d in pairs if d.device_ns is not None]
+    if len(rows) < 2:
+        return Item(mode, "clock drift", "n/a", None, "the source has no device clock")
+    span_s = (rows[-1][0] - rows[0][0]) / 1e9
+    offsets = [(host - dev) / 1e6 for host, dev in rows]
+    drift = abs(offsets[-1] - offsets[0]) / max(span_s, 1e-9)
+    return Item(
+        mode,
+        "clock drift",
+        "pass" if drift <= DRIFT_MS_PER_S else "warn",
+        round(drift, 4),
+        f"{drift:.3f} ms/s over {span_s:.1f} s (pass up to {DRIFT_MS_PER_S} ms/s)",
+    )
+
+
+def _device_items(camera: Camera, mode: QualityMode) -> list[Item]:
+    f = camera.facts()
+    out = []
+    if f.usb_speed is None:
+        out.append(Item(mode.name, "usb", "n/a", None, f"{camera.scheme}:// is not a USB device"))
+    else:
+        ok = f.usb_speed in ("super", "super_plus")
+        out.append(
+            Item(
+                mode.name,
+                "usb",
+                "pass" if ok else "warn",
+                f.usb_speed,
+                "SuperSpeed" if ok else "below SuperSpeed: use a USB3 port and cable",
+            )
+        )
+    if f.calibration is None:
+        out.append(Item(mode.name, "calibration", "n/a", None, "no device calibration"))
+    else:
+        ok = f.calibration.startswith("present")
+        out.append(
+            Item(mode.name, "calibration", "pass" if ok else "fail", f.calibration, f.calibration)
+        )
+    if f.chip_temperature_c is None:
+        out.append(Item(mode.name, "temperature", "n/a", None, "no chip sensor"))
+    else:
+        t = f.chip_temperature_c
+        status = "fail" if t >= TEMPERATURE_C[1] else "warn" if t >= TEMPERATURE_C[0] else "pass"
+        out.append(
+            Item(mode.name, "temperature", status, round(t, 1), f"{t:.1f} C (Myriad X: 105 max)")
+        )
+    out.append(_switch_item(camera, mode, f.discarded_frames))
+    return out
+
+
+def _switch_item(camera: Camera, mode: QualityMode, discarded: int | None) -> Item:
+    if mode.oneshot:
+        return Item(mode.name, "light switch", "n/a", None, "oneshot does not switch the light")
+    settle = camera.measure_switch(mode)
+    if settle is None:
+        return Item(mode.name, "light switch", "n/a", None, "the source has no emitters")
+    from ringlocd.drivers.oak.settings import SETTLE_FRAMES
+
+    return Item(
+        mode.name,
+        "light switch",
+        "pass" if settle <= SETTLE_FRAMES else "fail",
+        {"settle_frames": settle, "discarded_frames": discarded},
+        f"gray level settled after {settle} frame(s); the driver waits {SETTLE_FRAMES}",
+    )
+
+
+def check_mode(camera: Camera, mode: QualityMode, frames: int) -> list[Item]:
+    """Every line for one mode (the camera is open)."""
+    try:
+        pairs = _capture(camera, mode, frames)
+    except (BadFrame, CameraError) as exc:
+        return [Item(mode.name, "capture", "fail", None, str(exc)[:300])]
+    items = _device_items(camera, mode) + _intrinsics_items(camera, mode.name)
+    return items + _frame_items(mode, pairs)
+
+
+def check_camera(
+    camera: Camera, modes: Sequence[QualityMode], frames: int, progress: bool = True
+) -> list[Item]:
+    """Open the camera, check each mode, close it. A camera that cannot open is one fail line."""
+    try:
+        camera.open()
+    except CameraError as exc:
+        return [Item("-", "open", "fail", None, str(exc)[:300])]
+    out: list[Item] = []
+    bar = Progress(len(modes), "check", enabled=progress)
+    try:
+        for mode in bar.iterate(modes):
+            out += check_mode(camera, mode, frames)
+    finally:
+        camera.close()
+    return out
+
+
+def render(source: str, items: list[Item]) -> str:
+    """The check as readable lines, grouped by mode, with a summary."""
+    lines = [f"ringlocd check: {source}"]
+    mode = None
+    for it in items:
+        if it.mode != mode:
+            mode = it.mode
+            lines.append(f"{mode}")
+        lines.append(f"  {it.status.upper():<5} {it.name:<13} {it.reason}")
+    bad = [it for it in items if it.status in ("warn", "fail")]
+    lines.append("all passed" if not bad else f"{len(bad)} line(s) did not pass")
+    return "\n".join(lines)
+
+
+def passed(items: list[Item]) -> bool:
+    """True when no line is a warning or a failure."""
+    return all(it.status in ("pass", "n/a") for it in items)
+
+
+def add_parser(sub: Any, source_type: Callable[[str], str]) -> None:
+    """The ``check`` subcommand."""
+    p = sub.add_parser(
+        "check",
+        help="first-day check of a camera, per mode (pass/warn/fail; exit 1 unless all pass)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--source", type=source_type, required=True, help="camera URL or take")
+    p.add_argument(
+        "--mode",
+        choices=[*MODES, "all"],
+        default="all",
+        help="one quality mode, or all of them (default: %(default)s)",
+    )
+    p.add_argument(
+        "--frames", type=int, default=4, help="acquisitions per mode (default: %(default)s)"
+    )
+    p.add_argument("--json", action="store_true", help="print the lines as JSON")
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run the check for ``args`` and print it; 0 when every line passed."""
+    modes = list(MODES.values()) if args.mode == "all" else [get_mode(args.mode)]
+    items = check_camera(camera_for_url(args.source), modes, args.frames, not args.json)
+    if args.json:
+        doc = {"source": args.source, "passed": passed(items), "items": [asdict(i) for i in items]}
+        print(json.dumps(doc, indent=2, default=_jsonable))
+    else:
+        print(render(args.source, items))
+    return 0 if passed(items) else 1
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")

@@ -1,0 +1,75 @@
+"""``ringlocd check``: the first-day check, on the simulator, a take and the OAK driver's fake."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from ringlocd.drivers.oak.camera import OakCamera
+
+from ringlocd.check import check_camera, passed
+from ringlocd.cli import main as cli_main
+from ringlocd.modes import MODES
+
+from .conftest import SIM_URL
+from .fakes.fake_depthai import FakeOak
+
+LINES = {"usb", "calibration", "temperature", "light switch", "intrinsics", "depth size",
+         "depth fill", "rate", "clock drift"}  # fmt: skip
+
+
+def _run(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, dict]:  # type: ignore[type-arg]
+    rc = cli_main(["check", *args, "--json"])
+    return rc, json.loads(capsys.readouterr().out)
+
+
+def test_check_passes_on_the_simulator_and_says_what_it_cannot_know(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    rc, doc = _run(capsys, "--source", SIM_URL, "--mode", "static_fast", "--frames", "3")
+    assert rc == 0 and doc["passed"]
+    lines = {i["name"]: i for i in doc["items"]}
+    assert set(lines) == LINES
+    assert lines["usb"]["status"] == "n/a" and "not a USB device" in lines["usb"]["reason"]
+    assert lines["intrinsics"]["value"]["source"] == "simulator"
+    assert lines["depth fill"]["status"] == "pass" and lines["depth fill"]["value"] >= 0.8
+    assert lines["rate"]["status"] == "pass"  # virtual time keeps to the mode table
+
+
+def test_check_on_a_take_reads_what_was_recorded(
+    capsys: pytest.CaptureFixture[str], sim_take: Path
+) -> None:
+    rc, doc = _run(capsys, "--source", str(sim_take), "--mode", "static_fast", "--frames", "2")
+    lines = {i["name"]: i for i in doc["items"]}
+    assert lines["intrinsics"]["value"]["source"] == "simulator"  # camera.json keeps it
+    assert lines["light switch"]["status"] == "n/a"
+    assert rc == (0 if doc["passed"] else 1)
+
+
+def test_a_camera_that_cannot_open_fails_the_check(capsys: pytest.CaptureFixture[str]) -> None:
+    # The real depthai backend: no device of that id is attached (none at all in CI).
+    rc, doc = _run(capsys, "--source", "oak://NOPE", "--mode", "static_fast")
+    assert rc == 1 and not doc["passed"]
+    assert doc["items"][0]["name"] == "open" and "oak://NOPE" in doc["items"][0]["reason"]
+
+
+def test_check_of_every_mode_on_the_oak_driver() -> None:
+    items = check_camera(
+        OakCamera("oak://", backend=FakeOak().backend()), list(MODES.values()), 2, progress=False
+    )
+    assert passed(items), [i for i in items if i.status != "pass"]
+    assert {i.mode for i in items} == set(MODES)
+    switch = [i for i in items if i.name == "light switch" and i.status == "pass"]
+    assert len(switch) == len(MODES) - 1  # every two-step mode measured it; oneshot has none
+
+
+def test_check_names_a_slow_link_a_hot_chip_and_a_late_light() -> None:
+    oak = FakeOak(speed="HIGH", temperature_c=88.0, light_delay_s=0.12)
+    items = check_camera(
+        OakCamera("oak://", backend=oak.backend()), [MODES["static_fast"]], 2, progress=False
+    )
+    status = {i.name: i.status for i in items}
+    assert status["usb"] == "warn" and status["temperature"] == "warn"
+    assert status["light switch"] == "fail"  # 120 ms is more than the 2 frames the driver waits
+    assert not passed(items)
