@@ -15,9 +15,11 @@ does, with :class:`~ringlocd.errors.CameraUnavailable`.
     depth scale (depth units per metre). Valid once open; raises CameraUnavailable before.
 ``capture_gray(mode)`` then ``capture_depth(mode)``
     The two-step acquisition: a clean gray image (flood light on, projector off), then depth
-    (projector on). ``capture_oneshot(mode)`` is the simultaneous acquisition: one exposure with
-    the projector on, so the gray image shows the speckle dots. ``mode`` is a quality-mode name
-    from :mod:`ringlocd.modes` (or its row); an unknown name raises ConfigError.
+    (projector on). ``acquire(mode)`` adds a second gray image after the depth step, as
+    ``DepthFrame.after``: the two gray images bracket the depth step, so motion during it shows.
+    ``capture_oneshot(mode)`` is the simultaneous acquisition: one exposure with the projector
+    on, so the gray image shows the speckle dots. ``mode`` is a quality-mode name from
+    :mod:`ringlocd.modes` (or its row); an unknown name raises ConfigError.
 Frames
     Gray is uint8 HxW, depth uint16 HxW with 0 = invalid, registered to the gray grid: same size,
     same pixel mapping, so pixel (u, v) of both images sees the same ray. Each frame carries its
@@ -40,7 +42,7 @@ from __future__ import annotations
 
 import abc
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from types import TracebackType
 
 import numpy as np
@@ -156,12 +158,17 @@ class Camera(abc.ABC):
         return self._check_gray(gray), self._check_depth(depth)
 
     def acquire(self, mode: str | QualityMode) -> tuple[GrayFrame, DepthFrame]:
-        """One acquisition in ``mode``: gray then depth, or both at once for a oneshot mode."""
+        """One acquisition in ``mode``: gray, depth, then a second gray image that brackets the
+        depth step (``DepthFrame.after``); or gray and depth at once for a oneshot mode."""
         row = get_mode(mode)
         if row.oneshot:
             return self.capture_oneshot(row)
         gray = self.capture_gray(row)
-        return gray, self.capture_depth(row)
+        depth = self.capture_depth(row)
+        after = self._capture_after(row)
+        if after is None:
+            return gray, depth
+        return gray, replace(depth, after=self._check_gray(after))
 
     # --- hooks for backends -----------------------------------------------------------------
     @abc.abstractmethod
@@ -181,6 +188,10 @@ class Camera(abc.ABC):
 
     @abc.abstractmethod
     def _capture_oneshot(self, mode: QualityMode) -> tuple[GrayFrame, DepthFrame]: ...
+
+    def _capture_after(self, mode: QualityMode) -> GrayFrame | None:
+        """The gray image after a depth step: a live source takes another gray step."""
+        return self._capture_gray(mode)
 
     def _lost(self, reason: str) -> CameraUnavailable:
         """Mark the camera gone (a fault, not a close()) and return the error to raise."""

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import TypeVar
 
 from ringlocd.drivers.base import Camera
@@ -123,7 +123,9 @@ class ReplayCamera(Camera):
     def _depth_at(self, i: int) -> DepthFrame:
         self._pace(self.take.entries[i].depth_stamp_ns)
         f = self._read(self.take.depth, i)
-        return DepthFrame(f.depth, self._relabel(f.seq), f.stamp_ns, f.mode, f.device_ns, f.truth)
+        seq = self._relabel(f.seq)
+        after = None if f.after is None else replace(f.after, seq=seq)
+        return DepthFrame(f.depth, seq, f.stamp_ns, f.mode, f.device_ns, f.truth, after)
 
     def _capture_gray(self, mode: QualityMode) -> GrayFrame:
         self._faults.on_capture(starts_acquisition=True)
@@ -134,6 +136,11 @@ class ReplayCamera(Camera):
         frame = self._depth_at(self._position())
         self._cursor += 1  # a pair ends with its depth
         return self._faults.depth(frame)
+
+    def _capture_after(self, mode: QualityMode) -> GrayFrame | None:
+        # A take delivers the after-image it recorded, with the depth frame; there is no third
+        # capture to make (base.acquire keeps the one the depth frame carries).
+        return None
 
     def _capture_oneshot(self, mode: QualityMode) -> tuple[GrayFrame, DepthFrame]:
         self._faults.on_capture(starts_acquisition=True)

@@ -11,7 +11,8 @@ The bounds are operating guidance, each with its reason next to it:
   projector on: skin and rings at 300-700 mm match almost everywhere there, so under 80% the
   projector, the exposure or the distance is off, and under 50% no ring can be located;
 - **rate**: acquisitions per second, from the frames' own stamps, against the mode table's
-  1 / acquisition_s: under 80% the USB link or the host is too slow for the mode;
+  1 / cycle_s (the two steps and the gray image after them): under 80% the USB link or the host
+  is too slow for the mode;
 - **light switch**: the frames until the gray level settles must fit in the driver's settle
   wait (drivers/oak/settings.py, SETTLE_FRAMES), or gray images carry the projector's dots;
 - **chip temperature**: the Myriad X is rated to 105 C at the junction: warn from 80, fail
@@ -118,14 +119,14 @@ def _frame_items(mode: QualityMode, pairs: list[tuple[GrayFrame, DepthFrame]]) -
         out.append(Item(mode.name, "rate", "n/a", None, "needs 2 frames with rising stamps"))
     else:
         rate = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) / 1e9)
-        share = rate * mode.acquisition_s
+        share = rate * mode.cycle_s
         out.append(
             Item(
                 mode.name,
                 "rate",
                 _graded(share, *RATE),
                 round(rate, 3),
-                f"{rate:.2f}/s, {share:.0%} of the mode's {1 / mode.acquisition_s:.2f}/s",
+                f"{rate:.2f}/s, {share:.0%} of the mode's {1 / mode.cycle_s:.2f}/s",
             )
         )
     out.append(_clock_item(mode.name, pairs))

@@ -358,7 +358,10 @@ def cmd_modes(args: argparse.Namespace) -> int:
     """Print the quality-mode table."""
     from dataclasses import asdict
 
-    rows = [asdict(m) | {"depth_s": round(m.depth_s, 3)} for m in MODES.values()]
+    rows = [
+        asdict(m) | {"depth_s": round(m.depth_s, 3), "cycle_s": round(m.cycle_s, 3)}
+        for m in MODES.values()
+    ]
     if args.json:
         print(json.dumps(rows, indent=2))
         return 0
@@ -367,6 +370,7 @@ def cmd_modes(args: argparse.Namespace) -> int:
         "acquisition_s",
         "gray_s",
         "depth_s",
+        "cycle_s",
         "gray_exposure_us",
         "flood",
         "projector",

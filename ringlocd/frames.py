@@ -100,7 +100,13 @@ class GrayFrame:
 
 @dataclass(frozen=True)
 class DepthFrame:
-    """A uint16 depth map (H x W), 0 = invalid, in 1/depth_scale metre, on the gray grid."""
+    """A uint16 depth map (H x W), 0 = invalid, in 1/depth_scale metre, on the gray grid.
+
+    ``after`` is the gray image exposed right after this depth step (two-step acquisitions of a
+    live source, or a take that recorded one). With the gray image before the depth step, it
+    brackets the depth step in time, so the pipeline can see whether the body moved while depth
+    was taken (pipeline/motion.py). None for oneshot, where gray and depth are one exposure.
+    """
 
     depth: np.ndarray
     seq: int
@@ -108,3 +114,4 @@ class DepthFrame:
     mode: str
     device_ns: int | None = None
     truth: Truth | None = None
+    after: GrayFrame | None = None

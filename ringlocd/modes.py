@@ -52,6 +52,12 @@ class QualityMode:
         return self.acquisition_s - self.gray_s
 
     @property
+    def cycle_s(self) -> float:
+        """One whole acquisition: a two-step mode adds a second gray step after the depth step
+        (DepthFrame.after, which brackets it so motion shows); oneshot is its one exposure."""
+        return self.acquisition_s if self.oneshot else self.acquisition_s + self.gray_s
+
+    @property
     def depth_scale_px(self) -> int:
         """How many output pixels one stereo-matching pixel spans along each axis."""
         return 2 if self.depth_resolution == "400P" else 1

@@ -9,6 +9,8 @@ A take is a directory::
                      one line per frame, indices strictly increasing. Extra keys are allowed.
     NNNNNN.gray.png  8-bit, one channel       (NNNNNN = zero-padded index)
     NNNNNN.depth.png 16-bit, one channel, 0 = invalid, registered to the gray image
+    NNNNNN.after.png optional: 8-bit, the gray image after the depth step (DepthFrame.after),
+                     when frames.jsonl's line has "after_stamp_ns"
     truth.jsonl      optional: {"index": i, "markers": [{"entry_point_mm": [x, y, z],
                      "normal": [nx, ny, nz]}], ...}
 
@@ -47,6 +49,11 @@ def depth_name(index: int) -> str:
     return f"{index:06d}.depth.png"
 
 
+def after_name(index: int) -> str:
+    """File name of frame ``index``'s gray image after the depth step."""
+    return f"{index:06d}.after.png"
+
+
 @dataclass(frozen=True)
 class FrameEntry:
     """One line of frames.jsonl."""
@@ -57,6 +64,8 @@ class FrameEntry:
     mode: str
     gray_device_ns: int | None = None  # extra keys ringlocd writes when the device has a clock
     depth_device_ns: int | None = None
+    after_stamp_ns: int | None = None  # present when the take holds the after-image
+    after_device_ns: int | None = None
 
 
 # --- camera.json ---------------------------------------------------------------------------------
@@ -176,9 +185,9 @@ def parse_frames(path: Path) -> list[FrameEntry]:
         mode = doc.get("mode")
         if mode not in MODES:
             raise BadRecording(where, f"'mode' must be one of {', '.join(MODES)}, got {mode!r}")
-        devices = [
+        optional = [
             _int_field(where, doc, k) if k in doc else None
-            for k in ("gray_device_ns", "depth_device_ns")
+            for k in ("gray_device_ns", "depth_device_ns", "after_stamp_ns", "after_device_ns")
         ]
         entries.append(
             FrameEntry(
@@ -186,7 +195,7 @@ def parse_frames(path: Path) -> list[FrameEntry]:
                 _int_field(where, doc, "gray_stamp_ns"),
                 _int_field(where, doc, "depth_stamp_ns"),
                 str(mode),
-                *devices,
+                *optional,
             )
         )
     if not entries:
@@ -306,11 +315,21 @@ class Take:
         )
 
     def depth(self, i: int) -> DepthFrame:
-        """The depth frame of the i-th entry."""
+        """The depth frame of the i-th entry, with its after-image when the take holds one."""
         e = self.entries[i]
         depth = read_image(self.root / depth_name(e.index), np.uint16, self.intrinsics.shape)
+        after = None
+        if e.after_stamp_ns is not None:
+            image = read_image(self.root / after_name(e.index), np.uint8, self.intrinsics.shape)
+            after = GrayFrame(image, e.index, e.after_stamp_ns, e.mode, e.after_device_ns)
         return DepthFrame(
-            depth, e.index, e.depth_stamp_ns, e.mode, e.depth_device_ns, self.truth.get(e.index)
+            depth,
+            e.index,
+            e.depth_stamp_ns,
+            e.mode,
+            e.depth_device_ns,
+            self.truth.get(e.index),
+            after,
         )
 
 
@@ -347,6 +366,11 @@ class TakeWriter:
             line["gray_device_ns"] = gray.device_ns
         if depth.device_ns is not None:
             line["depth_device_ns"] = depth.device_ns
+        if depth.after is not None:
+            _write_png(self.root / after_name(index), depth.after.image)
+            line["after_stamp_ns"] = depth.after.stamp_ns
+            if depth.after.device_ns is not None:
+                line["after_device_ns"] = depth.after.device_ns
         self._frames.write(json.dumps(line) + "\n")
         self._frames.flush()
         # The format keeps one truth per frame: the depth step's, which fixes the 3D geometry.

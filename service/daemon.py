@@ -486,7 +486,7 @@ class Daemon:
     def _stalled(self) -> str | None:
         """Which loop has not made progress for longer than it may, if any."""
         mode = get_mode(self._mode)
-        limits = {"acquire": max(3 * mode.acquisition_s, STALL_MIN_S), "process": STALL_MIN_S}
+        limits = {"acquire": max(3 * mode.cycle_s, STALL_MIN_S), "process": STALL_MIN_S}
         now = time.monotonic()
         for loop, limit in limits.items():
             if now - self._beats[loop] > limit:

@@ -96,8 +96,9 @@ class SimCamera(Camera):
         # Moving the body by +offset along its normal is moving the camera by -offset.
         return self._renderer, self._scene, -offset * self._scene.body_normal
 
-    def _gray(self, mode: QualityMode, step_s: float) -> GrayFrame:
+    def _gray(self, mode: QualityMode, step_s: float, moved_mm: float = 0.0) -> GrayFrame:
         offset, stamp, dev = self._expose(step_s)
+        offset += moved_mm
         renderer, scene, origin = self._render(offset)
         seq = self._next_seq()
         image = renderer.gray(
@@ -122,6 +123,11 @@ class SimCamera(Camera):
     def _capture_depth(self, mode: QualityMode) -> DepthFrame:
         self._faults.on_capture(starts_acquisition=False)
         return self._faults.depth(self._depth(mode, mode.depth_s))
+
+    def _capture_after(self, mode: QualityMode) -> GrayFrame:
+        # motion_mm is a move caught between the gray and the depth step; the body stays there.
+        self._faults.on_capture(starts_acquisition=False)
+        return self._faults.gray(self._gray(mode, mode.gray_s, self.params.motion_mm))
 
     def _capture_oneshot(self, mode: QualityMode) -> tuple[GrayFrame, DepthFrame]:
         self._faults.on_capture(starts_acquisition=True)

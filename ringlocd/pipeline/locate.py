@@ -32,6 +32,7 @@ from ringlocd.pipeline.detect import (
 from ringlocd.pipeline.enhance import enhance
 from ringlocd.pipeline.gate import GateLimits
 from ringlocd.pipeline.mask import Blob, analyse_blob, label_mask, masked_depth, touches_border
+from ringlocd.pipeline.motion import roi_shift
 from ringlocd.pipeline.refine import refine_ring
 from ringlocd.pipeline.traditional import locate_traditional
 from ringlocd.pipeline.types import FrameResult, Rejection, RingPose
@@ -85,9 +86,11 @@ class _Inline:
         return f
 
 
-def check_inputs(gray: np.ndarray, depth: np.ndarray, intr: Intrinsics) -> None:
+def check_inputs(
+    gray: np.ndarray, depth: np.ndarray, intr: Intrinsics, gray_name: str = "gray"
+) -> None:
     """Raise BadFrame unless gray is uint8 HxW and depth uint16 HxW on the intrinsics' grid."""
-    for name, img, dtype in (("gray", gray, np.uint8), ("depth", depth, np.uint16)):
+    for name, img, dtype in ((gray_name, gray, np.uint8), ("depth", depth, np.uint16)):
         if not isinstance(img, np.ndarray) or img.dtype != dtype or img.shape != intr.shape:
             got = f"{img.dtype} {img.shape}" if isinstance(img, np.ndarray) else type(img).__name__
             raise BadFrame(f"{name} is {got}, expected {np.dtype(dtype)} {intr.shape}")
@@ -128,6 +131,7 @@ def _one_roi(
     cfg: PipelineConfig,
     speckle: bool,
     clock: Callable[[], float],
+    after: np.ndarray | None,
 ) -> tuple[RingPose | Rejection, _Laps]:
     laps = _Laps(clock)
     if cfg.method == "traditional":
@@ -137,8 +141,10 @@ def _one_roi(
     u, v, z = masked_depth(depth, mask, k + 1, blob.roi, intr.mm_per_unit())
     laps("mask")
     try:
+        motion = roi_shift(gray, after, blob.roi) if after is not None else (0.0, 0.0)
+        laps("fit")
         result = refine_ring(
-            gray, blob, u.astype(float), v.astype(float), z, intr, speckle, cfg.limits, laps
+            gray, blob, u.astype(float), v.astype(float), z, intr, speckle, cfg.limits, laps, motion
         )
     except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
         # A numerical failure on one ROI (degenerate points, a singular fit) is that ROI's
@@ -156,17 +162,22 @@ def locate_frame(
     speckle: bool = False,
     clock: Callable[[], float] = time.perf_counter,
     executor: Executor | None = None,
+    after: np.ndarray | None = None,
 ) -> FrameResult:
     """Locate every ring in one registered gray/depth pair.
 
-    ``speckle`` says the gray image carries the projector's dots (oneshot). Raises BadFrame for
-    arrays that break the frame contract; everything else (no depth, a ring at the border, a
-    distractor) becomes a rejection with its reason.
+    ``speckle`` says the gray image carries the projector's dots (oneshot). ``after`` is the gray
+    image taken after the depth step, if any: rings that moved while depth was taken are placed
+    half-way and carry the rest as uncertainty (motion.py). Raises BadFrame for arrays that break
+    the frame contract; everything else (no depth, a ring at the border, a distractor) becomes a
+    rejection with its reason.
     """
     cfg = config or PipelineConfig()
     if cfg.method not in METHODS:
         raise ValueError(f"unknown method {cfg.method!r}; expected one of {', '.join(METHODS)}")
     check_inputs(gray, depth, intr)
+    if after is not None:
+        check_inputs(after, depth, intr, gray_name="after-gray")
     pool: Executor | _Inline = executor or _Inline()
     laps = _Laps(clock)
     small = detection_image(gray)
@@ -194,7 +205,7 @@ def locate_frame(
     mask = label_mask(gray.shape, blobs)
     laps("mask")
     futures = [
-        pool.submit(_one_roi, k, b, gray, depth, mask, intr, cfg, speckle, clock)
+        pool.submit(_one_roi, k, b, gray, depth, mask, intr, cfg, speckle, clock, after)
         for k, b in enumerate(blobs)
     ]
     poses: list[RingPose] = []
@@ -234,6 +245,14 @@ def locate_pair(
         speckle = get_mode(gray.mode).oneshot
     except ConfigError as exc:
         raise BadFrame(f"frame {gray.seq}: {exc}") from None
+    after = depth.after.image if depth.after is not None else None
     return locate_frame(
-        gray.image, depth.depth, intr, config, speckle=speckle, clock=clock, executor=executor
+        gray.image,
+        depth.depth,
+        intr,
+        config,
+        speckle=speckle,
+        clock=clock,
+        executor=executor,
+        after=after,
     )

@@ -15,6 +15,10 @@ Order of work, and why:
    the plane refitted, the edges back-projected again, the height measured again.
 5. ICP against the template, started from the fit; it refines the plane, not the lateral centre.
 6. The gates.
+
+Where the acquisition brought a gray image after the depth step, the gray edges are first moved
+half-way along the ring's shift between the two gray images (motion.py), so the circles describe
+the ring during the depth step, and the covariance carries the rest of that motion.
 """
 
 from __future__ import annotations
@@ -40,7 +44,12 @@ from ringlocd.pipeline.gate import GateLimits, check_height, check_radii, check_
 from ringlocd.pipeline.mask import Blob, Ellipse
 from ringlocd.pipeline.register import pose_matrix, register
 from ringlocd.pipeline.types import Quality, Rejection, RingPose
-from ringlocd.pipeline.uncertainty import entry_covariance, plane_covariance, r95
+from ringlocd.pipeline.uncertainty import (
+    entry_covariance,
+    motion_covariance,
+    plane_covariance,
+    r95,
+)
 
 WALL_TOLERANCE_MM = 0.05  # edge points whose outline a wall moves more than this are left out
 EDGE_MARGIN_PX = 2.0  # depth pixels this close to an edge are mixed; keep them out of the fits
@@ -209,12 +218,16 @@ def refine_ring(
     speckle: bool,
     limits: GateLimits,
     lap: Lap,
+    motion_px: tuple[float, float] = (0.0, 0.0),
 ) -> RingPose | Rejection:
-    """Locate one ring from its blob and masked depth (pixels u, v with depth z in mm)."""
+    """Locate one ring from its blob and masked depth (pixels u, v with depth z in mm).
+
+    ``motion_px`` is the ring's image shift from the gray image to the one after the depth step
+    (zero where there is none)."""
     if blob.hole is None:
         return Rejection("no hole in the blob", blob.roi)
     try:
-        return _refine(gray, blob, u, v, z, intr, speckle, limits, lap)
+        return _refine(gray, blob, u, v, z, intr, speckle, limits, lap, np.asarray(motion_px))
     except _Reject as why:
         return Rejection(str(why), blob.roi)
 
@@ -229,12 +242,15 @@ def _refine(
     speckle: bool,
     limits: GateLimits,
     lap: Lap,
+    motion: np.ndarray,
 ) -> RingPose:
     pts = back_project(u, v, z, intr)
     lap("cloud")
     hint = np.array([(blob.outer.cx - intr.cx) / intr.fx, (blob.outer.cy - intr.cy) / intr.fy, 1.0])
     first = _first_plane(blob, pts, u, v, hint, limits)
     found = _find_edges(gray, blob, speckle)
+    # Half-way through the bracket: where the ring was, on average, while depth was taken.
+    found = _Edges(found.rim + motion / 2, found.hole + motion / 2, found.blur_px)
     centre, _ = _circles_on(first, found, hint, intr, limits)
     plane, floor, top_mask = _reselect(pts, first, centre, limits)
     top_points = int(top_mask.sum())
@@ -258,6 +274,7 @@ def _refine(
     entry = top - RING.height_mm * normal
     lap("register")
     cov = _entry_cov(pts, u, v, top_mask, plane, circles, top, normal, intr)
+    cov = cov + motion_covariance(top, normal, motion, intr)
     radii = _unblurred_radii(circles, found.blur_px, float(top[2]), intr)
     quality = Quality(
         method="refined",
@@ -277,6 +294,7 @@ def _refine(
         # ICP may slide along the annulus (reported), but must agree on the height.
         icp_shift_mm=float(abs(normal @ (top_icp - top_fit))),
         icp_slide_mm=float(np.linalg.norm(top_icp - top_fit)),
+        motion_px=float(np.hypot(*motion)),
     )
     radius_sd = float(np.sqrt(max(circles.cov[2, 2], circles.cov[3, 3])))
     reason = _gate(quality, normal, top, radius_sd, intr, limits)
@@ -345,9 +363,10 @@ def _gate(
     limits: GateLimits,
 ) -> str | None:
     if q.r95_mm > limits.max_r95_mm:
+        moved = f", moved {q.motion_px:.1f} px during the depth step" if q.motion_px >= 0.1 else ""
         return (
             f"uncertain: r95 {q.r95_mm:.2f} mm > {limits.max_r95_mm:.2f} "
-            f"(edges rms {q.edge_rms_mm:.3f} mm, top rms {q.fit_rms_mm:.2f} mm)"
+            f"(edges rms {q.edge_rms_mm:.3f} mm, top rms {q.fit_rms_mm:.2f} mm{moved})"
         )
     reason = check_radii(
         q.outer_radius_mm, q.hole_radius_mm, radius_sd_mm, float(top[2]) / intr.fx, limits

@@ -43,6 +43,7 @@ class Quality:
     icp_rmse_mm: float
     icp_shift_mm: float  # how far registration moved the fit's top plane along the normal
     icp_slide_mm: float  # how far it moved the top centre in all (sliding is not trusted)
+    motion_px: float = 0.0  # the ring's shift between the gray images around the depth step
 
 
 @dataclass(frozen=True)

@@ -13,6 +13,11 @@ The entry point is built from three measured things, and its covariance adds the
 3. **What the residuals cannot show**: the registration of depth to gray (a lateral depth error
    of ``Intrinsics.registration_px``, a calibration fact of the camera, moves a tilted plane along
    the line of sight), and the ceramic's height tolerance along the axis.
+4. **Motion during the depth step** (motion.py): the ring's shift between the gray images before
+   and after it, carried onto the top plane. The pose takes the middle of that bracket. When
+   within it the body moved is unknown: a jump just before the depth step leaves the truth at the
+   bracket's far end, half the shift away. So the shift's half is the sigma along it, and the 95 %
+   radius covers either end.
 
 ``r95`` is the radius of the sphere around the estimate that holds the true point with 95 %
 probability under that Gaussian, computed from the covariance's eigenvalues on a fixed set of
@@ -25,6 +30,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from ringlocd.frames import Intrinsics
 from ringlocd.geometry import RING
 
 # Height tolerance of the ceramic ring (sigma, mm): +-0.05 mm machined, uniform.
@@ -104,6 +110,25 @@ def entry_covariance(
     cov += (offset_var + reg_mm**2) * np.outer(along, along)
     cov += HEIGHT_SIGMA_MM**2 * np.outer(normal, normal)
     return np.asarray(0.5 * (cov + cov.T))
+
+
+def motion_covariance(
+    top: np.ndarray, normal: np.ndarray, motion_px: np.ndarray, intr: Intrinsics
+) -> np.ndarray:
+    """The spread of a ring that moved ``motion_px`` (image shift) around the depth step: the
+    shift carried onto the top plane through ``top`` (normal ``normal``); half of it is the
+    sigma along it (either end of the bracket may be the truth)."""
+    if not np.any(motion_px):
+        return np.zeros((3, 3))
+    centre = intr.project(top[None, :])[0]
+    half = np.asarray(motion_px, dtype=float) / 2
+    ends = np.array([centre - half, centre + half])
+    rays = np.column_stack(
+        [(ends[:, 0] - intr.cx) / intr.fx, (ends[:, 1] - intr.cy) / intr.fy, np.ones(2)]
+    )
+    on_plane = rays * ((normal @ top) / (rays @ normal))[:, None]
+    d = on_plane[1] - on_plane[0]
+    return np.asarray(np.outer(d, d) / 4.0)
 
 
 @lru_cache(maxsize=1)
