@@ -8,6 +8,7 @@ from typing import Any
 
 import zenoh
 from ringlocd.service.config import ZenohSettings
+from ringlocd.service.queries import parameters
 
 from ringlocd.errors import ConfigError
 
@@ -42,6 +43,7 @@ def client_config(connect: Iterable[str], config_file: str = "") -> zenoh.Config
 
 
 def query_parameters(query: zenoh.Query) -> dict[str, str]:
-    """The selector's parameters (Zenoh separates them with ';')."""
-    params: Any = query.parameters  # zenoh.Parameters iterates as (key, value) pairs
-    return {str(k): str(v) for k, v in dict(params).items()}
+    """The selector's parameters (Zenoh separates them with ';'); QueryRefused for a repeated
+    one (a dict of them would keep the last silently)."""
+    params: Any = query.parameters  # zenoh.Parameters iterates as (key, value) pairs, repeats too
+    return parameters((str(k), str(v)) for k, v in params)

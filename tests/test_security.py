@@ -64,6 +64,7 @@ def test_acl_lets_the_ui_watch_but_only_ops_change_the_mode(tmp_path: Path) -> N
         _until_ready(lambda: _client(d.port, "ops", "ops-secret"))
         with (
             _client(d.port, "nav-ui", "ui-secret") as ui,
+            _client(d.port, "nav-ui", "ui-secret") as other_ui,  # a second UI, or a rogue one
             _client(d.port, "ops", "ops-secret") as ops,
         ):
             inbox: queue.Queue[bytes] = queue.Queue()
@@ -71,6 +72,27 @@ def test_acl_lets_the_ui_watch_but_only_ops_change_the_mode(tmp_path: Path) -> N
                 "ringloc/*/poses", lambda x: inbox.put(x.payload.to_bytes())
             )
             assert json.loads(inbox.get(timeout=20))["camera_id"] == "cam0"  # the UI sees poses
+            # Neither ops nor another UI session may speak for the camera: their puts never reach
+            # the UI, and a queryable ops declares on health never answers it. (A session's own
+            # puts reach its own subscribers inside it, without the network: not a spoof.)
+            fake_health = ops.declare_queryable(
+                "ringloc/cam0/health", lambda q: q.reply(q.key_expr, b'{"state": "spoofed"}')
+            )
+            for who, session in (("ops", ops), ("ui", other_ui)):
+                for leaf in ("poses", "health", "latency", "preview"):
+                    session.put(f"ringloc/cam0/{leaf}", json.dumps({"spoofed_by": who}).encode())
+            time.sleep(2.0)  # the daemon publishes a pose or two meanwhile
+            got = []
+            while not inbox.empty():
+                got.append(json.loads(inbox.get()))
+            assert got and all("spoofed_by" not in m and m["camera_id"] == "cam0" for m in got)
+            answers = [
+                json.loads(r.ok.payload.to_bytes())
+                for r in ui.get("ringloc/cam0/health", timeout=3.0)
+                if r.ok is not None
+            ]
+            assert answers and all(a.get("state") != "spoofed" for a in answers)
+            fake_health.undeclare()
             sub.undeclare()
             health, _ = get_json(ui, "ringloc/cam0/health")
             assert health is not None and health["state"] in ("ok", "degraded")

@@ -16,7 +16,14 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from ringlocd.drivers.sim.params import SimParams
 from ringlocd.drivers.sim.scene import build_scene
-from ringlocd.service.queries import QueryRefused, mode_request, no_parameters
+from ringlocd.service.queries import (
+    QUOTE_MAX,
+    QueryRefused,
+    mode_request,
+    no_parameters,
+    parameters,
+    quote,
+)
 
 from ringlocd.modes import MODES
 
@@ -160,6 +167,44 @@ def test_mode_selector_answers_or_refuses_never_raises(p: dict[str, str]) -> Non
         assert set(p) <= {"set"}
 
 
+pairs = st.lists(
+    st.tuples(st.sampled_from(["set", "x", "set "]) | st.text(max_size=12), st.text(max_size=300)),
+    max_size=4,
+)
+
+
+@given(pairs)
+def test_a_repeated_parameter_is_refused_by_name_and_no_refusal_echoes_a_payload(
+    p: list[tuple[str, str]],
+) -> None:
+    keys = [k for k, _ in p]
+    try:
+        got = parameters(p)
+        wanted = mode_request(got)
+    except QueryRefused as why:
+        text = str(why)
+        seen: set[str] = set()
+        repeated = [k for k in keys if k in seen or seen.add(k)]  # in the order they repeat
+        if repeated:
+            assert "more than once" in text and quote(repeated[0])[:40] in text
+        # The refusal names the problem; it never carries more than QUOTE_MAX of any value.
+        assert len(text) <= 3 * (QUOTE_MAX + 30) + 120
+        for _, v in p:
+            if len(v) > QUOTE_MAX:
+                assert v not in text
+    else:
+        assert len(set(keys)) == len(keys) and set(got) <= {"set"}
+        assert wanted is None or wanted in MODES
+
+
+def test_refusals_quote_at_most_80_characters() -> None:
+    with pytest.raises(QueryRefused) as why:
+        mode_request({"set": "x" * 100_000})
+    assert "x" * 81 not in str(why.value) and "100000 characters" in str(why.value)
+    with pytest.raises(QueryRefused, match="'set' is given more than once"):
+        parameters([("set", "oneshot"), ("set", "static_fast")])
+
+
 @given(params)
 def test_health_and_latency_selectors_refuse_any_parameter(p: dict[str, str]) -> None:
     for key in ("ringloc/cam0/health", "ringloc/cam0/latency"):
@@ -183,6 +228,16 @@ def test_a_live_daemon_answers_every_selector(live: DaemonProcess, leaf: str, ta
         assert ok is not None or err is not None  # an answer, never silence
         alive, _ = get_json(s, "ringloc/cam0/health", timeout=3.0)
         assert alive is not None
+
+
+def test_a_live_daemon_refuses_a_repeated_parameter_and_a_huge_value(live: DaemonProcess) -> None:
+    with client(live.port) as s:
+        ok, err = get_json(s, "ringloc/cam0/mode?set=oneshot;set=static_fast")
+        assert ok is None and err is not None and "'set' is given more than once" in err
+        ok, err = get_json(s, "ringloc/cam0/mode?set=" + "y" * 20_000)
+        assert ok is None and err is not None and len(err) < 300 and "20000 characters" in err
+        ok, _ = get_json(s, "ringloc/cam0/mode")
+        assert ok is not None and ok["mode"] == "static_balance"  # neither changed anything
 
 
 @pytest.fixture(scope="module")
