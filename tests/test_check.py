@@ -58,7 +58,10 @@ def test_check_of_every_mode_on_the_oak_driver() -> None:
     items = check_camera(
         OakCamera("oak://", backend=FakeOak().backend()), list(MODES.values()), 2, progress=False
     )
-    assert passed(items), [i for i in items if i.status != "pass"]
+    # The rate depends on how fast this host makes the fake's frames: measured, not judged here.
+    judged = [i for i in items if i.name != "rate"]
+    assert passed(judged), [i for i in judged if i.status != "pass"]
+    assert all(i.value > 0 for i in items if i.name == "rate")
     assert {i.mode for i in items} == set(MODES)
     switch = [i for i in items if i.name == "light switch" and i.status == "pass"]
     assert len(switch) == len(MODES) - 1  # every two-step mode measured it; oneshot has none

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 import subprocess
 import sys
@@ -36,6 +37,20 @@ def test_systemd_analyze_verify_passes_on_the_unit(tmp_path: Path) -> None:
         "User=ringloc",
     ):
         assert line in unit
+
+
+def test_the_units_exposure_score_is_at_most_1_5(tmp_path: Path) -> None:
+    local = tmp_path / "ringlocd.service"
+    local.write_text((ROOT / "systemd" / "ringlocd.service").read_text())
+    r = subprocess.run(
+        ["systemd-analyze", "security", "--offline=yes", str(local)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    found = re.search(r"Overall exposure level for ringlocd\.service: ([0-9.]+)", r.stdout)
+    assert found, r.stdout[-500:] + r.stderr
+    assert float(found.group(1)) <= 1.5, r.stdout
 
 
 def test_install_dry_run_lists_every_step() -> None:
