@@ -651,9 +651,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=cmd_devices)
 
-    from ringlocd import check
+    from ringlocd import check, phantom
 
     check.add_parser(sub, _source)
+    phantom.add_parser(sub, _source)
 
     p = sub.add_parser("modes", help="show the quality-mode table", description=cmd_modes.__doc__)
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")

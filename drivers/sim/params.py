@@ -27,6 +27,9 @@ class SimParams(FaultParams, ImagingParams):
     breathing_mm: float = field(default=0.0, metadata={"range": (0.0, 20.0)})
     breathing_hz: float = field(default=0.25, metadata={"range": (0.05, 2.0)})
     radius_mm: float = field(default=200.0, metadata={"range": (120.0, 400.0)})
+    # A phantom file (ringlocd/phantom.py): its rings on a flat plate, placed as the file says,
+    # instead of `rings` on a body (tilt_deg and distance_mm pose the plate; no distractors).
+    phantom: str = ""
     # real: captures take their mode's acquisition time on the wall clock (like the device);
     # virtual: stamps advance by the same times but nothing waits (records, benches, tests).
     clock: str = field(default="real", metadata={"choices": ("real", "virtual")})

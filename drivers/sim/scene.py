@@ -19,6 +19,7 @@ import numpy as np
 from ringlocd.drivers.sim.params import SimParams
 
 from ringlocd import geometry as g
+from ringlocd.errors import ConfigError
 from ringlocd.frames import DistractorTruth, MarkerTruth, Truth
 
 # Near-infrared reflectance (the OAK-D Pro monos see the 850 nm flood and ambient light).
@@ -93,10 +94,12 @@ def _rot_x(deg: float) -> np.ndarray:
 
 
 class _Skin:
-    """The body surface as a height field h(x, y) in the body frame (z away from the camera)."""
+    """The body surface as a height field h(x, y) in the body frame (z away from the camera);
+    ``flat`` makes it a plate (a phantom)."""
 
-    def __init__(self, radius: float, rng: np.random.Generator) -> None:
+    def __init__(self, radius: float, rng: np.random.Generator, flat: bool = False) -> None:
         self.radius = radius
+        self.flat = flat
         n = 6
         self.bump_xy = rng.uniform([-150, -250], [150, 250], size=(n, 2))
         self.bump_sigma = rng.uniform(30, 70, size=n)
@@ -104,6 +107,8 @@ class _Skin:
         self.flats: list[tuple[np.ndarray, np.ndarray, float]] = []  # (point, normal, radius)
 
     def natural(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        if self.flat:
+            return np.zeros(np.broadcast(x, y).shape)
         r = self.radius
         h = r - np.sqrt(np.maximum(r * r - x * x, 1e-6))
         for (bx, by), s, a in zip(self.bump_xy, self.bump_sigma, self.bump_amp, strict=True):
@@ -261,10 +266,21 @@ def _footprint(kind: str, params: SimParams) -> float:
     return g.ELECTRODE_RADIUS_MM
 
 
+def _phantom_slots(path: str) -> tuple[list[np.ndarray], list[str]]:
+    """The rings of a phantom file, centred on the view (the plate frame's centroid ahead)."""
+    from ringlocd.phantom import load_phantom
+
+    phantom = load_phantom(path)
+    if np.any(np.abs(phantom.centres[:, 2]) > 1e-9):
+        raise ConfigError(f"phantom {path}: the simulator's plate is flat; every z must be 0")
+    xy = phantom.centres[:, :2] - phantom.centres[:, :2].mean(axis=0)
+    return list(xy), ["ring"] * len(xy)
+
+
 def build_scene(params: SimParams) -> Scene:
     """Build the deterministic scene for ``params`` (the same seed gives the same scene)."""
     rng = np.random.default_rng([params.seed, 1])
-    skin = _Skin(params.radius_mm, rng)
+    skin = _Skin(params.radius_mm, rng, flat=bool(params.phantom))
     rot = _rot_x(params.tilt_deg)
     apex = np.array([0.0, 0.0, params.distance_mm])
 
@@ -272,9 +288,12 @@ def build_scene(params: SimParams) -> Scene:
     kinds += ["sticker" if i % 2 == 0 else "electrode" for i in range(params.distractors)]
     jitter = rng.uniform(-5.0, 5.0, size=(len(_SLOTS), 2))
     spin = rng.uniform(0.0, 2 * np.pi, size=len(_SLOTS))
+    slots = [np.array(s, dtype=float) + (jitter[i] if i else 0.0) for i, s in enumerate(_SLOTS)]
+    if params.phantom:
+        slots, kinds = _phantom_slots(params.phantom)
     body_items = []
     for i, kind in enumerate(kinds):
-        x, y = np.array(_SLOTS[i], dtype=float) + (jitter[i] if i else 0.0)
+        x, y = slots[i]
         z = float(skin.natural(np.array(x), np.array(y)))
         n = skin.natural_normal(x, y)
         skin.flats.append((np.array([x, y, z]), n, _footprint(kind, params) + 0.5))
