@@ -144,8 +144,9 @@ def _clock_item(mode: str, pairs: list[tuple[GrayFrame, DepthFrame]]) -> Item:
         mode,
         "clock drift",
         "pass" if drift <= DRIFT_MS_PER_S else "warn",
-        round(drift, 4),
-        f"{drift:.3f} ms/s over {span_s:.1f} s (pass up to {DRIFT_MS_PER_S} ms/s)",
+        {"offset_ms": round(offsets[-1], 3), "drift_ms_per_s": round(drift, 4)},
+        f"host minus device clock {offsets[-1]:.1f} ms, drifting {drift:.3f} ms/s over "
+        f"{span_s:.1f} s (pass up to {DRIFT_MS_PER_S} ms/s)",
     )
 
 
