@@ -36,9 +36,10 @@ class _Histogram:
         self.max = max(self.max, ms)
 
     def quantile(self, q: float) -> float:
+        """The upper edge of the bin holding quantile ``q``, never above the largest sample."""
         target = q * self.n
         idx = int(np.searchsorted(np.cumsum(self.counts), target))
-        return float(_BINS[min(idx, len(_BINS) - 1)])
+        return min(float(_BINS[min(idx, len(_BINS) - 1)]), self.max)
 
 
 @dataclass

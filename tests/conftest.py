@@ -32,3 +32,13 @@ def sim_take(tmp_path_factory: pytest.TempPathFactory) -> Path:
     rc = cli_main(["record", "--source", SIM_URL, "--frames", "3", "--out", str(out), "--json"])
     assert rc == 0
     return out
+
+
+def camera_attached() -> bool:
+    """True when an OAK device is on this machine's USB bus (tests that assume none skip)."""
+    from ringlocd.drivers.oak.usb import list_cameras
+
+    try:
+        return bool(list_cameras())
+    except (ValueError, OSError):  # no libusb backend, or the bus cannot be read: none seen
+        return False

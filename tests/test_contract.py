@@ -13,10 +13,12 @@ from ringlocd.drivers.oak.camera import OakCamera
 
 from ringlocd.clock import VirtualClock
 from ringlocd.errors import CameraUnavailable, ConfigError
-from ringlocd.modes import MODES
+from ringlocd.modes import DEFAULT_MODE, MODES
 
 from .conftest import SIM_URL
 from .fakes.fake_depthai import FakeOak
+
+RECORDED_MODE = DEFAULT_MODE  # conftest's sim_take is recorded in record's default mode
 
 
 @pytest.fixture(params=["sim", "replay", "oak-fake"])
@@ -92,6 +94,12 @@ def test_every_mode_delivers(camera: Camera) -> None:
         for name in MODES:
             gray, depth = camera.acquire(name)
             assert gray.image.shape == depth.depth.shape
+            assert gray.mode == depth.mode  # one pair, one mode
+            # A live source delivers the mode asked for; a take delivers what it recorded.
+            assert gray.mode == (RECORDED_MODE if camera.scheme == "replay" else name)
+            two_step = not MODES[gray.mode].oneshot
+            if two_step and camera.scheme != "replay":  # the after-image brackets depth
+                assert depth.after is not None and depth.after.mode == gray.mode
 
 
 def test_the_sim_opens_as_a_url_parameter_says() -> None:

@@ -6,8 +6,10 @@ import json
 import queue
 import subprocess
 import sys
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -18,6 +20,7 @@ from ringlocd.drivers.sim.scene import build_scene
 from ringlocd.service.config import load_config
 
 from ringlocd.errors import ConfigError
+from ringlocd.modes import MODES
 
 from .daemon_util import DaemonProcess, client, endpoint, free_port, get_json
 
@@ -96,6 +99,8 @@ def test_health_latency_and_mode_answer(daemon: DaemonProcess) -> None:
     assert health["detector"]["model"].endswith("ring_detector.onnx")
     assert latency is not None and latency["recent"]["end_to_end"]["p99"] > 0
     assert {"enhance", "detect", "fit", "register", "total"} <= set(latency["recent"])
+    since = latency["since_start"]["end_to_end"]
+    assert since["n"] >= latency["recent"]["end_to_end"]["n"] and since["max"] >= since["p99"] > 0
     assert mode is not None and mode["mode"] == "static_balance"
 
 
@@ -115,10 +120,43 @@ def test_preview_is_a_jpeg_of_the_gray_image(daemon: DaemonProcess) -> None:
     assert green.sum() > 100  # the located rings are boxed in green
 
 
+def _first_pose(
+    inbox: queue.Queue[bytes], pred: Callable[[dict[str, Any]], bool], timeout: float = 60.0
+) -> dict[str, Any]:
+    """The first message from ``inbox`` that satisfies ``pred`` (generous deadline)."""
+    deadline = time.monotonic() + timeout
+    seen = 0
+    while (left := deadline - time.monotonic()) > 0:
+        try:
+            msg = json.loads(inbox.get(timeout=left))
+        except queue.Empty:
+            break
+        seen += 1
+        if pred(msg):
+            return msg  # type: ignore[no-any-return]
+    raise AssertionError(f"none of {seen} pose messages in {timeout:.0f} s was the one awaited")
+
+
+def _captured_in(mode: str) -> Callable[[dict[str, Any]], bool]:
+    """Judged by the frame itself: its label, and the depth step's length on its own stamps
+    (virtual time: exactly the mode table's depth_s)."""
+
+    def pred(msg: dict[str, Any]) -> bool:
+        gap_s = (msg["stamps_ns"]["depth"] - msg["stamps_ns"]["gray"]) / 1e9
+        return bool(msg["mode"] == mode and abs(gap_s - MODES[mode].depth_s) < 1e-3)
+
+    return pred
+
+
 def test_mode_switch_and_bad_mode(daemon: DaemonProcess) -> None:
+    inbox: queue.Queue[bytes] = queue.Queue()
     with client(daemon.port) as s:
+        sub = s.declare_subscriber("ringloc/cam0/poses", lambda x: inbox.put(x.payload.to_bytes()))
         ok, _ = get_json(s, "ringloc/cam0/mode?set=static_fast")
         assert ok is not None and ok["mode"] == "static_fast"
+        # The switch took effect: frames captured in the new mode are processed and published.
+        fast = _first_pose(inbox, _captured_in("static_fast"))
+        assert len(fast["markers"]) == 2
         _, err = get_json(s, "ringloc/cam0/mode?set=warp_speed")
         assert err is not None and "unknown quality mode 'warp_speed'" in err
         _, err2 = get_json(s, "ringloc/cam0/mode?colour=blue")
@@ -128,8 +166,9 @@ def test_mode_switch_and_bad_mode(daemon: DaemonProcess) -> None:
         after, _ = get_json(s, "ringloc/cam0/mode")
         assert after is not None and after["mode"] == "static_fast"  # the bad ones changed nothing
         get_json(s, "ringloc/cam0/mode?set=static_balance")
-    msg = _poses(daemon.port, "ringloc/cam0/poses", 2)[-1]
-    assert msg["mode"] == "static_balance"
+        back = _first_pose(inbox, _captured_in("static_balance"))
+        assert len(back["markers"]) == 2
+        sub.undeclare()
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess[str]:

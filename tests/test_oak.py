@@ -23,6 +23,7 @@ from ringlocd.cli import main as cli_main
 from ringlocd.errors import BadFrame, CameraUnavailable, CaptureTimeout, ConfigError
 from ringlocd.modes import MODES
 
+from .conftest import camera_attached
 from .daemon_util import client, endpoint, free_port, get_json
 from .fakes.fake_depthai import FLOOD_PX, PROJECTOR_PX, SCENE_MM, FakeOak
 from .fakes.fake_usb import FakeUsbBackend, FakeUsbDevice
@@ -250,6 +251,7 @@ def test_usb_reset_finds_the_device_by_port_path() -> None:
     assert port_path(bus.devices[1]) == "1.1.4"
 
 
+@pytest.mark.skipif(camera_attached(), reason="an OAK camera is attached to this machine")
 def test_devices_cli_prints_an_empty_list_without_cameras(
     capsys: pytest.CaptureFixture[str],
 ) -> None:

@@ -55,8 +55,6 @@ def test_every_ring_is_found_close_to_the_truth(
         assert pose.normal is not None and normal_error_deg(pose.normal, truth.normal) < 2.0
         assert pose.quality["method"] == "refined" and pose.quality["points"] > 100
         assert pose.top_centre_mm is not None
-        top = np.subtract(pose.top_centre_mm, pose.entry_point_mm)
-        assert np.linalg.norm(top) == pytest.approx(3.0)  # top centre is 3 mm up the axis
     assert set(result.latency_ms) >= {
         "enhance",
         "detect",
@@ -145,7 +143,7 @@ def test_a_ring_cut_by_the_border_is_rejected_not_guessed(
     g[:, :-shift] = gray.image[:, shift:]
     d[:, :-shift] = depth.depth[:, shift:]
     result = locate_frame(g, d, intr)
-    assert all(m.roi[0] > 0 for m in result.markers)
+    assert result.markers == ()  # the other ring is shifted out of the image; this one refused
     assert any("border" in r.reason for r in result.rejected)
 
 

@@ -148,7 +148,6 @@ def test_oneshot_gray_carries_the_speckle() -> None:
 
 
 def test_matte_surround_is_mostly_invalid_and_skin_mostly_valid() -> None:
-    params = SimParams(seed=1, rings=1, surround=True)
     _, depth, truth = _pair("sim://?seed=1&rings=1&surround=1&clock=virtual")
     i = INTRINSICS
     c = np.array(truth.markers[0].entry_point_mm)
@@ -159,4 +158,3 @@ def test_matte_surround_is_mostly_invalid_and_skin_mostly_valid() -> None:
     skin = (r_px > g.SURROUND_OUTER_RADIUS_MM + 10) & (r_px < g.SURROUND_OUTER_RADIUS_MM + 40)
     assert (depth[surround] > 0).mean() < 0.3
     assert 0.95 < (depth[skin] > 0).mean() < 0.995  # about 1 % random dropouts
-    assert params.surround

@@ -111,13 +111,25 @@ def test_corrupt_frames_are_counted_and_never_become_poses() -> None:
         from .test_daemon import _poses
 
         truth = build_scene(SimParams(seed=51, rings=2, tilt_deg=10)).truth()
-        for msg in _poses(d.port, "ringloc/cam0/poses", 5):
+        msgs = _poses(d.port, "ringloc/cam0/poses", 8)
+        for msg in msgs:
+            # Every published message is a sound frame: both rings, each where it is. A corrupt
+            # frame that got through would show here (no depth: no markers; wrong size: none).
+            assert len(msg["markers"]) == 2, msg["rejected"]  # type: ignore[arg-type]
             for m in msg["markers"]:  # type: ignore[attr-defined]
                 err = min(
                     np.linalg.norm(np.subtract(m["entry_point_mm"], t.entry_point_mm))
                     for t in truth.markers
                 )
-                assert err < 0.5  # only sound poses from sound frames
+                assert err < 0.5
+        seqs = [msg["seq"] for msg in msgs]
+        assert seqs == sorted(set(seqs))  # each frame once, in order
+        health = _health_until(d, lambda h: True)[-1]
+        frames = health["frames"]
+        # Corrupt acquisitions are refused at the camera contract and never reach the pipeline:
+        # every frame processed was captured whole, and the bad ones are counted apart.
+        assert frames["processed"] <= frames["captured"]  # type: ignore[index]
+        assert health["faults"]["bad frame"] >= 6  # type: ignore[index]
         code, _, err = d.terminate()
         assert code == 0, err[-3000:]
     finally:
