@@ -262,6 +262,10 @@ class Daemon:
         log.warning("%s: %s%s", what, exc, f" (+{hidden} more since)" if hidden else "")
 
     def _healthy_state(self) -> None:
+        # The acquisition side owns camera_offline: a frame still in processing when the camera
+        # went away or the take ended must not report the camera as working again.
+        if self._ended or (self._camera is not None and not self._camera.online):
+            return
         recent = time.monotonic() - self._last_error_mono < DEGRADED_FOR_S
         self._set_state(
             "degraded" if recent else "ok",

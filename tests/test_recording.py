@@ -14,8 +14,11 @@ from ringlocd.drivers import camera_for_url
 from ringlocd.cli import main as cli_main
 from ringlocd.clock import VirtualClock
 from ringlocd.errors import BadRecording, EndOfStream
+from ringlocd.recording import gray_name
 
 from .conftest import SIM_URL
+from .daemon_util import DaemonProcess
+from .test_unattended import _health_until
 
 
 def test_record_then_replay_is_bit_exact(sim_take: Path) -> None:
@@ -179,3 +182,30 @@ def test_record_reports_a_bad_source_and_exits_nonzero(
     assert rc == 2
     assert "rings=9 is outside 0..6" in capsys.readouterr().err
     assert not (tmp_path / "t").exists()
+
+
+@pytest.mark.slow
+def test_a_daemon_on_a_take_skips_a_broken_frame_and_ends_offline_but_up(tmp_path: Path) -> None:
+    take = tmp_path / "take"
+    rc = cli_main(["record", "--source", SIM_URL, "--frames", "4", "--out", str(take), "--json"])
+    assert rc == 0
+    (take / gray_name(2)).write_bytes(b"\x89PNG\r\n\x1a\n not a png")  # frame 2 is broken
+    d = DaemonProcess(f"replay://{take}?pace=fast")
+    try:
+        # Frames 0, 1 and 3 are processed, frame 2 is a fault that names its file, and the end
+        # of the take leaves the daemon up, offline, saying why (documented: no replay again).
+        d.wait_ready(processed=False)
+        seen = _health_until(
+            d, lambda h: h["state"] == "camera_offline" and h["frames"]["processed"] >= 3
+        )
+        last = seen[-1]
+        assert "end of take" in last["reason"]
+        assert last["frames"]["processed"] == 3
+        assert last["faults"]["bad frame"] == 1
+        assert gray_name(2) in last["last_error"]["message"]
+        assert d.proc.poll() is None
+        code, _, err = d.terminate()
+        assert code == 0, err[-2000:]
+    finally:
+        if d.proc.poll() is None:
+            d.proc.kill()

@@ -39,7 +39,7 @@ def test_systemd_sees_ready_then_watchdog_then_silence_when_the_loop_stalls(tmp_
     sock.settimeout(0.2)
     port = free_port()
     env = {**os.environ, "NOTIFY_SOCKET": path, "WATCHDOG_USEC": "2000000"}
-    # Real time, 0.5 s per acquisition; the 7th capture hangs.
+    # Real time, 0.65 s per acquisition (gray, depth, gray); the 10th capture hangs.
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -51,7 +51,7 @@ def test_systemd_sees_ready_then_watchdog_then_silence_when_the_loop_stalls(tmp_
             "--mode",
             "dynamic_fast",
             "--source",
-            "sim://?rings=1&stall_after=6",
+            "sim://?rings=1&stall_after=9",
         ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
@@ -77,7 +77,9 @@ def test_systemd_sees_ready_then_watchdog_then_silence_when_the_loop_stalls(tmp_
     assert any("STATUS=" in m for _, m in got)
     assert len(dogs) >= 3
     gaps = np.diff(dogs)
-    assert np.all(gaps < 1.5)  # every half period (1 s) while the loops run
+    # Sent every half period (1 s) while the loops run; the claim systemd acts on is one ping
+    # within every period (2 s), which a busy 2-core machine must still meet.
+    assert np.all(gaps < 2.0), gaps
     assert dogs[-1] < 14 - 4.0  # then nothing: the stalled loop gets the service restarted
     assert health is not None and health["state"] == "degraded"
     assert "acquire loop stalled" in health["reason"]
