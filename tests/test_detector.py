@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import subprocess
 import sys
@@ -85,6 +86,17 @@ def test_shipped_model_is_in_the_package_with_its_card() -> None:
     assert path.with_suffix(".card.md").read_text().startswith("# Model card")
 
 
+_DIGEST = """
+import hashlib, numpy as np
+from ringlocd.drivers import camera_for_url
+from ringlocd.pipeline.learned import OnnxDetector
+with camera_for_url({url!r}) as cam:
+    gray, _ = cam.acquire("static_balance")
+maps = OnnxDetector().maps(np.ascontiguousarray(gray.image[::2, ::2]))
+print(hashlib.sha256(maps.tobytes()).hexdigest())
+"""
+
+
 def test_detector_output_is_deterministic() -> None:
     det = OnnxDetector()
     with camera_for_url(SIM_URL) as cam:
@@ -94,6 +106,18 @@ def test_detector_output_is_deterministic() -> None:
     assert a.tobytes() == b.tobytes()
     w, h = INPUT_SIZE
     assert a.shape == (5, h // STRIDE, w // STRIDE)
+    # Two fresh processes (new onnxruntime sessions, new thread pools) give the same bits too.
+    digests = {
+        subprocess.run(
+            [sys.executable, "-c", _DIGEST.format(url=SIM_URL)],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=120,
+        ).stdout.strip()
+        for _ in range(2)
+    }
+    assert digests == {hashlib.sha256(a.tobytes()).hexdigest()}
 
 
 def test_decode_reads_a_peak_into_a_box() -> None:
@@ -235,6 +259,20 @@ def test_keep_hard_keeps_only_hard_frames_and_they_train(tmp_path: Path) -> None
     [found] = OnnxDetector().boxes(samples[0].image)
     box = samples[0].boxes[0]
     assert np.hypot(*((found[0][:2] + found[0][2:]) / 2 - (box[:2] + box[2:]) / 2)) < 1.5
+    # And a training run takes them in: a tiny run with the kept take counts its frames.
+    pytest.importorskip("torch")
+    out = tmp_path / "tiny.onnx"
+    rc = cli_main(
+        [
+            *("train-detector", "--out", str(out), "--images", "2", "--epochs", "1"),
+            *("--eval-images", "0", "--calibration-images", "2", "--seed", "3"),
+            *("--extra-take", str(hard), "--json"),
+        ]
+    )
+    assert rc == 0
+    card = json.loads(out.with_suffix(".card.json").read_text())
+    assert card["data"]["images"] == 2 + 2  # two rendered, two kept
+    assert card["train_config"]["extra_takes"] == [str(hard)]
 
 
 def test_keep_hard_needs_the_learned_detector(capsys: pytest.CaptureFixture[str]) -> None:
@@ -283,6 +321,8 @@ def test_detector_bench_scores_learned_and_classical(tmp_path: Path) -> None:
             b["rings"] for b in r["recall_by_tilt"].values()
         )
         assert 0 <= r["found"] <= r["rings"]
+    # The shipped model's claim, on held-out images: it finds the rings (model card: all of them).
+    assert res["onnx"]["found"] >= 0.95 * res["onnx"]["rings"] > 0
     assert (tmp_path / "detector.json").is_file()
     assert "recall, tilt 0-45" in detector.text(res)
 
