@@ -207,3 +207,17 @@ def test_robustness_matrix_covers_every_axis_and_one_cell_runs(tmp_path: Path) -
     assert cell["false_positives"] == 0
     assert (tmp_path / "robustness.json").exists()
     assert "nominal=-" in robustness.text(report)
+
+
+def test_edge_fattening_bleeds_across_a_step_but_leaves_a_steep_plane_alone() -> None:
+    from ringlocd.drivers.sim.variation import fatten
+
+    u = np.arange(60, dtype=float)
+    plane = np.tile(400.0 + 1.0 * u, (40, 1))  # 1 mm per pixel: a plane seen at about 60 deg
+    valid = np.ones(plane.shape, dtype=bool)
+    out, _ = fatten(plane, valid, 3, 1.5)
+    assert np.array_equal(out, plane)  # a continuous surface: block matching follows it
+    step = np.where(u < 30, 400.0, 410.0) * np.ones((40, 1))  # a 10 mm step at u = 30
+    out, _ = fatten(step, valid, 3, 1.5)
+    assert np.all(out[:, 30:33] == 400.0)  # the near side spreads 3 px over the far side
+    assert np.all(out[:, 34:] == 410.0) and np.all(out[:, :30] == 400.0)

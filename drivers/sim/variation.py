@@ -233,7 +233,16 @@ def fatten(z: np.ndarray, valid: np.ndarray, px: int, jump_mm: float) -> tuple[n
     near = np.where(valid, z, 1e6).astype(np.float32)
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
     eroded = cv2.erode(near, k).astype(np.float64)
-    take = valid & (z - eroded > jump_mm) & (eroded < 1e5)
+    # Only near a discontinuity (a jump in slope, as render._occluding_edges finds them): a plane
+    # seen steeply is a continuous surface, which block matching follows without bias, although
+    # its depth changes by more than jump_mm across the window.
+    zf = np.where(valid, z, np.nan)
+    edge = np.zeros(z.shape, dtype=np.uint8)
+    with np.errstate(invalid="ignore"):
+        edge[:, 1:-1] |= np.abs(zf[:, 2:] - 2 * zf[:, 1:-1] + zf[:, :-2]) > jump_mm
+        edge[1:-1, :] |= np.abs(zf[2:, :] - 2 * zf[1:-1, :] + zf[:-2, :]) > jump_mm
+    near_edge = cv2.dilate(edge, k) > 0
+    take = valid & near_edge & (z - eroded > jump_mm) & (eroded < 1e5)
     return np.where(take, eroded, z), valid
 
 
