@@ -57,7 +57,10 @@ class DaemonProcess:
         port: int | None = None,
         connect: int | None = None,
         extra: tuple[str, ...] = (),
+        module: str | None = None,
     ) -> None:
+        """``module``: run ``python -m module --listen EP`` instead (a test's own daemon set-up,
+        e.g. tests.faulty_pipeline_daemon) with ``extra``; ``source`` is then unused."""
         self.port = port or free_port()
         self.camera_id = camera_id
         cmd = [
@@ -73,6 +76,8 @@ class DaemonProcess:
             endpoint(self.port),
             *extra,
         ]
+        if module is not None:
+            cmd = [sys.executable, "-m", module, "--listen", endpoint(self.port), *extra]
         if connect is not None:
             cmd += ["--connect", endpoint(connect)]
         self.proc = subprocess.Popen(

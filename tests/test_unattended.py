@@ -260,3 +260,39 @@ def live() -> object:
     d.wait_ready()
     yield d
     d.terminate()
+
+
+def test_a_pipeline_exception_is_counted_not_fatal_and_degraded_returns_to_ok() -> None:
+    d = DaemonProcess("", module="tests.faulty_pipeline_daemon")
+    try:
+        d.wait_ready(processed=False)
+        hurt = _health_until(d, lambda h: h["faults"].get("pipeline failure", 0) >= 3)[-1]
+        assert hurt["state"] == "degraded" and "injected pipeline bug" in str(hurt["reason"])
+        healed = _health_until(
+            d, lambda h: h["state"] == "ok" and h["frames"]["processed"] > 2, timeout=60
+        )[-1]
+        assert healed["faults"]["pipeline failure"] == 3  # counted once each, and no more
+        assert d.proc.poll() is None
+        code, _, err = d.terminate()
+        assert code == 0, err[-2000:]
+        assert "pipeline failed on frame" in err  # logged with its traceback
+    finally:
+        if d.proc.poll() is None:
+            d.proc.kill()
+
+
+def test_a_real_time_source_faster_than_processing_drops_frames_and_counts_them() -> None:
+    d = DaemonProcess("", module="tests.faulty_pipeline_daemon", extra=("--slow",))
+    try:
+        d.wait_ready(processed=False, timeout=90)
+        h = _health_until(
+            d, lambda h: h["frames"]["dropped"] >= 1 and h["frames"]["processed"] >= 1, timeout=60
+        )[-1]
+        frames = h["frames"]
+        # Latest wins: an unprocessed pair is replaced, never queued; each replaced one counts.
+        assert frames["captured"] >= frames["processed"] + frames["dropped"]
+        code, _, err = d.terminate()
+        assert code == 0, err[-2000:]
+    finally:
+        if d.proc.poll() is None:
+            d.proc.kill()

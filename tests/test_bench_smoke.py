@@ -1,0 +1,40 @@
+"""The benches on tiny configurations: their figures come from what they measured."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from ringlocd.bench import accuracy, latency
+from ringlocd.pipeline.learned import OnnxDetector
+
+pytestmark = pytest.mark.slow
+
+ONE = [accuracy.Condition("smoke", rings=2, distractors=1, seed=3)]
+
+
+def test_accuracy_figures_follow_what_was_located(tmp_path: Path) -> None:
+    report = accuracy.run(2, tmp_path, progress=False, conditions=ONE)
+    refined = report["summary"]["targets (tilt <= 35)"]["refined"]
+    assert refined["truth_instances"] == 4 and refined["detected"] == 4
+    assert refined["recall"] == 1.0 and refined["false_positives"] == 0
+    assert (tmp_path / "accuracy.json").exists() and report["plots"]
+    # A detector that proposes nothing (a threshold no score reaches): the same bench, the same
+    # frames, and the recall it reports drops to zero with it.
+    blind = accuracy.run(2, None, OnnxDetector(threshold=1.01), False, ONE)
+    assert blind["summary"]["targets (tilt <= 35)"]["refined"]["recall"] == 0.0
+    assert blind["summary"]["targets (tilt <= 35)"]["refined"]["detected"] == 0
+
+
+def test_latency_figures_are_the_stages_measured() -> None:
+    report = latency.run(3, progress=False)
+    assert set(report["scenes"]) == {"1 ring", "4 rings"}
+    for stages in report["scenes"].values():
+        assert {"enhance", "detect", "fit", "register", "total"} <= set(stages)
+        for s in stages.values():
+            assert 0 <= s["p50"] <= s["p95"] <= s["p99"] <= s["max"]
+        # Wall time of a frame covers its slowest stage (stages may overlap in threads).
+        assert stages["total"]["max"] >= max(v["p50"] for k, v in stages.items() if k != "total")
+    # More rings, more fitting work.
+    assert report["scenes"]["4 rings"]["fit"]["p50"] > report["scenes"]["1 ring"]["fit"]["p50"]
