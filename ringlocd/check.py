@@ -18,7 +18,8 @@ The bounds are operating guidance, each with its reason next to it:
 - **chip temperature**: the Myriad X is rated to 105 C at the junction: warn from 80, fail
   from 95;
 - **clock**: the offset of the device clock to the host-synced time must not drift by more than
-  1 ms per second over the run, or stamps stop meaning the time of exposure;
+  1 ms per second over the run (beyond 2 ms of host scheduling jitter), or stamps stop meaning the
+  time of exposure;
 - **intrinsics**: a horizontal field of view of 60-95 deg (OAK-D Pro mono: about 72-80) and a
   principal point within 10% of the image centre; anything else is not this camera's.
 """
@@ -44,6 +45,7 @@ FILL = (0.8, 0.5)  # pass from, warn from (share of valid depth in the central q
 RATE = (0.8, 0.5)  # pass from, warn from (share of the mode table's rate)
 TEMPERATURE_C = (80.0, 95.0)  # warn from, fail from
 DRIFT_MS_PER_S = 1.0
+JITTER_MS = 2.0  # host scheduling moves a stamp by this much; only drift beyond it counts
 HFOV_DEG = (60.0, 95.0)
 CENTRE_SHARE = 0.10
 STATUSES = ("pass", "n/a", "warn", "fail")
@@ -139,7 +141,7 @@ def _clock_item(mode: str, pairs: list[tuple[GrayFrame, DepthFrame]]) -> Item:
         return Item(mode, "clock drift", "n/a", None, "the source has no device clock")
     span_s = (rows[-1][0] - rows[0][0]) / 1e9
     offsets = [(host - dev) / 1e6 for host, dev in rows]
-    drift = abs(offsets[-1] - offsets[0]) / max(span_s, 1e-9)
+    drift = max(0.0, abs(offsets[-1] - offsets[0]) - JITTER_MS) / max(span_s, 1e-9)
     return Item(
         mode,
         "clock drift",

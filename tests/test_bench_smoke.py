@@ -38,3 +38,16 @@ def test_latency_figures_are_the_stages_measured() -> None:
         assert stages["total"]["max"] >= max(v["p50"] for k, v in stages.items() if k != "total")
     # More rings, more fitting work.
     assert report["scenes"]["4 rings"]["fit"]["p50"] > report["scenes"]["1 ring"]["fit"]["p50"]
+
+
+def test_soak_bench_reports_the_frames_it_received(tmp_path: Path) -> None:
+    from ringlocd.bench import daemon as soak
+
+    report = soak.run(4, tmp_path, progress=False, paced_frames=3, timeout_s=300)
+    for run, n in (("paced", 3), ("flat_out", 4)):
+        r = report[run]
+        assert r["frames"] == n and r["exit_code"] == 0
+        e2e = r["end_to_end_ms"]
+        assert 0 < e2e["p50"] <= e2e["max"]  # latencies of messages that arrived
+    assert report["rss_mb"]["max"] is not None and report["rss_series"]
+    assert (tmp_path / "daemon.json").exists()

@@ -33,7 +33,8 @@ class RawFrame:
     data: np.ndarray
     sequence: int  # the device's own frame counter
     host_s: float  # host-synced start of the exposure (time.monotonic() clock)
-    device_s: float  # the device's own clock
+    device_s: float  # the device's own clock, at the same moment
+    exposure_s: float = 0.0  # so the end of the exposure, which frame stamps mean, is known
 
 
 @dataclass(frozen=True)

@@ -198,10 +198,12 @@ class OakCamera(Camera):
         return time.monotonic() + SETTLE_FRAMES / link.settings.fps
 
     def _stamp(self, frame: RawFrame) -> tuple[int, int]:
-        """CLOCK_REALTIME ns of a host-synced monotonic time, and the device time in ns."""
+        """CLOCK_REALTIME and device ns of the end of the frame's exposure (the contract's)."""
         self._clock_offset_s = frame.host_s - frame.device_s
-        age_ns = round((time.monotonic() - frame.host_s) * 1e9)
-        return time.time_ns() - age_ns, round(frame.device_s * 1e9)
+        end_s = frame.host_s + frame.exposure_s
+        return round(end_s * 1e9) + realtime_minus_monotonic_ns(), round(
+            (frame.device_s + frame.exposure_s) * 1e9
+        )
 
     def _next_seq(self) -> int:
         self._seq += 1  # our own count: the device's restarts when the pipeline is rebuilt
@@ -317,6 +319,20 @@ class OakCamera(Camera):
 
     def _capture_oneshot(self, mode: QualityMode) -> tuple[GrayFrame, DepthFrame]:
         return self._guard(lambda: self._oneshot(mode))
+
+
+def realtime_minus_monotonic_ns() -> int:
+    """CLOCK_REALTIME minus CLOCK_MONOTONIC, from the tightest of three bracketed reads: a
+    thread switch between two clock reads would otherwise put milliseconds into a stamp."""
+    best: tuple[int, int] | None = None
+    for _ in range(3):
+        m0 = time.monotonic_ns()
+        r = time.time_ns()
+        m1 = time.monotonic_ns()
+        if best is None or m1 - m0 < best[0]:
+            best = (m1 - m0, r - (m0 + m1) // 2)
+    assert best is not None
+    return best[1]
 
 
 def settle_frames(levels: list[float], tolerance: float = 0.05) -> int:

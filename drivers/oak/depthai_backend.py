@@ -198,6 +198,7 @@ class DepthaiLink:
             # The start of the exposure, so the settle test asks what light the frame began under.
             msg.getTimestamp(START).total_seconds(),
             msg.getTimestampDevice(START).total_seconds(),
+            msg.getExposureTime().total_seconds(),
         )
 
     def next_gray(self, timeout_s: float) -> RawFrame | None:
@@ -213,7 +214,7 @@ class DepthaiLink:
             )
         # 400P modes match on 640x400; the gray image stays on the 800P grid of the contract.
         big = cv2.resize(frame.data, (s.width, s.height), interpolation=cv2.INTER_LINEAR)
-        return RawFrame(big, frame.sequence, frame.host_s, frame.device_s)
+        return RawFrame(big, frame.sequence, frame.host_s, frame.device_s, frame.exposure_s)
 
     def next_depth(self, timeout_s: float) -> RawFrame | None:
         return self._next(self._depth_q, timeout_s)
