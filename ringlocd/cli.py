@@ -354,6 +354,16 @@ def cmd_devices(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_schema(args: argparse.Namespace) -> int:
+    """Print the JSON Schema (draft 2020-12) of one Zenoh message: poses, health, latency or
+    mode. The files ship in the package (ringlocd/schemas/); the daemon's tests validate every
+    message against them."""
+    from ringlocd.schema import json_schema
+
+    print(json.dumps(json_schema(args.name), indent=2))
+    return 0
+
+
 def cmd_modes(args: argparse.Namespace) -> int:
     """Print the quality-mode table."""
     from dataclasses import asdict
@@ -655,6 +665,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     check.add_parser(sub, _source)
     phantom.add_parser(sub, _source)
+
+    p = sub.add_parser(
+        "schema", help="print the JSON Schema of a Zenoh message", description=cmd_schema.__doc__
+    )
+    p.add_argument("name", choices=["poses", "health", "latency", "mode"], help="which message")
+    p.set_defaults(func=cmd_schema)
 
     p = sub.add_parser("modes", help="show the quality-mode table", description=cmd_modes.__doc__)
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")

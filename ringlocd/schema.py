@@ -6,8 +6,11 @@ Every key lives under ``ringloc/<camera_id>/``. The navigation UI subscribes to
 
 from __future__ import annotations
 
+import json
+from importlib import resources
 from typing import Any
 
+from ringlocd.errors import ConfigError
 from ringlocd.pipeline.types import FrameResult
 
 ROOT = "ringloc"
@@ -16,6 +19,24 @@ HEALTH_SCHEMA = "ringloc.health/1"
 LATENCY_SCHEMA = "ringloc.latency/1"
 MODE_SCHEMA = "ringloc.mode/1"
 STATES = ("starting", "ok", "degraded", "camera_offline", "stopping")
+# The JSON Schema (draft 2020-12) of each message, shipped in ringlocd/schemas/; tests validate
+# every message a running daemon publishes or answers against them.
+SCHEMA_FILES = {
+    POSES_SCHEMA: "poses.schema.json",
+    HEALTH_SCHEMA: "health.schema.json",
+    LATENCY_SCHEMA: "latency.schema.json",
+    MODE_SCHEMA: "mode.schema.json",
+}
+
+
+def json_schema(name: str) -> dict[str, Any]:
+    """The JSON Schema of a message: ``poses`` or ``ringloc.poses/1`` (and so on)."""
+    wanted = name if name in SCHEMA_FILES else f"{ROOT}.{name}/1"
+    if wanted not in SCHEMA_FILES:
+        names = ", ".join(n.split(".")[1].split("/")[0] for n in SCHEMA_FILES)
+        raise ConfigError(f"no message schema {name!r}; there are {names}")
+    text = (resources.files("ringlocd") / "schemas" / SCHEMA_FILES[wanted]).read_text("utf-8")
+    return json.loads(text)  # type: ignore[no-any-return]
 
 
 def key(camera_id: str, leaf: str) -> str:

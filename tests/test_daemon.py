@@ -23,6 +23,7 @@ from ringlocd.errors import ConfigError
 from ringlocd.modes import MODES
 
 from .daemon_util import DaemonProcess, client, endpoint, free_port, get_json
+from .test_schemas import validate
 
 pytestmark = pytest.mark.slow
 
@@ -58,9 +59,12 @@ def _poses(port: int, selector: str, n: int, timeout: float = 30.0) -> list[dict
     with client(port) as s:
         sub = s.declare_subscriber(selector, lambda sample: inbox.put(sample.payload.to_bytes()))
         try:
-            return [json.loads(inbox.get(timeout=timeout)) for _ in range(n)]
+            msgs = [json.loads(inbox.get(timeout=timeout)) for _ in range(n)]
         finally:
             sub.undeclare()
+    for msg in msgs:
+        validate("poses", msg)  # every message a test receives keeps the published schema
+    return msgs
 
 
 def test_poses_match_the_truth_with_stable_ids(daemon: DaemonProcess) -> None:

@@ -352,3 +352,5 @@ def test_wheel_holds_every_module_and_the_model(tmp_path: Path) -> None:
             assert f"{pkg}/{f.relative_to(ROOT / top).as_posix()}" in names
     for suffix in (".onnx", ".card.json", ".card.md"):
         assert f"ringlocd/models/ring_detector{suffix}" in names
+    for f in (ROOT / "ringlocd" / "schemas").glob("*.schema.json"):
+        assert f"ringlocd/schemas/{f.name}" in names  # `ringlocd schema` works when installed

@@ -28,6 +28,7 @@ from ringlocd.service.queries import (
 from ringlocd.modes import MODES
 
 from .daemon_util import DaemonProcess, client, endpoint, free_port, get_json
+from .test_schemas import validate
 
 pytestmark = pytest.mark.slow
 
@@ -93,6 +94,7 @@ def _health_until(d: DaemonProcess, pred: object, timeout: float = 40.0) -> list
         while time.monotonic() < deadline:
             h, _ = get_json(s, "ringloc/cam0/health", timeout=1.0)
             if h is not None:
+                validate("health", h)  # in every state a test drives the daemon into
                 seen.append(h)
                 if pred(h):  # type: ignore[operator]
                     return seen
