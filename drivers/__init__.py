@@ -6,10 +6,9 @@ so the hardware stack (depthai, pyusb) is only imported when an ``oak://`` camer
 
 from __future__ import annotations
 
+from ringlocd.clock import Clock
 from ringlocd.drivers.base import Camera
 from ringlocd.drivers.urls import parse_source_url, typed_params
-
-from ringlocd.clock import Clock
 from ringlocd.errors import ConfigError
 
 __all__ = ["SCHEMES", "Camera", "camera_for_url"]

@@ -14,10 +14,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import TypeVar
 
+from ringlocd.clock import Clock, SystemClock
 from ringlocd.drivers.base import Camera
 from ringlocd.drivers.faults import FaultInjector, FaultParams
-
-from ringlocd.clock import Clock, SystemClock
 from ringlocd.errors import BadRecording, ConfigError, EndOfStream
 from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
 from ringlocd.modes import QualityMode

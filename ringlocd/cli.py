@@ -122,8 +122,19 @@ def cmd_record(args: argparse.Namespace) -> int:
     return 0
 
 
+def _as_fast_as_it_can(source: str) -> str:
+    """A take for analysis: replay://... with pace=fast unless the URL sets a pace."""
+    if not source.startswith("replay://") or "pace=" in source:
+        return source
+    return source + ("&" if "?" in source else "?") + "pace=fast"
+
+
 def cmd_locate(args: argparse.Namespace) -> int:
-    """Locate every ring in each frame of --source; print JSON lines or a table per frame."""
+    """Locate every ring in each frame of --source; print JSON lines or a table per frame.
+
+    An analysis command: a take (replay:// or a directory) is read as fast as the pipeline goes,
+    not at its recorded pace (add pace=recorded to the URL for that); the daemon keeps the pace.
+    """
     from ringlocd.drivers import camera_for_url
     from ringlocd.errors import BadFrame, BadRecording, EndOfStream
     from ringlocd.pipeline import PipelineConfig, locate_pair
@@ -131,7 +142,7 @@ def cmd_locate(args: argparse.Namespace) -> int:
 
     config = PipelineConfig(method=args.method, detector=_detector(args))
     failed = 0
-    with camera_for_url(args.source) as cam:
+    with camera_for_url(_as_fast_as_it_can(args.source)) as cam:
         intr = cam.intrinsics
         count = 0
         while args.frames is None or count < args.frames:

@@ -36,7 +36,8 @@ def json_schema(name: str) -> dict[str, Any]:
         names = ", ".join(n.split(".")[1].split("/")[0] for n in SCHEMA_FILES)
         raise ConfigError(f"no message schema {name!r}; there are {names}")
     text = (resources.files("ringlocd") / "schemas" / SCHEMA_FILES[wanted]).read_text("utf-8")
-    return json.loads(text)  # type: ignore[no-any-return]
+    doc: dict[str, Any] = json.loads(text)
+    return doc
 
 
 def key(camera_id: str, leaf: str) -> str:

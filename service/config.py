@@ -28,6 +28,7 @@ class ZenohSettings:
     multicast_scouting: bool = False
     config_file: str = ""  # a Zenoh JSON5 file (TLS, ACL, routers); the keys above override it
     config: dict[str, Any] = field(default_factory=dict)  # more Zenoh keys, by path
+    log_level: str = "warn"  # Zenoh's own log, to stderr (the journal); RUST_LOG overrides it
 
 
 @dataclass(frozen=True)
@@ -49,6 +50,8 @@ class DaemonConfig:
     model: str = ""  # an ONNX file for the onnx detector; empty: the model shipped in the package
 
 
+ZENOH_LOG_LEVELS = ("trace", "debug", "info", "warn", "error", "off")
+
 # section -> key -> (attribute path, type)
 _SCHEMA: dict[str, dict[str, tuple[str, type]]] = {
     "camera": {"source": ("source", str), "id": ("camera_id", str), "mode": ("mode", str)},
@@ -59,6 +62,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, type]]] = {
         "multicast_scouting": ("zenoh.multicast_scouting", bool),
         "config_file": ("zenoh.config_file", str),
         "config": ("zenoh.config", dict),
+        "log_level": ("zenoh.log_level", str),
     },
     "preview": {"enabled": ("preview", bool), "rate_hz": ("preview_hz", float)},
     "stats": {"interval_s": ("stats_interval_s", float), "latency_window": ("latency_window", int)},
@@ -142,6 +146,11 @@ def validate(cfg: DaemonConfig) -> None:
         )
     if cfg.zenoh.mode not in ("peer", "client", "router"):
         raise ConfigError(f"[zenoh] mode: {cfg.zenoh.mode!r} must be peer, client or router")
+    if cfg.zenoh.log_level not in ZENOH_LOG_LEVELS:
+        raise ConfigError(
+            f"[zenoh] log_level: {cfg.zenoh.log_level!r} must be one of "
+            f"{', '.join(ZENOH_LOG_LEVELS)}"
+        )
     for name, eps in (("listen", cfg.zenoh.listen), ("connect", cfg.zenoh.connect)):
         for ep in eps:
             if "/" not in ep:

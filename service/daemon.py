@@ -29,15 +29,10 @@ from typing import Any
 import cv2
 import numpy as np
 import zenoh
-from ringlocd.drivers import Camera, camera_for_url
-from ringlocd.service.config import DaemonConfig
-from ringlocd.service.notify import Notifier
-from ringlocd.service.queries import QueryRefused, mode_request, no_parameters
-from ringlocd.service.stats import Counters, LatencyStats
-from ringlocd.service.zenoh_io import daemon_config, query_parameters
 
 from ringlocd import __version__
 from ringlocd.clock import InterruptibleClock
+from ringlocd.drivers import Camera, camera_for_url
 from ringlocd.errors import (
     BadFrame,
     BadRecording,
@@ -52,6 +47,11 @@ from ringlocd.modes import MODES, get_mode
 from ringlocd.pipeline import FrameResult, PipelineConfig, locate_pair
 from ringlocd.pipeline.detect import make_detector
 from ringlocd.schema import HEALTH_SCHEMA, LATENCY_SCHEMA, MODE_SCHEMA, key, poses_message
+from ringlocd.service.config import DaemonConfig
+from ringlocd.service.notify import Notifier
+from ringlocd.service.queries import QueryRefused, mode_request, no_parameters
+from ringlocd.service.stats import Counters, LatencyStats
+from ringlocd.service.zenoh_io import daemon_config, query_parameters
 from ringlocd.tracking import RingTracker
 
 log = logging.getLogger(__name__)
@@ -61,6 +61,19 @@ JOIN_S = 1.5  # at SIGTERM, how long the loops get to finish before the rest shu
 LOG_EVERY_S = 5.0  # at most one log line per fault kind in this long
 STALL_MIN_S = 5.0  # a loop silent this long (or 3 cycles) is reported as stalled
 JSON = zenoh.Encoding.APPLICATION_JSON
+
+
+_ZENOH_LOG = threading.Lock()
+_zenoh_log_started = False
+
+
+def _init_zenoh_log(level: str) -> None:
+    """Zenoh's own log to stderr at ``level`` (RUST_LOG wins), once per process."""
+    global _zenoh_log_started
+    with _ZENOH_LOG:
+        if not _zenoh_log_started:
+            zenoh.init_log_from_env_or(level)
+            _zenoh_log_started = True
 
 
 class LatestSlot:
@@ -134,6 +147,7 @@ class Daemon:
         if install_signals:
             signal.signal(signal.SIGTERM, self.stop)
             signal.signal(signal.SIGINT, self.stop)
+        _init_zenoh_log(self.cfg.zenoh.log_level)
         camera = self._camera_factory(self.cfg.source, clock=InterruptibleClock(self._stop))
         self._camera = camera
         with contextlib.ExitStack() as stack:

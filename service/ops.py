@@ -16,10 +16,10 @@ from contextlib import contextmanager
 from typing import Any
 
 import zenoh
-from ringlocd.service.zenoh_io import client_config
 
 from ringlocd.errors import RinglocError
 from ringlocd.schema import key
+from ringlocd.service.zenoh_io import client_config
 
 DEFAULT_CONNECT = ("tcp/127.0.0.1:7447",)
 

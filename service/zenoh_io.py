@@ -7,10 +7,10 @@ from collections.abc import Iterable
 from typing import Any
 
 import zenoh
-from ringlocd.service.config import ZenohSettings
-from ringlocd.service.queries import parameters
 
 from ringlocd.errors import ConfigError
+from ringlocd.service.config import ZenohSettings
+from ringlocd.service.queries import parameters
 
 
 def _insert(conf: zenoh.Config, path: str, value: object) -> None:

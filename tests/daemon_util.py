@@ -14,6 +14,7 @@ from contextlib import contextmanager
 from typing import Any
 
 import zenoh
+
 from ringlocd.service.zenoh_io import client_config
 
 

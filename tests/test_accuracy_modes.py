@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from ringlocd.drivers import camera_for_url
 
 from ringlocd.bench.matching import match, normal_error_deg
 from ringlocd.clock import VirtualClock
+from ringlocd.drivers import camera_for_url
 from ringlocd.modes import MODES
 from ringlocd.pipeline import locate_pair
 

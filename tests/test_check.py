@@ -6,10 +6,10 @@ import json
 from pathlib import Path
 
 import pytest
-from ringlocd.drivers.oak.camera import OakCamera
 
 from ringlocd.check import check_camera, passed
 from ringlocd.cli import main as cli_main
+from ringlocd.drivers.oak.camera import OakCamera
 from ringlocd.modes import MODES
 
 from .conftest import SIM_URL

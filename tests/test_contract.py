@@ -8,10 +8,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from ringlocd.drivers import Camera, camera_for_url
-from ringlocd.drivers.oak.camera import OakCamera
 
 from ringlocd.clock import VirtualClock
+from ringlocd.drivers import Camera, camera_for_url
+from ringlocd.drivers.oak.camera import OakCamera
 from ringlocd.errors import CameraUnavailable, ConfigError
 from ringlocd.modes import DEFAULT_MODE, MODES
 

@@ -15,12 +15,12 @@ import cv2
 import numpy as np
 import pytest
 import zenoh
+
 from ringlocd.drivers.sim.params import SimParams
 from ringlocd.drivers.sim.scene import build_scene
-from ringlocd.service.config import load_config
-
 from ringlocd.errors import ConfigError
 from ringlocd.modes import MODES
+from ringlocd.service.config import load_config
 
 from .daemon_util import DaemonProcess, client, endpoint, free_port, get_json
 from .test_schemas import validate

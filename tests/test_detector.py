@@ -11,10 +11,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from ringlocd.drivers import camera_for_url
-from ringlocd.service.config import load_config
 
 from ringlocd.cli import main as cli_main
+from ringlocd.drivers import camera_for_url
 from ringlocd.errors import BadFrame, BadRecording, ConfigError, ModelError
 from ringlocd.frames import Intrinsics
 from ringlocd.pipeline import locate_frame
@@ -28,6 +27,7 @@ from ringlocd.pipeline.learned import (
     shipped_model,
 )
 from ringlocd.recording import Take
+from ringlocd.service.config import load_config
 from ringlocd.training import scenes
 
 from .conftest import SIM_URL

@@ -7,10 +7,10 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from ringlocd.drivers import camera_for_url
 
 from ringlocd.bench.matching import match
 from ringlocd.clock import VirtualClock
+from ringlocd.drivers import camera_for_url
 from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
 from ringlocd.geometry import RING
 from ringlocd.pipeline import PipelineConfig, locate_pair

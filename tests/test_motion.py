@@ -7,10 +7,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from ringlocd.drivers import camera_for_url
 
 from ringlocd.bench.matching import match
 from ringlocd.clock import VirtualClock
+from ringlocd.drivers import camera_for_url
 from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
 from ringlocd.pipeline import locate_pair
 from ringlocd.pipeline.motion import roi_shift

@@ -11,6 +11,8 @@ import depthai as dai
 import numpy as np
 import pytest
 import zenoh
+
+from ringlocd.cli import main as cli_main
 from ringlocd.drivers import camera_for_url
 from ringlocd.drivers.oak import camera as oak_camera
 from ringlocd.drivers.oak import depthai_backend
@@ -18,8 +20,6 @@ from ringlocd.drivers.oak.camera import OakCamera, average_depth
 from ringlocd.drivers.oak.depthai_backend import prepare_pipeline
 from ringlocd.drivers.oak.settings import stream_settings
 from ringlocd.drivers.oak.usb import list_cameras, port_path, reset
-
-from ringlocd.cli import main as cli_main
 from ringlocd.errors import BadFrame, CameraUnavailable, CaptureTimeout, ConfigError
 from ringlocd.modes import MODES
 

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from ringlocd.drivers import camera_for_url
-from ringlocd.drivers.oak.usb import list_cameras
 
 from ringlocd.check import check_camera, passed
+from ringlocd.drivers import camera_for_url
+from ringlocd.drivers.oak.usb import list_cameras
 from ringlocd.modes import MODES
 from ringlocd.pipeline import locate_frame
 

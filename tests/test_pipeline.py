@@ -8,11 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from ringlocd.drivers import camera_for_url
 
 from ringlocd.bench.matching import match, normal_error_deg
 from ringlocd.cli import main as cli_main
 from ringlocd.clock import VirtualClock
+from ringlocd.drivers import camera_for_url
 from ringlocd.errors import BadFrame
 from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
 from ringlocd.pipeline import FrameResult, PipelineConfig, locate_frame

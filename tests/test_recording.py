@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
-from ringlocd.drivers import camera_for_url
 
 from ringlocd.cli import main as cli_main
 from ringlocd.clock import VirtualClock
+from ringlocd.drivers import camera_for_url
 from ringlocd.errors import BadRecording, EndOfStream
 from ringlocd.recording import gray_name
 
@@ -209,3 +211,25 @@ def test_a_daemon_on_a_take_skips_a_broken_frame_and_ends_offline_but_up(tmp_pat
     finally:
         if d.proc.poll() is None:
             d.proc.kill()
+
+
+def test_locate_reads_a_take_as_fast_as_it_can(tmp_path: Path, sim_take: Path) -> None:
+    take = tmp_path / "slow"
+    shutil.copytree(sim_take, take)
+    lines = (take / "frames.jsonl").read_text().splitlines()
+    spread = []
+    for k, line in enumerate(lines):  # recorded a minute apart: 2 min at the recorded pace
+        doc = json.loads(line)
+        for key in ("gray_stamp_ns", "depth_stamp_ns", "after_stamp_ns"):
+            if key in doc:
+                doc[key] += k * 60_000_000_000
+        spread.append(json.dumps(doc))
+    (take / "frames.jsonl").write_text("\n".join(spread) + "\n")
+    out = subprocess.run(
+        [sys.executable, "-m", "ringlocd", "locate", "--source", str(take), "--format", "jsonl"],
+        capture_output=True,
+        text=True,
+        timeout=60,  # an analysis command does not wait out the recorded pace
+    )
+    assert out.returncode == 0, out.stderr
+    assert len(out.stdout.splitlines()) == len(lines)

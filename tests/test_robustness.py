@@ -11,11 +11,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from ringlocd.drivers import camera_for_url
-from ringlocd.drivers.sim.variation import AXES, ImagingParams, draw, psf_kernel
 
 from ringlocd.bench import robustness
 from ringlocd.clock import VirtualClock
+from ringlocd.drivers import camera_for_url
+from ringlocd.drivers.sim.variation import AXES, ImagingParams, draw, psf_kernel
 from ringlocd.errors import BadFrame, ConfigError
 from ringlocd.frames import DepthFrame, GrayFrame
 from ringlocd.pipeline import edges, locate_pair

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+
 from ringlocd.service.zenoh_io import client_config
 
 from .daemon_util import DaemonProcess, free_port, get_json

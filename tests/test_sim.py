@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
+from ringlocd import geometry as g
+from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
 from ringlocd.drivers.sim.params import SimParams
 from ringlocd.drivers.sim.render import INTRINSICS, Renderer, depth_sigma_mm
 from ringlocd.drivers.sim.scene import build_scene
-
-from ringlocd import geometry as g
-from ringlocd.clock import VirtualClock
 from ringlocd.frames import Truth
 from ringlocd.modes import MODES
 

@@ -6,6 +6,7 @@ import threading
 import time
 
 import pytest
+
 from ringlocd.service.daemon import LatestSlot
 
 from .daemon_util import DaemonProcess, client, get_json

@@ -14,8 +14,10 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+
 from ringlocd.drivers.sim.params import SimParams
 from ringlocd.drivers.sim.scene import build_scene
+from ringlocd.modes import MODES
 from ringlocd.service.queries import (
     QUOTE_MAX,
     QueryRefused,
@@ -24,8 +26,6 @@ from ringlocd.service.queries import (
     parameters,
     quote,
 )
-
-from ringlocd.modes import MODES
 
 from .daemon_util import DaemonProcess, client, endpoint, free_port, get_json
 from .test_schemas import validate

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import pytest
+
 from ringlocd.drivers import camera_for_url
 from ringlocd.drivers.sim.camera import SimCamera
-
 from ringlocd.errors import CameraUnavailable, ConfigError
 
 

@@ -21,11 +21,11 @@ from collections.abc import Callable
 from typing import Any, TypeVar
 
 import numpy as np
+
 from ringlocd.drivers.base import Camera, DeviceFacts
 from ringlocd.drivers.oak import usb
 from ringlocd.drivers.oak.backend import DeviceLost, DeviceRecord, OakBackend, OakLink, RawFrame
 from ringlocd.drivers.oak.settings import SETTLE_FRAMES, stream_settings
-
 from ringlocd.errors import BadFrame, CameraUnavailable, CaptureTimeout
 from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
 from ringlocd.modes import DEFAULT_MODE, QualityMode, get_mode

@@ -22,6 +22,7 @@ from typing import Any
 import cv2
 import depthai as dai
 import numpy as np
+
 from ringlocd.drivers.oak.backend import (
     DeviceLost,
     DeviceRecord,
@@ -30,7 +31,6 @@ from ringlocd.drivers.oak.backend import (
     StreamSettings,
 )
 from ringlocd.drivers.oak.settings import DECIMATION, MAX_RECONNECTION_ATTEMPTS
-
 from ringlocd.errors import BadFrame
 
 log = logging.getLogger(__name__)

@@ -22,7 +22,6 @@ What depthai v3 would otherwise decide for us, and why we set it (depthai_backen
 from __future__ import annotations
 
 from ringlocd.drivers.oak.backend import StreamSettings
-
 from ringlocd.modes import QualityMode
 
 OUTPUT = (1280, 800)  # every mode delivers on the 800P rectified-left grid (the contract)

@@ -6,14 +6,14 @@ import math
 from dataclasses import replace
 
 import numpy as np
+
+from ringlocd.clock import Clock, SystemClock, VirtualClock
 from ringlocd.drivers.base import Camera
 from ringlocd.drivers.faults import FaultInjector
 from ringlocd.drivers.sim.params import SimParams
 from ringlocd.drivers.sim.render import INTRINSICS, Renderer
 from ringlocd.drivers.sim.scene import Scene, build_scene
 from ringlocd.drivers.sim.variation import imaging_of
-
-from ringlocd.clock import Clock, SystemClock, VirtualClock
 from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
 from ringlocd.modes import QualityMode
 

@@ -26,10 +26,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import open3d as o3d
+
 from ringlocd.drivers.sim import variation as var
 from ringlocd.drivers.sim.scene import ALBEDO, Scene
 from ringlocd.drivers.sim.variation import ImagingParams
-
 from ringlocd.frames import Intrinsics
 from ringlocd.modes import QualityMode
 

@@ -16,9 +16,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from ringlocd.drivers.sim.params import SimParams
 
 from ringlocd import geometry as g
+from ringlocd.drivers.sim.params import SimParams
 from ringlocd.errors import ConfigError
 from ringlocd.frames import DistractorTruth, MarkerTruth, Truth
 

@@ -38,6 +38,7 @@ from typing import Any
 
 import depthai as dai
 import numpy as np
+
 from ringlocd.drivers.oak.depthai_backend import DaiApi, DepthaiBackend
 
 CAM_B_K = [[871.0, 0.0, 652.0], [0.0, 871.0, 390.5], [0.0, 0.0, 1.0]]  # unrectified left
