@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable
+import socket
+import time
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import zenoh
@@ -47,3 +49,26 @@ def query_parameters(query: zenoh.Query) -> dict[str, str]:
     one (a dict of them would keep the last silently)."""
     params: Any = query.parameters  # zenoh.Parameters iterates as (key, value) pairs, repeats too
     return parameters((str(k), str(v)) for k, v in params)
+
+
+# --- local sessions: the benches and the tests drive daemons on this host ------------------------
+def free_local_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on now (for a daemon started next)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def open_local_client(
+    port: int, wait_s: float = 0.0, alive: Callable[[], bool] = lambda: True
+) -> zenoh.Session:
+    """A client session to a daemon listening on 127.0.0.1:``port``; with ``wait_s``, retry
+    while it is not listening yet (and ``alive()`` says its process still runs)."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            return zenoh.open(client_config([f"tcp/127.0.0.1:{port}"]))
+        except zenoh.ZError:  # not listening yet
+            if time.monotonic() >= deadline or not alive():
+                raise
+            time.sleep(0.3)

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -15,13 +14,9 @@ from typing import Any
 
 import zenoh
 
-from ringlocd.service.zenoh_io import client_config
+from ringlocd.service.zenoh_io import free_local_port, open_local_client
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+free_port = free_local_port  # one helper for the benches and the tests
 
 
 def endpoint(port: int) -> str:
@@ -30,7 +25,7 @@ def endpoint(port: int) -> str:
 
 @contextmanager
 def client(port: int) -> Iterator[zenoh.Session]:
-    session = zenoh.open(client_config([endpoint(port)]))
+    session = open_local_client(port)
     try:
         yield session
     finally:

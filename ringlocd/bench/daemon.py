@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -37,12 +36,6 @@ TAKE_FRAMES = 12
 WARMUP_FRAMES = 200  # RSS before this counts as start-up, not growth
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _rss_mb(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
@@ -50,7 +43,8 @@ def _rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def _record(root: Path, mode: str, frames: int) -> None:
+def record_take(root: Path, mode: str, frames: int) -> None:
+    """Write a take of ``frames`` acquisitions of the bench scene in ``mode`` to ``root``."""
     with (
         camera_for_url(TAKE_URL, clock=VirtualClock()) as cam,
         TakeWriter(root, cam.intrinsics, "bench") as writer,
@@ -58,21 +52,6 @@ def _record(root: Path, mode: str, frames: int) -> None:
         for i in range(frames):
             gray, depth = cam.acquire(mode)
             writer.write(i, gray, depth)
-
-
-def _open_client(port: int, proc: subprocess.Popen[str]) -> Any:
-    import zenoh
-
-    from ringlocd.service.zenoh_io import client_config
-
-    deadline = time.monotonic() + 60
-    while True:
-        try:
-            return zenoh.open(client_config([f"tcp/127.0.0.1:{port}"]))
-        except zenoh.ZError:  # the daemon is not listening yet
-            if time.monotonic() > deadline or proc.poll() is not None:
-                raise
-            time.sleep(0.3)
 
 
 @dataclass
@@ -102,7 +81,9 @@ def drive(
     ``on_message(msg, arrival_ns)`` on a Zenoh thread. The daemon's log goes to ``log_path``: an
     undrained pipe fills up and blocks the daemon's writes.
     """
-    port = _free_port()
+    from ringlocd.service.zenoh_io import free_local_port, open_local_client  # zenoh: lazily
+
+    port = free_local_port()
     cmd = [
         sys.executable,
         "-m",
@@ -134,7 +115,7 @@ def drive(
     session = None
     health: dict[str, Any] = {}
     try:
-        session = _open_client(port, proc)
+        session = open_local_client(port, 60.0, lambda: proc.poll() is None)
         sub = session.declare_subscriber("ringloc/bench/poses", on_sample)
         t_end = time.monotonic() + timeout_s
         while True:
@@ -231,8 +212,8 @@ def run(
     """
     with tempfile.TemporaryDirectory() as tmp:
         paced_take, fast_take = Path(tmp) / "oneshot", Path(tmp) / "static"
-        _record(paced_take, "oneshot", TAKE_FRAMES)  # 0.25 s apart: 4 frames a second
-        _record(fast_take, "static_balance", TAKE_FRAMES)
+        record_take(paced_take, "oneshot", TAKE_FRAMES)  # 0.25 s apart: 4 frames a second
+        record_take(fast_take, "static_balance", TAKE_FRAMES)
         paced = _measure(
             paced_take,
             "recorded",

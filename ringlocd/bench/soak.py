@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from ringlocd.bench.daemon import _record, drive, rss_summary
+from ringlocd.bench.daemon import drive, record_take, rss_summary
 from ringlocd.pipeline.detect import DEFAULT_DETECTOR
 from ringlocd.recording import Take
 
@@ -32,7 +32,7 @@ def run(
     """Publish ``frames`` frames under faults; report crashes, bad poses, faults and RSS."""
     with tempfile.TemporaryDirectory() as tmp:
         take_dir = Path(tmp) / "take"
-        _record(take_dir, "static_balance", 12)
+        record_take(take_dir, "static_balance", 12)
         take = Take(take_dir)
         truth = {i: np.array([m.entry_point_mm for m in t.markers]) for i, t in take.truth.items()}
         stats = {"poses": 0, "bad_poses": 0}
