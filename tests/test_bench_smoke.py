@@ -46,7 +46,7 @@ def test_soak_bench_reports_the_frames_it_received(tmp_path: Path) -> None:
     report = soak.run(4, tmp_path, progress=False, paced_frames=3, timeout_s=300)
     for run, n in (("paced", 3), ("flat_out", 4)):
         r = report[run]
-        assert r["frames"] == n and r["exit_code"] == 0
+        assert r["frames"] == n and r["exit_code"] == 0, (run, r["exit_code"], r["stop_s"])
         e2e = r["end_to_end_ms"]
         assert 0 < e2e["p50"] <= e2e["max"]  # latencies of messages that arrived
     assert report["rss_mb"]["max"] is not None and report["rss_series"]

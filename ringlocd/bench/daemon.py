@@ -34,6 +34,7 @@ from ringlocd.recording import TakeWriter
 TAKE_URL = "sim://?seed=41&rings=2&distractors=1&tilt_deg=15&clock=virtual"
 TAKE_FRAMES = 12
 WARMUP_FRAMES = 200  # RSS before this counts as start-up, not growth
+STOP_WAIT_S = 30.0  # after SIGTERM, before the bench kills the daemon (its exit code is then -9)
 
 
 def _rss_mb(pid: int) -> float:
@@ -135,7 +136,8 @@ def drive(
         t0 = time.monotonic()
         proc.send_signal(signal.SIGTERM)
         try:
-            proc.wait(timeout=10)
+            # Generous: the stop time is reported (stop_s); a kill would hide what went slow.
+            proc.wait(timeout=STOP_WAIT_S)
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
