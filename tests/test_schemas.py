@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import subprocess
 import sys
@@ -21,9 +22,14 @@ ROOT = Path(__file__).parents[1]
 NAMES = ("poses", "health", "latency", "mode")
 
 
+@functools.cache
+def _validator(name: str) -> jsonschema.Draft202012Validator:
+    return jsonschema.Draft202012Validator(json_schema(name))  # read once, not per message
+
+
 def validate(name: str, doc: object) -> None:
     """Raise unless ``doc`` is a valid ``name`` message (used by the daemon tests' helpers)."""
-    jsonschema.Draft202012Validator(json_schema(name)).validate(doc)
+    _validator(name).validate(doc)
 
 
 def test_every_schema_is_valid_and_agrees_with_the_code_it_describes() -> None:

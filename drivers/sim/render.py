@@ -306,18 +306,12 @@ class Renderer:
 def _occluding_edges(z: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """Pixels within one of a depth discontinuity of more than EDGE_JUMP_MM.
 
-    A discontinuity is a jump in the slope (the second difference along a row or a column), not
-    a large depth range: a plane seen steeply far away spans more than EDGE_JUMP_MM across three
-    pixels, and a stereo matcher follows a slanted plane, while it fails where a surface ends.
+    A discontinuity is a jump in the slope (variation.slope_jumps), not a large depth range: a
+    plane seen steeply far away spans more than EDGE_JUMP_MM across three pixels, and a stereo
+    matcher follows a slanted plane, while it fails where a surface ends.
     """
-    zf = np.where(valid, z, np.nan)
-    edge = np.zeros(z.shape, dtype=bool)
-    with np.errstate(invalid="ignore"):
-        d2u = np.abs(zf[:, 2:] - 2 * zf[:, 1:-1] + zf[:, :-2]) > EDGE_JUMP_MM
-        d2v = np.abs(zf[2:, :] - 2 * zf[1:-1, :] + zf[:-2, :]) > EDGE_JUMP_MM
-    edge[:, 1:-1] |= d2u
-    edge[1:-1, :] |= d2v
-    return np.asarray(cv2.dilate(edge.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0)
+    edge = var.slope_jumps(z, valid, EDGE_JUMP_MM).astype(np.uint8)
+    return np.asarray(cv2.dilate(edge, np.ones((3, 3), np.uint8)) > 0)
 
 
 def _bin(z: np.ndarray, valid: np.ndarray, s: int) -> tuple[np.ndarray, np.ndarray]:

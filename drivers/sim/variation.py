@@ -222,6 +222,17 @@ def response(dn: np.ndarray, gamma: float) -> np.ndarray:
 
 
 # --- depth --------------------------------------------------------------------------------------
+def slope_jumps(z: np.ndarray, valid: np.ndarray, jump_mm: float) -> np.ndarray:
+    """Where the depth's slope jumps by more than ``jump_mm`` (the second difference along a row
+    or a column): where a surface ends, not where a continuous one is seen steeply."""
+    zf = np.where(valid, z, np.nan)
+    edge = np.zeros(z.shape, dtype=bool)
+    with np.errstate(invalid="ignore"):
+        edge[:, 1:-1] |= np.abs(zf[:, 2:] - 2 * zf[:, 1:-1] + zf[:, :-2]) > jump_mm
+        edge[1:-1, :] |= np.abs(zf[2:, :] - 2 * zf[1:-1, :] + zf[:-2, :]) > jump_mm
+    return edge
+
+
 def fatten(z: np.ndarray, valid: np.ndarray, px: int, jump_mm: float) -> tuple[np.ndarray, ...]:
     """Stereo edge fattening: near surfaces spread ``px`` pixels over the far side of an edge.
 
@@ -233,15 +244,10 @@ def fatten(z: np.ndarray, valid: np.ndarray, px: int, jump_mm: float) -> tuple[n
     near = np.where(valid, z, 1e6).astype(np.float32)
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
     eroded = cv2.erode(near, k).astype(np.float64)
-    # Only near a discontinuity (a jump in slope, as render._occluding_edges finds them): a plane
-    # seen steeply is a continuous surface, which block matching follows without bias, although
-    # its depth changes by more than jump_mm across the window.
-    zf = np.where(valid, z, np.nan)
-    edge = np.zeros(z.shape, dtype=np.uint8)
-    with np.errstate(invalid="ignore"):
-        edge[:, 1:-1] |= np.abs(zf[:, 2:] - 2 * zf[:, 1:-1] + zf[:, :-2]) > jump_mm
-        edge[1:-1, :] |= np.abs(zf[2:, :] - 2 * zf[1:-1, :] + zf[:-2, :]) > jump_mm
-    near_edge = cv2.dilate(edge, k) > 0
+    # Only near a discontinuity: a plane seen steeply is a continuous surface, which block
+    # matching follows without bias, although its depth changes by more than jump_mm across the
+    # window.
+    near_edge = cv2.dilate(slope_jumps(z, valid, jump_mm).astype(np.uint8), k) > 0
     take = valid & near_edge & (z - eroded > jump_mm) & (eroded < 1e5)
     return np.where(take, eroded, z), valid
 

@@ -32,6 +32,7 @@ import numpy as np
 
 from ringlocd.frames import Intrinsics
 from ringlocd.geometry import RING
+from ringlocd.pipeline.cloud import pixel_rays
 
 # Height tolerance of the ceramic ring (sigma, mm): +-0.05 mm machined, uniform.
 HEIGHT_SIGMA_MM = 0.05 / np.sqrt(3.0)
@@ -123,9 +124,7 @@ def motion_covariance(
     centre = intr.project(top[None, :])[0]
     half = np.asarray(motion_px, dtype=float) / 2
     ends = np.array([centre - half, centre + half])
-    rays = np.column_stack(
-        [(ends[:, 0] - intr.cx) / intr.fx, (ends[:, 1] - intr.cy) / intr.fy, np.ones(2)]
-    )
+    rays = pixel_rays(ends[:, 0], ends[:, 1], intr)
     on_plane = rays * ((normal @ top) / (rays @ normal))[:, None]
     d = on_plane[1] - on_plane[0]
     return np.asarray(np.outer(d, d) / 4.0)
