@@ -673,9 +673,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_devices)
 
     from ringlocd import check, phantom
+    from ringlocd.service.igtl import bridge
 
     check.add_parser(sub, _source)
     phantom.add_parser(sub, _source)
+    bridge.add_parser(sub)
 
     p = sub.add_parser(
         "schema", help="print the JSON Schema of a Zenoh message", description=cmd_schema.__doc__

@@ -191,6 +191,9 @@ class Daemon:
             if not self._stop.is_set():
                 self._notify.ready(self._status_line())
             self._stop.wait()
+            # The token goes first: subscribers (the OpenIGTLink bridge) learn at once that no
+            # more poses come, not after the loops have joined.
+            pubs["alive"].undeclare()
             self._set_state("stopping", "signal")
             self._notify.stopping()
             log.info("stopping")
@@ -231,8 +234,7 @@ class Daemon:
             stack.callback(q.undeclare)
             queryables[leaf] = q
         token = session.liveliness().declare_token(key(cid, "alive"))
-        stack.callback(token.undeclare)
-        return {"poses": poses, "preview": preview, "queryables": queryables}
+        return {"poses": poses, "preview": preview, "queryables": queryables, "alive": token}
 
     # --- state -----------------------------------------------------------------------------------
     def _set_state(self, state: str, reason: str = "") -> None:
