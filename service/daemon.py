@@ -430,9 +430,9 @@ class Daemon:
             if not served:
                 self._stop.wait(0.005)
 
-    @staticmethod
-    def _reply(query: zenoh.Query, doc: dict[str, Any]) -> None:
-        query.reply(query.key_expr, json.dumps(doc).encode(), encoding=JSON)
+    def _reply(self, query: zenoh.Query, leaf: str, doc: dict[str, Any]) -> None:
+        # On our own key: a query on ringloc/*/health must learn which camera answered.
+        query.reply(key(self.cfg.camera_id, leaf), json.dumps(doc).encode(), encoding=JSON)
 
     @staticmethod
     def _refuse(query: zenoh.Query, message: str) -> None:
@@ -473,12 +473,13 @@ class Daemon:
 
     def _on_health(self, query: zenoh.Query) -> None:
         no_parameters(str(query.key_expr), query_parameters(query))
-        self._reply(query, self.health())
+        self._reply(query, "health", self.health())
 
     def _on_latency(self, query: zenoh.Query) -> None:
         no_parameters(str(query.key_expr), query_parameters(query))
         self._reply(
             query,
+            "latency",
             {
                 "schema": LATENCY_SCHEMA,
                 "camera_id": self.cfg.camera_id,
@@ -494,6 +495,7 @@ class Daemon:
             self._mode = wanted
         self._reply(
             query,
+            "mode",
             {
                 "schema": MODE_SCHEMA,
                 "camera_id": self.cfg.camera_id,

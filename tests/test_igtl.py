@@ -445,3 +445,29 @@ def test_igtl_help_names_the_port_and_the_devices() -> None:
         [sys.executable, "-m", "ringlocd", "igtl", "--help"], capture_output=True, text=True
     ).stdout
     assert "18944" in out and "Ring<id>ToCamera" in out and "RingEntryPoints" in out
+
+
+@pytest.mark.slow
+def test_a_bridge_for_every_camera_waits_for_zenoh_then_follows_a_take_to_its_end(
+    sim_take: Path, receiver: Path
+) -> None:
+    zenoh_port = free_port()
+    bridge = BridgeProcess(zenoh_port, camera_id="*")  # before any daemon: systemd may do this
+    daemon = None
+    try:
+        cpp = Receiver(receiver, bridge.port, 60.0)
+        first = cpp.until(lambda w: True, 5)[1]
+        assert first[:2] == ["STATUS", "ringlocd"] and first[3] == "13", first
+        assert "no Zenoh peer" in first[5], first
+        daemon = DaemonProcess(f"replay://{sim_take}", camera_id="take1", port=zenoh_port)
+        _, tf = cpp.until(lambda w: w[0] == "TRANSFORM", 40)
+        assert tf[1].endswith("Totake1")  # several cameras: the names carry the id
+        # Three frames at the recorded pace, then the take ends: the camera is offline.
+        at_offline, off = cpp.until(lambda w: w[0] == "STATUS" and w[3] != "1", 20)
+        assert off[1] == "take1" and off[3] == "16" and off[4] == "camera_offline", off
+        with pytest.raises(queue.Empty):
+            cpp.until(lambda w: w[0] == "TRANSFORM", 1.5)
+    finally:
+        for p in (daemon, bridge):
+            if p is not None and p.proc.poll() is None:
+                p.terminate()

@@ -103,6 +103,7 @@ class Bridge:
         self._cams: dict[str, CameraView] = {}
         self._stop = threading.Event()
         self._logged: dict[str, float] = {}
+        self._zenoh_error: str | None = None  # why there is no Zenoh session yet
         if not self._several:
             self._view(cfg.camera_id)  # its STATUS is "waiting" from the start
         try:
@@ -119,13 +120,43 @@ class Bridge:
         if install_signals:
             signal.signal(signal.SIGTERM, self.stop)
             signal.signal(signal.SIGINT, self.stop)
-        try:
-            session = zenoh.open(client_config(self.cfg.connect, self.cfg.zenoh_config))
-        except zenoh.ZError as exc:
-            self.server.close()
-            raise ConfigError(
-                f"igtl: cannot reach a Zenoh peer at {', '.join(self.cfg.connect)}: {exc}"
-            ) from None
+        server = threading.Thread(target=self.server.serve, args=(self._stop,), name="igtl-server")
+        server.daemon = True  # a stuck client must not keep the process alive
+        server.start()
+        host, port = self.server.address
+        log.info("igtl: serving OpenIGTLink on %s:%d", host, port)
+        session = self._open_zenoh()
+        if session is not None:
+            self._follow(session)
+        log.info("igtl: stopping")
+        server.join(timeout=1.0)
+        return 0
+
+    def _open_zenoh(self) -> zenoh.Session | None:
+        """The Zenoh client session, retried every second until it opens or the bridge stops.
+
+        A Zenoh client cannot open without a peer, and systemd may start the bridge before the
+        daemon listens; meanwhile clients are served a STATUS that says what is missing. Once
+        open, the session reconnects by itself when the daemon restarts.
+        """
+        where = ", ".join(self.cfg.connect)
+        while not self._stop.is_set():
+            try:
+                session = zenoh.open(client_config(self.cfg.connect, self.cfg.zenoh_config))
+            except zenoh.ZError as exc:
+                with self._lock:
+                    self._zenoh_error = f"no Zenoh peer at {where} yet"
+                self._once("zenoh", f"igtl: cannot reach a Zenoh peer at {where}: {exc}")
+                self._publish_status()
+                self._stop.wait(1.0)
+                continue
+            with self._lock:
+                self._zenoh_error = None
+            return session
+        return None
+
+    def _follow(self, session: zenoh.Session) -> None:
+        """Subscribe, watch health, and wait for the stop; then close the session."""
         cid = self.cfg.camera_id
         subs = [
             session.declare_subscriber(key(cid, "poses"), self._on_poses),
@@ -133,23 +164,15 @@ class Bridge:
                 key(cid, "alive"), self._on_alive, history=True
             ),
         ]
-        threads = [
-            threading.Thread(target=self.server.serve, args=(self._stop,), name="igtl-server"),
-            threading.Thread(target=self._watch_loop, args=(session,), name="igtl-watch"),
-        ]
-        for t in threads:
-            t.daemon = True
-            t.start()
-        host, port = self.server.address
-        log.info("igtl: serving OpenIGTLink on %s:%d for %s", host, port, key(cid, "poses"))
+        watch = threading.Thread(target=self._watch_loop, args=(session,), name="igtl-watch")
+        watch.daemon = True
+        watch.start()
+        log.info("igtl: following %s", key(cid, "poses"))
         self._stop.wait()
-        log.info("igtl: stopping")
-        for t in threads:
-            t.join(timeout=1.0)
-        for s in subs:
-            s.undeclare()
+        watch.join(timeout=1.0)
+        for sub in subs:
+            sub.undeclare()
         session.close()
-        return 0
 
     # --- Zenoh side (Zenoh's threads: convert, store, hand over, return) -------------------------
     def _camera_of(self, key_expr: str) -> str:
@@ -207,6 +230,8 @@ class Bridge:
     # --- status ----------------------------------------------------------------------------------
     def _status(self, view: CameraView, now: float) -> Status:
         cid = view.names.camera_id
+        if self._zenoh_error is not None:
+            return Status(NOT_READY, "no_zenoh", self._zenoh_error)
         if view.alive is False:
             return Status(TIME_OUT, "daemon_gone", f"no daemon on {key(cid, 'alive')}")
         health = view.health if now - view.health_at < 3 * HEALTH_EVERY_S else None
@@ -273,6 +298,11 @@ class Bridge:
         now = time.monotonic()
         out: list[bytes] = []
         with self._lock:
+            if not self._cams:  # '*' before any camera: the bridge says what it waits for
+                text = self._zenoh_error or f"no camera seen on {key('*', 'poses')} yet"
+                out.append(
+                    status_message(Status(NOT_READY, "waiting", text), "ringlocd", time.time())
+                )
             for view in self._cams.values():
                 status = view.sent or self._status(view, now)
                 out.append(status_message(status, view.names.status, time.time()))
