@@ -206,6 +206,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
         result = soak.run(args.frames, progress=not args.json, detector=args.detector)
         text = soak.text(result)
+    elif args.bench == "igtl":
+        from ringlocd.bench import igtl
+
+        result = igtl.run(args.duration_s, progress=not args.json, out_dir=args.out)
+        result.pop("rss_series", None) if args.json else None
+        text = igtl.text(result)
     elif args.bench == "daemon":
         from ringlocd.bench import daemon
 
@@ -466,7 +472,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "bench",
-        help="benchmarks: accuracy, robustness, latency, detector, daemon, soak",
+        help="benchmarks: accuracy, robustness, latency, detector, daemon, igtl, soak",
         description=cmd_bench.__doc__,
     )
     bench = p.add_subparsers(dest="bench", required=True, metavar="BENCH")
@@ -513,6 +519,20 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--frames", type=int, default=10000, help="frames (default: %(default)s)")
     b.add_argument("--out", type=Path, default=None, help="directory for daemon.json and a plot")
     _add_detector(b, model=False)
+    b.add_argument("--json", action="store_true", help="print JSON")
+    b.set_defaults(func=cmd_bench)
+    b = bench.add_parser(
+        "igtl",
+        help="the OpenIGTLink bridge under load: poses at 30 Hz from a synthetic publisher, ten "
+        "clients (one stalled); every message to every live client in order, RSS flat",
+    )
+    b.add_argument(
+        "--duration-s",
+        type=_positive,
+        default=600,
+        help="seconds of load (default: %(default)s)",
+    )
+    b.add_argument("--out", type=Path, default=None, help="directory for the bridge's log")
     b.add_argument("--json", action="store_true", help="print JSON")
     b.set_defaults(func=cmd_bench)
     b = bench.add_parser(

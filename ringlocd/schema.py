@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import json
 from importlib import resources
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ringlocd.errors import ConfigError
-from ringlocd.pipeline.types import FrameResult
+
+if TYPE_CHECKING:  # only an annotation: the key names must not load the pipeline
+    from ringlocd.pipeline.types import FrameResult
 
 ROOT = "ringloc"
 POSES_SCHEMA = "ringloc.poses/1"

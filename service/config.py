@@ -13,7 +13,7 @@ from typing import Any
 
 from ringlocd.errors import ConfigError
 from ringlocd.modes import DEFAULT_MODE, MODES
-from ringlocd.pipeline.detect import DEFAULT_DETECTOR, DETECTORS
+from ringlocd.pipeline.types import DEFAULT_DETECTOR, DETECTORS
 
 DEFAULT_LISTEN = ("tcp/127.0.0.1:7447",)
 

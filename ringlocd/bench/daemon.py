@@ -11,6 +11,7 @@ CLOCK_REALTIME. The daemon's RSS is read from /proc every second.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import signal
 import subprocess
@@ -18,7 +19,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -37,7 +38,8 @@ WARMUP_FRAMES = 200  # RSS before this counts as start-up, not growth
 STOP_WAIT_S = 30.0  # after SIGTERM, before the bench kills the daemon (its exit code is then -9)
 
 
-def _rss_mb(pid: int) -> float:
+def rss_mb(pid: int) -> float:
+    """The resident memory of process ``pid`` in MB (from /proc)."""
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
             return int(line.split()[1]) / 1024.0
@@ -77,10 +79,12 @@ def drive(
     timeout_s: float,
     log_path: Path,
     detector: str = DEFAULT_DETECTOR,
+    beside: Callable[[int], contextlib.AbstractContextManager[Any]] | None = None,
 ) -> DaemonRun:
     """Run ``ringlocd run`` on ``source`` until ``frames`` poses messages arrived; each goes to
     ``on_message(msg, arrival_ns)`` on a Zenoh thread. The daemon's log goes to ``log_path``: an
-    undrained pipe fills up and blocks the daemon's writes.
+    undrained pipe fills up and blocks the daemon's writes. ``beside(port)`` is entered while the
+    daemon (on Zenoh ``port``) runs: another process that follows it, such as ``ringlocd igtl``.
     """
     from ringlocd.service.zenoh_io import free_local_port, open_local_client  # zenoh: lazily
 
@@ -119,12 +123,13 @@ def drive(
         session = open_local_client(port, 60.0, lambda: proc.poll() is None)
         sub = session.declare_subscriber("ringloc/bench/poses", on_sample)
         t_end = time.monotonic() + timeout_s
-        while True:
-            finished = done.wait(1.0)
-            rss.append((count[0], _rss_mb(proc.pid)))
-            bar.update(count[0] - bar.done)
-            if finished or time.monotonic() > t_end or proc.poll() is not None:
-                break
+        with beside(port) if beside is not None else contextlib.nullcontext():
+            while True:
+                finished = done.wait(1.0)
+                rss.append((count[0], rss_mb(proc.pid)))
+                bar.update(count[0] - bar.done)
+                if finished or time.monotonic() > t_end or proc.poll() is not None:
+                    break
         sub.undeclare()
         for reply in session.get("ringloc/bench/health", timeout=3.0):
             if reply.ok is not None:
@@ -169,12 +174,26 @@ def _measure(
     progress: bool,
     timeout_s: float,
     detector: str,
+    igtl: bool = False,
 ) -> dict[str, Any]:
-    """End-to-end latencies and RSS of a daemon on ``take``."""
+    """End-to-end latencies and RSS of a daemon on ``take``; with ``igtl``, also to an
+    OpenIGTLink client of ``ringlocd igtl`` beside it."""
     latencies: list[float] = []
+    by_stamp: list[tuple[int, int, int]] = []  # (depth stamp, ready, Zenoh arrival)
+    listeners: list[Any] = []
 
     def on_message(msg: dict[str, Any], arrival_ns: int) -> None:
         latencies.append((arrival_ns - msg["stamps_ns"]["ready"]) / 1e6)
+        by_stamp.append((msg["stamps_ns"]["depth"], msg["stamps_ns"]["ready"], arrival_ns))
+
+    @contextlib.contextmanager
+    def with_bridge(port: int) -> Iterator[None]:
+        from ringlocd.bench import igtl as bench_igtl
+
+        with bench_igtl.bridge(port, "bench", take.parent / "igtl.log") as (_, igtl_port):
+            listeners.append(bench_igtl.Listener(igtl_port).start())
+            yield
+            listeners[0].stop()
 
     r = drive(
         f"replay://{take}?loop=1&pace={pace}",
@@ -185,9 +204,15 @@ def _measure(
         timeout_s,
         take.parent / f"{take.name}.log",
         detector,
+        beside=with_bridge if igtl else None,
     )
     lat = np.array(latencies[:frames]) if latencies else np.array([np.nan])
-    return {
+    extra: dict[str, Any] = {}
+    if listeners:
+        from ringlocd.bench.igtl import latency_beside
+
+        extra["igtl"] = latency_beside(by_stamp, listeners[0].arrivals)
+    return extra | {
         "frames": len(latencies[:frames]),
         "exit_code": r.exit_code,
         "stop_s": r.stop_s,
@@ -224,6 +249,7 @@ def run(
             progress,
             timeout_s,
             detector,
+            igtl=True,
         )
         fast = _measure(
             fast_take, "fast", frames, "bench daemon (flat out)", progress, timeout_s, detector
@@ -279,6 +305,15 @@ def text(report: dict[str, Any]) -> str:
     r = report["rss_mb"]
     lines.insert(0, "bench daemon: depth frame ready in the daemon -> poses message received")
     lines.append(f"  target p99 <= 50 ms (paced): {'ok' if p99 <= 50 else 'NO'}")
+    ig = report["paced"].get("igtl")
+    if ig:
+        e, a = ig["end_to_end_ms"], ig["bridge_adds_ms"]
+        lines.append(
+            f"  OpenIGTLink client via ringlocd igtl (paced), {ig['frames']} frames: end-to-end "
+            f"p50 {e['p50']:5.1f}  p99 {e['p99']:5.1f} ms (target <= 55: "
+            f"{'ok' if e['p99'] <= 55 else 'NO'}); the bridge adds p50 {a['p50']:.2f}  p99 "
+            f"{a['p99']:.2f} ms (target <= 3: {'ok' if a['p99'] <= 3 else 'NO'})"
+        )
     lines.append(
         f"  RSS after warm-up {r['after_warmup']:.0f} MB, end {r['end']:.0f} MB, max "
         f"{r['max']:.0f} MB, slope {r['slope_mb_per_1000_frames']:+.2f} MB per 1000 "

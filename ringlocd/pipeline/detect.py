@@ -17,10 +17,7 @@ import cv2
 import numpy as np
 
 from ringlocd.pipeline.enhance import enhance
-from ringlocd.pipeline.types import Box, Detection
-
-DETECTORS = ("onnx", "classical")
-DEFAULT_DETECTOR = "onnx"  # the learned detector (issue 4); classical stays for comparison
+from ringlocd.pipeline.types import DEFAULT_DETECTOR, DETECTORS, Box, Detection
 
 
 class Detector(Protocol):

@@ -5,6 +5,9 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+DETECTORS = ("onnx", "classical")  # the proposal stage's implementations (pipeline.detect)
+DEFAULT_DETECTOR = "onnx"  # the learned detector (issue 4); classical stays for comparison
+
 Vec3 = tuple[float, float, float]
 Box = tuple[int, int, int, int]  # x, y, w, h in pixels
 

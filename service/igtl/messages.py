@@ -112,7 +112,7 @@ class Names:
         return None
 
 
-class StatusMessage(pyigtl.MessageBase):  # type: ignore[misc]
+class StatusMessage(pyigtl.MessageBase):
     """OpenIGTLink STATUS: code, subcode, error name (20 bytes), status string (0-terminated)."""
 
     BODY = struct.Struct(">Hq20s")
@@ -128,7 +128,7 @@ class StatusMessage(pyigtl.MessageBase):  # type: ignore[misc]
         return self.BODY.pack(self.status.code, 0, name) + self.status.text.encode() + b"\0"
 
 
-class EmptyPointMessage(pyigtl.MessageBase):  # type: ignore[misc]
+class EmptyPointMessage(pyigtl.MessageBase):
     """A POINT message with no points: this frame located no ring."""
 
     def __init__(self, timestamp: float, device_name: str) -> None:

@@ -16,6 +16,7 @@ import contextlib
 import logging
 import selectors
 import socket
+import struct
 import threading
 import time
 from collections.abc import Callable
@@ -207,6 +208,12 @@ class FanOutServer:
             return
         with contextlib.suppress(KeyError, ValueError):
             self._sel.unregister(client.sock)
+        if why:
+            # Abort (RST), not close (FIN): a FIN would queue behind the backlog the client is
+            # not reading, so it would never learn it was dropped, and the kernel would keep
+            # the backlog for an orphaned socket.
+            with contextlib.suppress(OSError):
+                client.sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
         client.sock.close()
         if why:
             self.dropped += 1
