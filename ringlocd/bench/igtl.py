@@ -315,6 +315,15 @@ def _report(
         "received": [n for n, _, _ in per_client],
         "missing": [m for _, m, _ in per_client],
         "in_order": all(o for _, _, o in per_client),
+        # publish (the synthetic daemon's put) -> arrival at a client: Zenoh's hop plus the bridge
+        "publish_to_client_ms": _percentiles(
+            [
+                (a.arrival_ns - a.stamp_s * 1e9) / 1e6
+                for c in live
+                for a in c.arrivals
+                if a.type == "POINT"
+            ]
+        ),
         "closed_by_server": sum(c.closed_by_server for c in live),
         "stalled_dropped_after_s": dropped_after,
         "rss_mb": {
@@ -340,6 +349,9 @@ def text(report: dict[str, Any]) -> str:
             f"  received per live client: {min(report['received'])}..{max(report['received'])}"
             f"  missing: {max(report['missing'])}  in order: {report['in_order']}"
             f"  -> every message to every live client: {'ok' if every else 'NO'}",
+            f"  publish -> client (Zenoh hop + bridge + the clients' own threads): p50 "
+            f"{report['publish_to_client_ms']['p50']:.2f}  p99 "
+            f"{report['publish_to_client_ms']['p99']:.2f} ms",
             "  stalled client dropped after "
             + (f"{drop:.1f} s: ok" if drop is not None else "never: NO"),
             f"  bridge RSS start {r['start']:.1f} MB, end {r['end']:.1f} MB, max {r['max']:.1f} MB,"
