@@ -21,6 +21,8 @@ run "$PREFIX/venv/bin/python" -m pip install -q --upgrade pip
 run "$PREFIX/venv/bin/python" -m pip install -q .
 run install -m 0644 README.md "$PREFIX/README.md"
 run install -m 0644 systemd/ringlocd.service /etc/systemd/system/ringlocd.service
+# The OpenIGTLink bridge (3D Slicer, PLUS) is optional: copied, not enabled.
+run install -m 0644 systemd/ringlocd-igtl.service /etc/systemd/system/ringlocd-igtl.service
 run install -m 0644 systemd/80-ringlocd-oak.rules /etc/udev/rules.d/80-ringlocd-oak.rules
 run install -d -m 0750 -o root -g ringloc /etc/ringloc
 [ -e /etc/ringloc/ringlocd.toml ] || run install -m 0640 -o root -g ringloc \
@@ -32,3 +34,4 @@ run systemctl enable ringlocd.service
 run systemctl restart ringlocd.service
 echo "install.sh: done; edit /etc/ringloc/ringlocd.toml (source = \"oak://\"), then"
 echo "            systemctl restart ringlocd; journalctl -u ringlocd -f; ringlocd status"
+echo "            for 3D Slicer: systemctl enable --now ringlocd-igtl (OpenIGTLink on 127.0.0.1:18944)"

@@ -463,7 +463,7 @@ def test_a_bridge_for_every_camera_waits_for_zenoh_then_follows_a_take_to_its_en
         _, tf = cpp.until(lambda w: w[0] == "TRANSFORM", 40)
         assert tf[1].endswith("Totake1")  # several cameras: the names carry the id
         # Three frames at the recorded pace, then the take ends: the camera is offline.
-        at_offline, off = cpp.until(lambda w: w[0] == "STATUS" and w[3] != "1", 20)
+        _, off = cpp.until(lambda w: w[0] == "STATUS" and w[3] != "1", 20)
         assert off[1] == "take1" and off[3] == "16" and off[4] == "camera_offline", off
         with pytest.raises(queue.Empty):
             cpp.until(lambda w: w[0] == "TRANSFORM", 1.5)

@@ -20,6 +20,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -259,7 +260,9 @@ def run(duration_s: float = 600.0, progress: bool = True, out_dir: Path | None =
     zport = free_local_port()
     source = SyntheticDaemon(zport)
     rss: list[tuple[float, float]] = []
-    log_path = Path(out_dir or "/tmp") / f"bench-igtl-{os.getpid()}.log"
+    log_dir = Path(out_dir) if out_dir is not None else Path(tempfile.gettempdir())
+    log_dir.mkdir(parents=True, exist_ok=True)
+    log_path = log_dir / f"bench-igtl-{os.getpid()}.log"
     try:
         with bridge(zport, "bench", log_path) as (pid, port):
             time.sleep(1.0)  # the bridge's session and subscription settle
