@@ -221,3 +221,18 @@ def test_edge_fattening_bleeds_across_a_step_but_leaves_a_steep_plane_alone() ->
     out, _ = fatten(step, valid, 3, 1.5)
     assert np.all(out[:, 30:33] == 400.0)  # the near side spreads 3 px over the far side
     assert np.all(out[:, 34:] == 410.0) and np.all(out[:, :30] == 400.0)
+
+
+def test_edge_fattening_leaves_a_steep_face_beside_a_wall_on_its_own_plane() -> None:
+    """A ring's top face seen at 45 deg, ending in a 3 mm wall down to the skin: the face's own
+    pixels near the wall keep their depth (only the skin beyond the wall takes the face's)."""
+    from ringlocd.drivers.sim.variation import fatten
+
+    u = np.arange(60, dtype=float)
+    face = 400.0 + 0.6 * u  # 0.6 mm per pixel, more than jump / px = 0.5: the old bug's regime
+    z = np.tile(np.where(u < 30, face, face + 3.0), (40, 1))
+    valid = np.ones(z.shape, dtype=bool)
+    out, _ = fatten(z, valid, 3, 1.5)
+    assert np.array_equal(out[:, :30], z[:, :30])  # the near face is followed without bias
+    assert np.all(out[:, 30:33] < z[:, 30:33] - 2.0)  # the far side takes the near depth
+    assert np.array_equal(out[:, 34:], z[:, 34:])

@@ -61,8 +61,11 @@ class SimCamera(Camera):
     def _intrinsics(self) -> Intrinsics:
         # The simulator's depth is registered exactly, unless misalign_px shifts it by that much
         # in a random direction; the sigma along any one direction is then misalign_px / sqrt 2.
-        # Like a calibrated device, the source states its own registration.
-        return replace(INTRINSICS, registration_px=self.params.misalign_px / math.sqrt(2.0))
+        # Like a calibrated device, the source states its own registration, unless told to state
+        # another (stated_registration_px: an uncalibrated device states the default 0.3).
+        stated = self.params.stated_registration_px
+        truth = self.params.misalign_px / math.sqrt(2.0)
+        return replace(INTRINSICS, registration_px=stated if stated >= 0 else truth)
 
     @property
     def scene(self) -> Scene:

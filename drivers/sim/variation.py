@@ -60,6 +60,9 @@ class ImagingParams:
     fatten_px: int = field(default=0, metadata={"range": (0, 4)})
     clusters: float = field(default=0.0, metadata={"range": (0.0, 1.0)})
     misalign_px: float = field(default=0.0, metadata={"range": (0.0, 2.0)})
+    # What the camera states as its registration sigma (px); negative: the truth, misalign_px/sqrt2.
+    # A real device whose registration was never measured states 0.3 (frames.Intrinsics).
+    stated_registration_px: float = field(default=-1.0, metadata={"range": (-1.0, 2.0)})
     motion_mm: float = field(default=0.0, metadata={"range": (-5.0, 5.0)})
 
 
@@ -81,6 +84,7 @@ AXES: dict[str, tuple[Any, ...]] = {
     "fatten_px": (0, 1, 2, 3),
     "clusters": (0.0, 0.5, 1.0),
     "misalign_px": (0.0, 0.5, 1.0),
+    "stated_registration_px": (0.3, 0.6),
     "motion_mm": (0.0, 1.0, 2.0),
 }
 
@@ -248,8 +252,28 @@ def fatten(z: np.ndarray, valid: np.ndarray, px: int, jump_mm: float) -> tuple[n
     # matching follows without bias, although its depth changes by more than jump_mm across the
     # window.
     near_edge = cv2.dilate(slope_jumps(z, valid, jump_mm).astype(np.uint8), k) > 0
-    take = valid & near_edge & (z - eroded > jump_mm) & (eroded < 1e5)
+    # A pixel of a steep face within px of a wall has nearer pixels of its own plane in the
+    # window: z - eroded is then its slope times up to px, not a discontinuity. Only a step
+    # beyond what the pixel's own slope explains is one.
+    take = valid & near_edge & (z - eroded > jump_mm + own_slope(z, valid) * px) & (eroded < 1e5)
     return np.where(take, eroded, z), valid
+
+
+def own_slope(z: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Each pixel's depth slope (mm per px) on its own surface: per axis the smaller of the two
+    one-sided differences, so a neighbour across an edge does not count."""
+    zf = np.where(valid, z, np.nan)
+    slope = []
+    for axis in (0, 1):
+        d = np.abs(np.diff(zf, axis=axis))
+        pad = [(0, 0), (0, 0)]
+        pad[axis] = (1, 0)
+        before = np.pad(d, pad, constant_values=np.nan)
+        pad[axis] = (0, 1)
+        after = np.pad(d, pad, constant_values=np.nan)
+        slope.append(np.fmin(before, after))
+    with np.errstate(invalid="ignore"):
+        return np.nan_to_num(np.hypot(slope[0], slope[1]), nan=0.0)
 
 
 def cluster_mask(shape: tuple[int, int], density: float, rng: np.random.Generator) -> np.ndarray:

@@ -32,6 +32,7 @@ from ringlocd.frames import Intrinsics
 from ringlocd.geometry import RING
 from ringlocd.pipeline import edges
 from ringlocd.pipeline.cloud import back_project, pixel_rays
+from ringlocd.pipeline.coregister import estimate_shift
 from ringlocd.pipeline.fit import (
     Circles,
     Plane,
@@ -252,6 +253,14 @@ def _refine(
     # Half-way through the bracket: where the ring was, on average, while depth was taken.
     found = _Edges(found.rim + motion / 2, found.hole + motion / 2, found.blur_px)
     centre, _ = _circles_on(first, found, hint, intr, limits)
+    # The depth map's registration to the gray grid, measured on this ring's walls (the stated
+    # registration is the prior); the depth pixels are moved to where the gray grid puts them.
+    shift = estimate_shift(
+        u, v, first.signed_distance(pts), centre, first.normal, intr, intr.registration_px
+    )
+    if shift.pixels:
+        u, v = u + shift.d[0], v + shift.d[1]
+        pts = back_project(u, v, z, intr)
     plane, floor, top_mask = _reselect(pts, first, centre, limits)
     top_points = int(top_mask.sum())
     if plane.rms_mm > limits.max_plane_rms_mm:
@@ -273,7 +282,7 @@ def _refine(
     top = ray * float((normal @ top_icp) / (normal @ ray))
     entry = top - RING.height_mm * normal
     lap("register")
-    cov = _entry_cov(pts, u, v, top_mask, plane, circles, top, normal, intr)
+    cov = _entry_cov(pts, u, v, top_mask, plane, circles, top, normal, intr, shift.cov)
     cov = cov + motion_covariance(top, normal, motion, intr)
     radii = _unblurred_radii(circles, found.blur_px, float(top[2]), intr)
     quality = Quality(
@@ -323,8 +332,13 @@ def _entry_cov(
     top: np.ndarray,
     normal: np.ndarray,
     intr: Intrinsics,
+    shift_cov: np.ndarray,
 ) -> np.ndarray:
     """The entry point's covariance from this ROI's own residuals (uncertainty.py)."""
+    # Only the registration error along the image direction in which the plane's depth changes
+    # moves the plane along the line of sight.
+    tilt_dir = normal[:2] / max(float(np.linalg.norm(normal[:2])), 1e-9)
+    reg_px = float(np.sqrt(max(tilt_dir @ shift_cov @ tilt_dir, 0.0)))
     e1, e2 = plane_basis(plane.normal)  # the basis the circles were fitted in
     res = plane.signed_distance(pts[top_mask])
     inl = np.abs(res) < 3.0 * max(plane.rms_mm, 0.3)  # the plane fit's Tukey weights drop the rest
@@ -340,7 +354,7 @@ def _entry_cov(
         offset_var,
         tilt_cov,
         intr.fx,
-        intr.registration_px,
+        reg_px,
     )
 
 

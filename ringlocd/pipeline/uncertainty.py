@@ -104,8 +104,11 @@ def entry_covariance(
     ray = top / np.linalg.norm(top)
     cos_t = abs(float(ray @ normal))
     along = ray / max(cos_t, 0.2)  # a plane offset of 1 mm moves the point this far on its ray
-    tan_t = np.sqrt(max(1.0 - cos_t * cos_t, 0.0)) / max(cos_t, 0.2)
-    reg_mm = registration_px * float(top[2]) / fx * tan_t
+    # A lateral depth error of r px shifts the plane's depth by r * z / fx * tan(theta) along the
+    # line of sight, i.e. its offset along the normal by r * z / fx * sin(theta); ``along``
+    # carries a normal offset back onto the ray.
+    sin_t = np.sqrt(max(1.0 - cos_t * cos_t, 0.0))
+    reg_mm = registration_px * float(top[2]) / fx * sin_t
     cov = basis @ centre_cov @ basis.T
     cov += RING.height_mm**2 * (basis @ tilt_cov @ basis.T)
     cov += (offset_var + reg_mm**2) * np.outer(along, along)

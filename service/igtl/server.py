@@ -183,9 +183,11 @@ class FanOutServer:
             if client.sock.fileno() < 0 or client.sock.fileno() not in self._clients:
                 continue
             if len(client.out) > self._max_buffer:
-                self._drop(client, f"not reading: {len(client.out)} bytes behind")
+                self._drop(client, f"not reading: {len(client.out)} bytes behind", abort=True)
             elif client.out and now - client.last_progress > self._stall_s:
-                self._drop(client, f"not reading: nothing taken for {self._stall_s:.1f} s")
+                self._drop(
+                    client, f"not reading: nothing taken for {self._stall_s:.1f} s", abort=True
+                )
 
     def _flush(self, client: Client) -> None:
         try:
@@ -202,16 +204,16 @@ class FanOutServer:
         want = selectors.EVENT_READ | (selectors.EVENT_WRITE if client.out else 0)
         self._sel.modify(client.sock, want, "client")
 
-    def _drop(self, client: Client, why: str) -> None:
+    def _drop(self, client: Client, why: str, abort: bool = False) -> None:
         fd = client.sock.fileno()
         if self._clients.pop(fd, None) is None:
             return
         with contextlib.suppress(KeyError, ValueError):
             self._sel.unregister(client.sock)
-        if why:
-            # Abort (RST), not close (FIN): a FIN would queue behind the backlog the client is
-            # not reading, so it would never learn it was dropped, and the kernel would keep
-            # the backlog for an orphaned socket.
+        if abort:
+            # A client that is not reading gets a reset, not a FIN: a FIN would queue behind the
+            # backlog it is not reading, so it would never learn it was dropped, and the kernel
+            # would keep the backlog for an orphaned socket.
             with contextlib.suppress(OSError):
                 client.sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
         client.sock.close()
