@@ -6,9 +6,12 @@ so the hardware stack (depthai, pyusb) is only imported when an ``oak://`` camer
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 from ringlocd.clock import Clock
 from ringlocd.drivers.base import Camera
-from ringlocd.drivers.urls import parse_source_url, typed_params
+from ringlocd.drivers.faults import FAULT_KEYS, FaultParams, FaultyCamera
+from ringlocd.drivers.urls import SourceUrl, parse_source_url, typed_params
 from ringlocd.errors import ConfigError
 
 __all__ = ["SCHEMES", "Camera", "camera_for_url"]
@@ -21,9 +24,22 @@ def camera_for_url(url: str, *, clock: Clock | None = None) -> Camera:
 
     ``sim://?seed=..&rings=..`` (see SimParams), ``replay:///abs/path/to/take[?pace=recorded|fast]``,
     ``oak://[device-id]``. ``clock`` overrides the source's clock (tests pass a VirtualClock).
-    Raises ConfigError for an unknown scheme or a bad parameter.
+    Any of them takes the fault-injection parameters (drivers/faults.py): the camera then comes
+    wrapped in a FaultyCamera. Raises ConfigError for an unknown scheme or a bad parameter.
     """
     source = parse_source_url(url)
+    faults = {k: v for k, v in source.params.items() if k in FAULT_KEYS}
+    if not faults:
+        return _camera(source, clock)
+    rest = replace(source, params={k: v for k, v in source.params.items() if k not in faults})
+    plan = typed_params(replace(source, params=faults), FaultParams)
+    inner = _camera(rest, clock)
+    return FaultyCamera(inner, plan, clock or inner.clock)
+
+
+def _camera(source: SourceUrl, clock: Clock | None) -> Camera:
+    """The source's own camera (without faults)."""
+    url = source.url
     if source.scheme == "sim":
         from ringlocd.drivers.sim.camera import SimCamera
         from ringlocd.drivers.sim.params import SimParams

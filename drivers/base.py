@@ -47,6 +47,7 @@ from types import TracebackType
 
 import numpy as np
 
+from ringlocd.clock import Clock, SystemClock
 from ringlocd.errors import BadFrame, CameraUnavailable
 from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
 from ringlocd.modes import QualityMode, get_mode
@@ -107,6 +108,12 @@ class Camera(abc.ABC):
         a take at its recorded pace); False for sources that deliver as fast as they are asked.
         """
         return True
+
+    @property
+    def clock(self) -> Clock:
+        """The clock the source waits on: the wall clock, unless it keeps its own (a virtual one
+        in tests and benches)."""
+        return SystemClock()
 
     def __enter__(self) -> Camera:
         self.open()

@@ -16,7 +16,6 @@ from typing import TypeVar
 
 from ringlocd.clock import Clock, SystemClock
 from ringlocd.drivers.base import Camera
-from ringlocd.drivers.faults import FaultInjector, FaultParams
 from ringlocd.errors import BadRecording, ConfigError, EndOfStream
 from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
 from ringlocd.modes import QualityMode
@@ -27,8 +26,8 @@ _F = TypeVar("_F", GrayFrame, DepthFrame)
 
 
 @dataclass(frozen=True)
-class ReplayParams(FaultParams):
-    """Parameters of ``replay://`` URLs (plus the fault-injection ones of FaultParams)."""
+class ReplayParams:
+    """Parameters of ``replay://`` URLs."""
 
     pace: str = field(default="recorded", metadata={"choices": ("recorded", "fast")})
     loop: bool = False
@@ -54,7 +53,6 @@ class ReplayCamera(Camera):
         self._cursor = 0
         self._lap = 0
         self._pace_anchor: tuple[float, int] | None = None  # (clock seconds, stamp ns)
-        self._faults = FaultInjector(params, self._clock, url, self._lost, lambda: self.online)
 
     @property
     def take(self) -> Take:
@@ -64,11 +62,14 @@ class ReplayCamera(Camera):
         return self._take
 
     @property
+    def clock(self) -> Clock:
+        return self._clock
+
+    @property
     def realtime(self) -> bool:
         return self.params.pace == "recorded"
 
     def _open(self) -> None:
-        self._faults.on_open()
         self._take = Take(self.path)  # raises BadRecording naming the file
         if self._cursor or self._lap:  # reopened: a new lap, so sequence numbers keep rising
             self._lap += 1
@@ -127,14 +128,12 @@ class ReplayCamera(Camera):
         return DepthFrame(f.depth, seq, f.stamp_ns, f.mode, f.device_ns, f.truth, after)
 
     def _capture_gray(self, mode: QualityMode) -> GrayFrame:
-        self._faults.on_capture(starts_acquisition=True)
-        return self._faults.gray(self._gray_at(self._position()))
+        return self._gray_at(self._position())
 
     def _capture_depth(self, mode: QualityMode) -> DepthFrame:
-        self._faults.on_capture(starts_acquisition=False)
         frame = self._depth_at(self._position())
         self._cursor += 1  # a pair ends with its depth
-        return self._faults.depth(frame)
+        return frame
 
     def _capture_after(self, mode: QualityMode) -> GrayFrame | None:
         # A take delivers the after-image it recorded, with the depth frame; there is no third
@@ -142,8 +141,7 @@ class ReplayCamera(Camera):
         return None
 
     def _capture_oneshot(self, mode: QualityMode) -> tuple[GrayFrame, DepthFrame]:
-        self._faults.on_capture(starts_acquisition=True)
         i = self._position()
         gray, depth = self._gray_at(i), self._depth_at(i)
         self._cursor += 1
-        return self._faults.gray(gray), self._faults.depth(depth)
+        return gray, depth

@@ -21,13 +21,15 @@ from .fakes.fake_depthai import FakeOak
 RECORDED_MODE = DEFAULT_MODE  # conftest's sim_take is recorded in record's default mode
 
 
-@pytest.fixture(params=["sim", "replay", "oak-fake"])
+@pytest.fixture(params=["sim", "replay", "oak-fake", "faulty-sim"])
 def camera(request: pytest.FixtureRequest, sim_take: Path) -> Iterator[Camera]:
     cam: Camera
     if request.param == "sim":
         cam = camera_for_url(SIM_URL, clock=VirtualClock())
     elif request.param == "replay":
         cam = camera_for_url(f"replay://{sim_take}?loop=1", clock=VirtualClock())
+    elif request.param == "faulty-sim":  # the fault wrapper, with no fault due: a camera too
+        cam = camera_for_url(SIM_URL + "&disconnect_after=1000", clock=VirtualClock())
     else:  # the real OAK driver, with a fake at the depthai boundary
         cam = OakCamera("oak://", backend=FakeOak().backend())
     yield cam

@@ -9,7 +9,6 @@ import numpy as np
 
 from ringlocd.clock import Clock, SystemClock, VirtualClock
 from ringlocd.drivers.base import Camera
-from ringlocd.drivers.faults import FaultInjector
 from ringlocd.drivers.sim.params import SimParams
 from ringlocd.drivers.sim.render import INTRINSICS, Renderer
 from ringlocd.drivers.sim.scene import Scene, build_scene
@@ -39,14 +38,16 @@ class SimCamera(Camera):
         self._renderer: Renderer | None = None
         self._seq = 0
         self._t_open = 0.0
-        self._faults = FaultInjector(params, self._clock, url, self._lost, lambda: self.online)
 
     @property
     def realtime(self) -> bool:
         return not isinstance(self._clock, VirtualClock)
 
+    @property
+    def clock(self) -> Clock:
+        return self._clock
+
     def _open(self) -> None:
-        self._faults.on_open()
         if self._renderer is None:  # the scene is fixed for a seed: build it once per camera
             self._scene = build_scene(self.params)
             p = self.params
@@ -120,22 +121,17 @@ class SimCamera(Camera):
         return DepthFrame(depth, seq, stamp, mode.name, dev, scene.truth(offset))
 
     def _capture_gray(self, mode: QualityMode) -> GrayFrame:
-        self._faults.on_capture(starts_acquisition=True)
-        return self._faults.gray(self._gray(mode, mode.gray_s))
+        return self._gray(mode, mode.gray_s)
 
     def _capture_depth(self, mode: QualityMode) -> DepthFrame:
-        self._faults.on_capture(starts_acquisition=False)
-        return self._faults.depth(self._depth(mode, mode.depth_s))
+        return self._depth(mode, mode.depth_s)
 
     def _capture_after(self, mode: QualityMode) -> GrayFrame:
         # motion_mm is a move caught between the gray and the depth step; the body stays there.
-        self._faults.on_capture(starts_acquisition=False)
-        return self._faults.gray(self._gray(mode, mode.gray_s, self.params.motion_mm))
+        return self._gray(mode, mode.gray_s, self.params.motion_mm)
 
     def _capture_oneshot(self, mode: QualityMode) -> tuple[GrayFrame, DepthFrame]:
-        self._faults.on_capture(starts_acquisition=True)
-        gray, depth = self._oneshot(mode)
-        return self._faults.gray(gray), self._faults.depth(depth)
+        return self._oneshot(mode)
 
     def _oneshot(self, mode: QualityMode) -> tuple[GrayFrame, DepthFrame]:
         offset, stamp, dev = self._expose(mode.acquisition_s)

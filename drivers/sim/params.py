@@ -4,12 +4,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from ringlocd.drivers.faults import FaultParams
 from ringlocd.drivers.sim.variation import ImagingParams
 
 
 @dataclass(frozen=True)
-class SimParams(FaultParams, ImagingParams):
+class SimParams(ImagingParams):
     """Everything a ``sim://?key=value&...`` URL can set. Defaults give one ring at 400 mm.
 
     The fault-injection parameters come from FaultParams (drivers/faults.py), the imaging
