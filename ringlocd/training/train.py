@@ -273,7 +273,7 @@ def calibrate(out: Path, cfg: TrainConfig, progress: bool) -> dict[str, Any]:
     n = cfg.calibration_images
     if not n:
         return {"threshold": DEFAULT_THRESHOLD, "images": 0, "note": "not calibrated"}
-    from ringlocd.bench.detector import ring_scores
+    from ringlocd.training.evaluate import ring_scores
 
     bar = Progress(n, "render validation images", enabled=progress)
     samples = list(bar.iterate(scenes.simulated("validation", cfg.seed, n, cfg.workers)))
@@ -324,10 +324,10 @@ def finish(
     card["score_threshold"] = card["calibration"]["threshold"]
     os.replace(staging, out)
     if cfg.eval_images:
-        from ringlocd.bench import detector as bench
+        from ringlocd.training.evaluate import evaluate
 
         on_phase(f"measuring on {cfg.eval_images} held-out images")
-        card["heldout"] = bench.run(
+        card["heldout"], _ = evaluate(
             cfg.eval_images, model=out, progress=progress, workers=cfg.workers, compare=False
         )
     return card
@@ -366,7 +366,7 @@ def card_markdown(card: dict[str, Any]) -> str:
         "",
     ]
     if "heldout" in card:
-        from ringlocd.bench.detector import text
+        from ringlocd.training.evaluate import text
 
         lines += ["## Held-out simulated set", "", "```", text(card["heldout"]), "```", ""]
     last = card["loss_history"][-1] if card["loss_history"] else {}
