@@ -14,6 +14,7 @@ import time
 from typing import Any
 
 from ringlocd.service import daemon as daemon_module
+from ringlocd.service import health as health_module
 from ringlocd.service.config import load_config
 from ringlocd.service.daemon import Daemon
 
@@ -43,7 +44,7 @@ def main() -> int:
         source, mode = "sim://?seed=45&rings=1", "oneshot"  # real time
     else:
         daemon_module.locate_pair = _sometimes_failing  # type: ignore[assignment]
-        daemon_module.DEGRADED_FOR_S = 2.0
+        health_module.DEGRADED_FOR_S = 2.0
         source, mode = "sim://?seed=44&rings=1&clock=virtual", "static_balance"
     cfg = load_config(None, source=source, mode=mode, **{"zenoh.listen": [args.listen]})
     return Daemon(cfg).run()
