@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from ringlocd.commands.common import positive
 from ringlocd.drivers import Camera, camera_for_url
 from ringlocd.errors import BadFrame, CameraError
 from ringlocd.frames import DepthFrame, GrayFrame
@@ -267,7 +268,7 @@ def add_parser(sub: Any, source_type: Callable[[str], str]) -> None:
         help="one quality mode, or all of them (default: %(default)s)",
     )
     p.add_argument(
-        "--frames", type=int, default=4, help="acquisitions per mode (default: %(default)s)"
+        "--frames", type=positive, default=4, help="acquisitions per mode (default: %(default)s)"
     )
     p.add_argument("--json", action="store_true", help="print the lines as JSON")
     p.set_defaults(func=main)

@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from ringlocd.commands.common import positive
 from ringlocd.errors import ConfigError
 from ringlocd.modes import DEFAULT_MODE, MODES
 
@@ -236,7 +237,7 @@ def add_parser(sub: Any, source_type: Callable[[str], str]) -> None:
     p.add_argument("--source", type=source_type, required=True, help="camera URL or take")
     p.add_argument("--phantom", type=Path, required=True, metavar="FILE", help="phantom JSON")
     p.add_argument("--mode", choices=list(MODES), default=DEFAULT_MODE, help="quality mode")
-    p.add_argument("--frames", type=int, default=10, help="frames to measure (default: 10)")
+    p.add_argument("--frames", type=positive, default=10, help="frames to measure (default: 10)")
     p.add_argument(
         "--bound",
         type=float,

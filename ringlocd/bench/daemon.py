@@ -86,25 +86,10 @@ def drive(
     undrained pipe fills up and blocks the daemon's writes. ``beside(port)`` is entered while the
     daemon (on Zenoh ``port``) runs: another process that follows it, such as ``ringlocd igtl``.
     """
-    from ringlocd.service.zenoh_io import free_local_port, open_local_client  # zenoh: lazily
+    from ringlocd.service.zenoh_io import open_local_client  # zenoh: lazily
 
-    port = free_local_port()
-    cmd = [
-        sys.executable,
-        "-m",
-        "ringlocd",
-        "run",
-        "--camera-id",
-        "bench",
-        "--source",
-        source,
-        "--listen",
-        f"tcp/127.0.0.1:{port}",
-        "--detector",
-        detector,
-    ]
     log_file = log_path.open("w")
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log_file, text=True)
+    proc, port = _start(source, detector, log_file)
     count = [0]
     done = threading.Event()
 
@@ -138,19 +123,34 @@ def drive(
         if session is not None:
             session.close()
         crashed = proc.poll() is not None
-        t0 = time.monotonic()
-        proc.send_signal(signal.SIGTERM)
-        try:
-            # Generous: the stop time is reported (stop_s); a kill would hide what went slow.
-            proc.wait(timeout=STOP_WAIT_S)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-        stop_s = time.monotonic() - t0
+        stop_s = _stop(proc)
         log_file.close()
     return DaemonRun(
         count[0], rss, crashed, proc.returncode, round(stop_s, 3), log_path.read_text(), health
     )
+
+
+def _start(source: str, detector: str, log: Any) -> tuple[subprocess.Popen[str], int]:
+    """``ringlocd run`` on ``source`` as camera ``bench``, its log to ``log``: (process, port)."""
+    from ringlocd.service.zenoh_io import free_local_port
+
+    port = free_local_port()
+    cmd = [sys.executable, "-m", "ringlocd", "run", "--camera-id", "bench", "--source", source,
+           "--listen", f"tcp/127.0.0.1:{port}", "--detector", detector]  # fmt: skip
+    return subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log, text=True), port
+
+
+def _stop(proc: subprocess.Popen[str]) -> float:
+    """SIGTERM, then the seconds until it exited (killed after STOP_WAIT_S)."""
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    try:
+        # Generous: the stop time is reported (stop_s); a kill would hide what went slow.
+        proc.wait(timeout=STOP_WAIT_S)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    return time.monotonic() - t0
 
 
 def rss_summary(rss: list[tuple[int, float]]) -> dict[str, float | None]:

@@ -55,103 +55,127 @@ def accuracy_text(report: dict[str, Any]) -> str:
     ]
     lines += _condition_rows(report["conditions"])
     s = report["summary"]
-    t, r45, dis, one = (s["targets (tilt <= 35)"], s["tilt 45"], s["distractor-only"], s["oneshot"])
-    ref, tra = t["refined"], t["traditional"]
     lines += ["", "summary (pooled)".ljust(40) + f"{'refined':>14} {'traditional':>14}  target"]
+    lines += _precision_rows(s["targets (tilt <= 35)"])
+    lines += _recall_rows(s)
+    if report.get("plots"):
+        lines += ["", "plots: " + ", ".join(report["plots"])]
+    return "\n".join(lines)
 
-    def row(label: str, a: str, b: str, target: str, ok: bool | None) -> None:
-        lines.append(f"  {label:<38}{a:>14} {b:>14}  {target} {_check(ok)}")
+
+def _row(label: str, a: str, b: str, target: str, ok: bool | None) -> str:
+    return f"  {label:<38}{a:>14} {b:>14}  {target} {_check(ok)}"
+
+
+def _precision_rows(t: dict[str, Any]) -> list[str]:
+    """σ per axis, the mean deviation from the mean and the error against truth (tilt <= 35)."""
+    ref, tra = t["refined"], t["traditional"]
 
     def sig(x: dict[str, Any], k: int) -> str:
         return _f(x["sigma_mm_rms"][k] if x["sigma_mm_rms"] else None)
 
+    rows = []
     for k, axis in enumerate("xyz"):
         v = ref["sigma_mm_rms"][k] if ref["sigma_mm_rms"] else None
-        row(
-            f"σ{axis} (rms over rings), tilt<=35",
-            sig(ref, k),
-            sig(tra, k),
-            "<= 0.05 mm",
-            None if v is None else v <= 0.05,
+        ok = None if v is None else v <= 0.05
+        rows.append(
+            _row(f"σ{axis} (rms over rings), tilt<=35", sig(ref, k), sig(tra, k), "<= 0.05 mm", ok)
         )
-    row(
-        "mean deviation from mean",
-        _f(ref["mean_dev_mm"]),
-        _f(tra["mean_dev_mm"]),
-        "<= 0.07 mm (paper 0.134)",
-        None if ref["mean_dev_mm"] is None else ref["mean_dev_mm"] <= 0.07,
+    mdm_r, mdm_t = ref["mean_dev_mm"], tra["mean_dev_mm"]
+    rows.append(
+        _row(
+            "mean deviation from mean",
+            _f(mdm_r),
+            _f(mdm_t),
+            "<= 0.07 mm (paper 0.134)",
+            None if mdm_r is None else mdm_r <= 0.07,
+        )
     )
-    ratio_ok = (
-        None
-        if not (ref["mean_dev_mm"] and tra["mean_dev_mm"])
-        else ref["mean_dev_mm"] <= tra["mean_dev_mm"] / 5
+    ratio_ok = None if not (mdm_r and mdm_t) else mdm_r <= mdm_t / 5
+    rows.append(_row("  refined / traditional", "", "", "<= 1/5", ratio_ok))
+    p95 = ref["error_mm"]["p95"]
+    rows.append(
+        _row(
+            "entry-point error p95",
+            _f(p95),
+            _f(tra["error_mm"]["p95"]),
+            "<= 0.5 mm",
+            None if p95 is None else p95 <= 0.5,
+        )
     )
-    row("  refined / traditional", "", "", "<= 1/5", ratio_ok)
-    row(
-        "entry-point error p95",
-        _f(ref["error_mm"]["p95"]),
-        _f(tra["error_mm"]["p95"]),
-        "<= 0.5 mm",
-        None if ref["error_mm"]["p95"] is None else ref["error_mm"]["p95"] <= 0.5,
-    )
-    row(
-        "entry-point error mean / max",
-        f"{_f(ref['error_mm']['mean'])}/{_f(ref['error_mm']['max'])}",
-        f"{_f(tra['error_mm']['mean'])}/{_f(tra['error_mm']['max'])}",
-        "",
-        None,
+    rows.append(
+        _row(
+            "entry-point error mean / max",
+            f"{_f(ref['error_mm']['mean'])}/{_f(ref['error_mm']['max'])}",
+            f"{_f(tra['error_mm']['mean'])}/{_f(tra['error_mm']['max'])}",
+            "",
+            None,
+        )
     )
     nr = ref["normal_error_deg"]["p95"]
-    row("normal error p95 (deg)", _f(nr, ".2f"), "-", "<= 2", None if nr is None else nr <= 2)
-    row(
-        "recall",
-        _f(ref["recall"], ".4f"),
-        _f(tra["recall"], ".4f"),
-        ">= 0.995",
-        None if ref["recall"] is None else ref["recall"] >= 0.995,
+    rows.append(
+        _row("normal error p95 (deg)", _f(nr, ".2f"), "-", "<= 2", None if nr is None else nr <= 2)
     )
-    row(
-        "failures (ring captures not located)",
-        f"{ref['failures']}/{ref['captures']}",
-        f"{tra['failures']}/{tra['captures']}",
-        "(paper: 3/17 traditional)",
-        None,
-    )
-    row(
-        "false positives, scenes with rings",
-        str(ref["false_positives"]),
-        str(tra["false_positives"]),
-        "",
-        None,
-    )
-    dref, dtra = dis["refined"], dis["traditional"]
-    row(
-        "false positives, distractor-only",
-        str(dref["false_positives"]),
-        str(dtra["false_positives"]),
-        "0",
-        dref["false_positives"] == 0,
-    )
-    r45r, r45t = r45["refined"], r45["traditional"]
-    row(
-        "recall at 45 deg",
-        _f(r45r["recall"], ".4f"),
-        _f(r45t["recall"], ".4f"),
-        ">= 0.95",
-        None if r45r["recall"] is None else r45r["recall"] >= 0.95,
-    )
-    row("error p95 at 45 deg", _f(r45r["error_mm"]["p95"]), _f(r45t["error_mm"]["p95"]), "", None)
-    oref, otra = one["refined"], one["traditional"]
-    row(
-        "oneshot: recall / error p95",
-        f"{_f(oref['recall'], '.3f')}/{_f(oref['error_mm']['p95'])}",
-        f"{_f(otra['recall'], '.3f')}/{_f(otra['error_mm']['p95'])}",
-        "",
-        None,
-    )
-    if report.get("plots"):
-        lines += ["", "plots: " + ", ".join(report["plots"])]
-    return "\n".join(lines)
+    return rows
+
+
+def _recall_rows(s: dict[str, Any]) -> list[str]:
+    """Recall, failures and false positives; the 45-degree, distractor and oneshot scenes."""
+    ref, tra = s["targets (tilt <= 35)"]["refined"], s["targets (tilt <= 35)"]["traditional"]
+    dref, dtra = s["distractor-only"]["refined"], s["distractor-only"]["traditional"]
+    r45r, r45t = s["tilt 45"]["refined"], s["tilt 45"]["traditional"]
+    oref, otra = s["oneshot"]["refined"], s["oneshot"]["traditional"]
+    return [
+        _row(
+            "recall",
+            _f(ref["recall"], ".4f"),
+            _f(tra["recall"], ".4f"),
+            ">= 0.995",
+            None if ref["recall"] is None else ref["recall"] >= 0.995,
+        ),
+        _row(
+            "failures (ring captures not located)",
+            f"{ref['failures']}/{ref['captures']}",
+            f"{tra['failures']}/{tra['captures']}",
+            "(paper: 3/17 traditional)",
+            None,
+        ),
+        _row(
+            "false positives, scenes with rings",
+            str(ref["false_positives"]),
+            str(tra["false_positives"]),
+            "",
+            None,
+        ),
+        _row(
+            "false positives, distractor-only",
+            str(dref["false_positives"]),
+            str(dtra["false_positives"]),
+            "0",
+            dref["false_positives"] == 0,
+        ),
+        _row(
+            "recall at 45 deg",
+            _f(r45r["recall"], ".4f"),
+            _f(r45t["recall"], ".4f"),
+            ">= 0.95",
+            None if r45r["recall"] is None else r45r["recall"] >= 0.95,
+        ),
+        _row(
+            "error p95 at 45 deg",
+            _f(r45r["error_mm"]["p95"]),
+            _f(r45t["error_mm"]["p95"]),
+            "",
+            None,
+        ),
+        _row(
+            "oneshot: recall / error p95",
+            f"{_f(oref['recall'], '.3f')}/{_f(oref['error_mm']['p95'])}",
+            f"{_f(otra['recall'], '.3f')}/{_f(otra['error_mm']['p95'])}",
+            "",
+            None,
+        ),
+    ]
 
 
 def latency_text(report: dict[str, Any]) -> str:
