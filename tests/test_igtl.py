@@ -465,6 +465,11 @@ def test_a_bridge_for_every_camera_waits_for_zenoh_then_follows_a_take_to_its_en
         # Three frames at the recorded pace, then the take ends: the camera is offline.
         _, off = cpp.until(lambda w: w[0] == "STATUS" and w[3] != "1", 20)
         assert off[1] == "take1" and off[3] == "16" and off[4] == "camera_offline", off
+        # The last frame may still be in processing when the take ends (its pose is new and
+        # goes out); after that, nothing is re-sent.
+        time.sleep(2.0)
+        while not cpp.lines.empty():
+            cpp.lines.get()
         with pytest.raises(queue.Empty):
             cpp.until(lambda w: w[0] == "TRANSFORM", 1.5)
     finally:
