@@ -361,6 +361,8 @@ class Daemon:
                 self._health.error("pipeline failure", exc)
                 self._health.settle()
                 continue
+            if self._stop.is_set():
+                break  # the alive token is gone: no pose may follow it
             self._publish(outlets.poses, pair, result)
             if (
                 outlets.preview is not None

@@ -32,7 +32,7 @@ from ringlocd.frames import Intrinsics
 from ringlocd.geometry import RING
 from ringlocd.pipeline import edges
 from ringlocd.pipeline.cloud import back_project, pixel_rays
-from ringlocd.pipeline.coregister import estimate_shift
+from ringlocd.pipeline.coregister import Shift, estimate_shift
 from ringlocd.pipeline.fit import (
     Circles,
     Plane,
@@ -253,14 +253,7 @@ def _refine(
     # Half-way through the bracket: where the ring was, on average, while depth was taken.
     found = _Edges(found.rim + motion / 2, found.hole + motion / 2, found.blur_px)
     centre, _ = _circles_on(first, found, hint, intr, limits)
-    # The depth map's registration to the gray grid, measured on this ring's walls (the stated
-    # registration is the prior); the depth pixels are moved to where the gray grid puts them.
-    shift = estimate_shift(
-        u, v, first.signed_distance(pts), centre, first.normal, intr, intr.registration_px
-    )
-    if shift.pixels:
-        u, v = u + shift.d[0], v + shift.d[1]
-        pts = back_project(u, v, z, intr)
+    u, v, pts, shift = _coregistered(u, v, z, pts, first, centre, intr)
     plane, floor, top_mask = _reselect(pts, first, centre, limits)
     top_points = int(top_mask.sum())
     if plane.rms_mm > limits.max_plane_rms_mm:
@@ -320,6 +313,27 @@ def _refine(
         cov_mm2=cov_mm2,  # type: ignore[arg-type]
         r95_mm=round(quality.r95_mm, 4),
     )
+
+
+def _coregistered(
+    u: np.ndarray,
+    v: np.ndarray,
+    z: np.ndarray,
+    pts: np.ndarray,
+    first: Plane,
+    centre: np.ndarray,
+    intr: Intrinsics,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, Shift]:
+    """The depth map's registration to the gray grid, measured on this ring's walls (the stated
+    registration is the prior): the depth pixels moved to where the gray grid puts them, their
+    points, and the shift with its covariance."""
+    shift = estimate_shift(
+        u, v, first.signed_distance(pts), centre, first.normal, intr, intr.registration_px
+    )
+    if not shift.pixels:
+        return u, v, pts, shift
+    u, v = u + shift.d[0], v + shift.d[1]
+    return u, v, back_project(u, v, z, intr), shift
 
 
 def _entry_cov(

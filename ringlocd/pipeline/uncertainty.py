@@ -36,7 +36,10 @@ from ringlocd.pipeline.cloud import pixel_rays
 
 # Height tolerance of the ceramic ring (sigma, mm): +-0.05 mm machined, uniform.
 HEIGHT_SIGMA_MM = 0.05 / np.sqrt(3.0)
-_MAX_LAG_PX = 4
+# The autocorrelation is summed up to its first non-positive lag (Geyer's initial positive
+# sequence), and at most this far: farther than any stereo matching window reaches, also on the
+# 400P grid, where one matching pixel spans 2x2 output pixels and a 5-7 px window spans 10-14.
+_MAX_LAG_PX = 12
 
 
 def _lag_correlation(img: np.ndarray, axis: int) -> float:
