@@ -97,12 +97,14 @@ def estimate_shift(
         return Shift(np.zeros(2), prior, int(use.sum()))
     pu, pv, m = (ui - u0)[use].astype(np.float32), (vi - v0)[use].astype(np.float32), measured[use]
     d = np.zeros(2)
+    inflation = 0.0
     for _ in range(_ITERATIONS):
         mx, my = pu + np.float32(d[0]), pv + np.float32(d[1])
         res = m - _sample(soft, mx, my)
         jac = np.column_stack([_sample(gx, mx, my), _sample(gy, mx, my)])
-        s2 = float(res @ res) / max(len(res) - 2, 1)
-        s2 *= depth_inflation(u[use], v[use], res)
+        if not inflation:  # the residuals' correlation, measured once: a shift barely moves it
+            inflation = depth_inflation(u[use], v[use], res)
+        s2 = float(res @ res) / max(len(res) - 2, 1) * inflation
         info = jac.T @ jac / max(s2, 1e-6)
         prec = info + np.linalg.inv(prior)
         # MAP step: minimise |res - J dd|^2 / s2 + |d + dd|^2 / prior
@@ -113,7 +115,7 @@ def estimate_shift(
     # so their spread is not the same everywhere: the sandwich (heteroscedasticity-consistent)
     # covariance of the shift, with the same inflation for neighbouring pixels' shared errors.
     a_inv = np.linalg.inv(jac.T @ jac + 1e-9 * np.eye(2))
-    meat = (jac * (res**2)[:, None]).T @ jac * depth_inflation(u[use], v[use], res)
+    meat = (jac * (res**2)[:, None]).T @ jac * inflation
     lik = a_inv @ meat @ a_inv
     cov = np.linalg.inv(np.linalg.inv(lik + 1e-12 * np.eye(2)) + np.linalg.inv(prior))
     return Shift(d, cov, int(use.sum()))

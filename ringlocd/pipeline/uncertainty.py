@@ -46,9 +46,10 @@ def _lag_correlation(img: np.ndarray, axis: int) -> float:
     """1 + 2 * sum of the positive autocorrelations of a residual image along one axis (NaN =
     no sample), up to _MAX_LAG_PX."""
     tau = 1.0
-    for lag in range(1, _MAX_LAG_PX + 1):
-        a = np.take(img, range(lag, img.shape[axis]), axis=axis)
-        b = np.take(img, range(img.shape[axis] - lag), axis=axis)
+    if axis == 1:
+        img = img.T
+    for lag in range(1, min(_MAX_LAG_PX, img.shape[0] - 1) + 1):
+        a, b = img[lag:], img[:-lag]
         ok = np.isfinite(a) & np.isfinite(b)
         if ok.sum() < 20:
             break
