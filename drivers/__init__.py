@@ -34,7 +34,8 @@ def camera_for_url(url: str, *, clock: Clock | None = None) -> Camera:
     rest = replace(source, params={k: v for k, v in source.params.items() if k not in faults})
     plan = typed_params(replace(source, params=faults), FaultParams)
     inner = _camera(rest, clock)
-    return FaultyCamera(inner, plan, clock or inner.clock)
+    # On the camera's own clock: a sim on clock=virtual keeps virtual time whatever it is given.
+    return FaultyCamera(inner, plan, inner.clock)
 
 
 def _camera(source: SourceUrl, clock: Clock | None) -> Camera:

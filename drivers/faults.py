@@ -68,6 +68,10 @@ class FaultyCamera(Camera):
     def realtime(self) -> bool:
         return self.inner.realtime
 
+    @property
+    def clock(self) -> Clock:
+        return self._clock
+
     def facts(self) -> DeviceFacts:
         return self.inner.facts()
 

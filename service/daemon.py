@@ -152,6 +152,10 @@ class Daemon:
         self._latency = LatencyStats(window=cfg.latency_window)
         self._slot: LatestSlot[Pair] = LatestSlot()
         self._inbox: queue.Queue[tuple[str, zenoh.Query]] = queue.Queue()
+        # Held around every poses put and the alive token's undeclaration, so no pose can
+        # follow the token (the processing thread may be between its stop check and its put).
+        self._outlet_lock = threading.Lock()
+        self._outlets_closed = False
         self._tracker = RingTracker()
         # Built here, before anything starts, so that a missing model stops the start (exit 2).
         self._pipeline = PipelineConfig(detector=make_detector(cfg.detector, cfg.model or None))
@@ -209,7 +213,9 @@ class Daemon:
             self._stop.wait()
             # The token goes first: subscribers (the OpenIGTLink bridge) learn at once that no
             # more poses come, not after the loops have joined.
-            outlets.alive.undeclare()
+            with self._outlet_lock:
+                self._outlets_closed = True
+                outlets.alive.undeclare()
             self._health.set_state("stopping", "signal")
             self._notify.stopping()
             log.info("stopping")
@@ -361,8 +367,6 @@ class Daemon:
                 self._health.error("pipeline failure", exc)
                 self._health.settle()
                 continue
-            if self._stop.is_set():
-                break  # the alive token is gone: no pose may follow it
             self._publish(outlets.poses, pair, result)
             if (
                 outlets.preview is not None
@@ -390,7 +394,10 @@ class Daemon:
             ids=ids,
             latency_ms=latency,
         )
-        publisher.put(json.dumps(msg).encode())
+        with self._outlet_lock:
+            if self._outlets_closed:
+                return  # the alive token is gone: no pose may follow it
+            publisher.put(json.dumps(msg).encode())
         self._latency.add(latency)
         self._health.count(processed=1, rejected=len(result.rejected))
 
@@ -402,15 +409,35 @@ class Daemon:
                 leaf, query = self._inbox.get(timeout=0.2)  # the timeout only checks for a stop
             except queue.Empty:
                 continue
+            self._answer(handlers[leaf], leaf, query)
+        # Stopping: what is still in the inbox is told so, not left to time out.
+        while True:
             try:
-                handlers[leaf](query)
+                leaf, query = self._inbox.get_nowait()
+            except queue.Empty:
+                return
+            self._answer(self._stopping, leaf, query)
+
+    def _answer(
+        self, handler: Callable[[zenoh.Query], None], leaf: str, query: zenoh.Query
+    ) -> None:
+        """Run ``handler`` on ``query``; a refusal or a failure is the query's error reply, and
+        nothing it raises reaches the loop."""
+        try:
+            try:
+                handler(query)
             except QueryRefused as why:
                 self._refuse(query, str(why))
             except Exception as exc:  # one bad query must not stop the loop
                 log.exception("query on %s failed", leaf)
-                query.reply_err(json.dumps({"error": f"internal error: {exc}"}).encode())
-            finally:
-                query.drop()
+                self._refuse(query, f"internal error: {exc}")
+        except zenoh.ZError as exc:  # the querier went away: its reply has nowhere to go
+            log.debug("reply on %s failed: %s", leaf, exc)
+        finally:
+            query.drop()
+
+    def _stopping(self, query: zenoh.Query) -> None:
+        raise QueryRefused(f"{self.cfg.camera_id} is stopping")
 
     def _reply(self, query: zenoh.Query, leaf: str, doc: dict[str, Any]) -> None:
         # On our own key: a query on ringloc/*/health must learn which camera answered.

@@ -65,13 +65,22 @@ class Health:
         state only updates health (or a faulty camera would flood the journal). Nothing leaves
         ``stopping``."""
         with self._lock:
-            if self._state == "stopping":
-                return
-            changed = state != self._state
-            self._state, self._reason = state, reason
+            changed = self._enter(state, reason)
+        self._told(changed)
+
+    def _enter(self, state: str, reason: str) -> bool:
+        """Under ``_lock``: the new state and reason; whether the state changed."""
+        if self._state == "stopping":
+            return False
+        changed = state != self._state
+        self._state, self._reason = state, reason
+        return changed
+
+    def _told(self, changed: bool) -> None:
         if changed:
-            log.info("state %s%s", state, f": {reason}" if reason else "")
-            self._notify.status(self.status_line())
+            line = self.status_line()
+            log.info("state %s", line)
+            self._notify.status(line)
 
     def status_line(self) -> str:
         """``state: reason``, as systemd's STATUS= shows it."""
@@ -82,13 +91,14 @@ class Health:
         """After a frame: ``degraded`` while an error is recent, else ``ok``. The acquisition side
         owns ``camera_offline``: a frame still in processing when the camera went away or the take
         ended must not report the camera as working again."""
-        with self._lock:
+        with self._lock:  # one hold: the camera cannot go offline between the check and the set
             cam = self._camera
+            if cam.ended or not cam.online:
+                return
             recent = self._clock() - self._last_error_at < DEGRADED_FOR_S
             message = self._last_error["message"] if recent and self._last_error else ""
-        if cam.ended or not cam.online:
-            return
-        self.set_state("degraded" if recent else "ok", message)
+            changed = self._enter("degraded" if recent else "ok", message)
+        self._told(changed)
 
     # --- the camera, as the acquisition thread reports it ---------------------------------------
     def camera(self, view: CameraView) -> None:

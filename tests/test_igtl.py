@@ -193,7 +193,9 @@ class _Served:
 
 @pytest.fixture
 def served() -> Iterator[_Served]:
-    s = _Served(max_buffer=32 * 1024, stall_s=0.5)
+    # Room for a reader starved for a second on a loaded machine; the stalled client (4 KiB of
+    # receive window) still runs out of it within a few seconds.
+    s = _Served(max_buffer=1024 * 1024, stall_s=1.0)
     try:
         yield s
     finally:
@@ -246,10 +248,9 @@ def test_every_reader_gets_every_message_in_order_and_a_stalled_client_is_droppe
         time.sleep(0.05)
     assert served.server.dropped == 1 and served.server.client_count == 3
     stalled.settimeout(5)
-    with pytest.raises((ConnectionResetError, AssertionError)):  # the server closed it
-        while stalled.recv(65536):
+    with pytest.raises(ConnectionResetError):  # reset, not closed: a FIN would queue behind
+        while stalled.recv(65536):  # what it never read
             pass
-        raise AssertionError("closed")
 
 
 @pytest.mark.parametrize(
@@ -408,10 +409,8 @@ def test_status_says_so_within_a_second_when_the_daemon_goes_and_the_bridge_stop
     at, words = cpp.until(lambda w: w[0] == "STATUS" and w[3] != "1", 5)
     assert at - stopped < 1.0, f"STATUS came {at - stopped:.2f} s after the daemon stopped"
     assert words[4] in ("daemon_gone", "stopping"), words
-    late = []
-    with pytest.raises(queue.Empty):  # nothing stale is re-sent as new
-        while True:
-            late.append(cpp.until(lambda w: w[0] in ("TRANSFORM", "POINT"), 1.5))
+    with pytest.raises(queue.Empty):  # no frame after it, and nothing stale re-sent as new
+        cpp.until(lambda w: w[0] in ("TRANSFORM", "POINT"), 1.5)
     # A client that connects now gets the STATUS, and no old TRANSFORM.
     fresh = Receiver(receiver, bridge.port, 2.0)
     first = fresh.until(lambda w: True, 5)[1]
@@ -438,6 +437,20 @@ def test_the_bridge_keeps_serving_when_a_client_sends_garbage(
     assert bridge.proc.poll() is None
     rc, _, err = bridge.terminate()
     assert rc == 0 and "dropped: sent unknown message type 'BOGUS'" in err, err
+
+
+def test_a_camera_id_too_long_for_openigtlink_is_refused_at_start_or_skipped() -> None:
+    from ringlocd.errors import ConfigError
+    from ringlocd.service.igtl.bridge import Bridge, BridgeConfig
+
+    with pytest.raises(ConfigError, match="over OpenIGTLink's 20 bytes"):
+        Bridge(BridgeConfig(port=0, camera_id="operating-room-3-left"))
+    several = Bridge(BridgeConfig(port=0, camera_id="*"))
+    try:  # a camera seen on ringloc/*/poses whose names do not fit: skipped, nothing hangs
+        assert several._view("operating-room-3-left") is None
+        assert several._view("cam0") is not None
+    finally:
+        several.server.close()
 
 
 def test_igtl_help_names_the_port_and_the_devices() -> None:

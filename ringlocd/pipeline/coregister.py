@@ -62,10 +62,19 @@ def _model(
     return height.reshape(us.shape), radial_top.reshape(us.shape)
 
 
+_ROW = 4096  # cv2.remap takes maps narrower than 32767: the positions go in rows of this many
+
+
 def _sample(img: np.ndarray, mx: np.ndarray, my: np.ndarray) -> np.ndarray:
     """``img`` bilinearly at the (float32) pixel positions ``mx``, ``my``."""
-    out = cv2.remap(img.astype(np.float32), mx[None, :], my[None, :], cv2.INTER_LINEAR)
-    return np.asarray(out[0], dtype=np.float64)
+    n = len(mx)
+    rows = max(1, -(-n // _ROW))
+    pad = rows * _ROW - n if n > _ROW else 0
+    shape = (rows, _ROW) if n > _ROW else (1, n)
+    px = np.pad(mx, (0, pad)).reshape(shape)
+    py = np.pad(my, (0, pad)).reshape(shape)
+    out = cv2.remap(img.astype(np.float32), px, py, cv2.INTER_LINEAR)
+    return np.asarray(out.ravel()[:n], dtype=np.float64)
 
 
 def estimate_shift(

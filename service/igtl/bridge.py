@@ -103,8 +103,15 @@ class Bridge:
         self._cams: dict[str, CameraView] = {}
         self._stop = threading.Event()
         self._logged: dict[str, float] = {}
+        self._log_lock = threading.Lock()  # its own: _once is called with or without _lock
         self._zenoh_error: str | None = None  # why there is no Zenoh session yet
         if not self._several:
+            long = Names(cfg.camera_id, False).too_long()
+            if long is not None:
+                raise ConfigError(
+                    f"igtl: --camera-id {cfg.camera_id!r} makes the device name {long!r}, "
+                    "over OpenIGTLink's 20 bytes"
+                )
             self._view(cfg.camera_id)  # its STATUS is "waiting" from the start
         try:
             self.server = FanOutServer(cfg.host, cfg.port, self._greeting, self._answer)
@@ -130,7 +137,7 @@ class Bridge:
             self._follow(session)
         log.info("igtl: stopping")
         server.join(timeout=1.0)
-        return 0
+        return 1 if self.server.failed else 0
 
     def _open_zenoh(self) -> zenoh.Session | None:
         """The Zenoh client session, retried every second until it opens or the bridge stops.
@@ -180,16 +187,15 @@ class Bridge:
         return parts[1] if len(parts) >= 3 else ""
 
     def _view(self, cid: str) -> CameraView | None:
+        """The camera's view, made on first sight; None (with one log line) for a camera whose
+        device names would not fit OpenIGTLink's 20 bytes."""
+        names = Names(cid, self._several)
+        long = names.too_long()
+        if long is not None:
+            self._once(cid, f"igtl: camera {cid!r} skipped: device name {long!r} > 20 bytes")
+            return None
         with self._lock:
-            view = self._cams.get(cid)
-            if view is None:
-                names = Names(cid, self._several)
-                long = names.too_long()
-                if long is not None:
-                    self._once(cid, f"camera {cid!r} skipped: device name {long!r} > 20 bytes")
-                    return None
-                view = self._cams[cid] = CameraView(names)
-            return view
+            return self._cams.setdefault(cid, CameraView(names))
 
     def _on_poses(self, sample: zenoh.Sample) -> None:
         cid = self._camera_of(str(sample.key_expr))
@@ -205,6 +211,8 @@ class Bridge:
         transforms, point = frame_messages(doc, view.names)
         frame = [*transforms, point]
         now = time.monotonic()
+        # One critical section: the STATUS a frame changes goes out before the frame, and no
+        # other thread's STATUS can slip between them (broadcast only queues: it never blocks).
         with self._lock:
             gap = now - view.frame_at
             if gap < 60.0:  # a restart or a long outage is not the pace
@@ -213,8 +221,10 @@ class Bridge:
                 )
             view.frame, view.frame_at = frame, now
             view.alive = True if view.alive is None else view.alive
-        self._publish_status()  # poses again after a gap: OK goes out before the frame
-        self.server.broadcast(frame)
+            self._publish_status_locked(now)
+            if view.alive is False:  # the daemon's token went: nothing after it is sent as new
+                return
+            self.server.broadcast(frame)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         cid = self._camera_of(str(sample.key_expr))
@@ -256,17 +266,19 @@ class Bridge:
         return bool(view.frame) and self._status(view, now).code == OK
 
     def _publish_status(self) -> None:
-        now = time.monotonic()
-        out: list[bytes] = []
         with self._lock:
-            for view in self._cams.values():
-                status = self._status(view, now)
-                if status != view.sent:
-                    view.sent = status
-                    log.info(
-                        "igtl: %s status %s: %s", view.names.camera_id, status.name, status.text
-                    )
-                    out.append(status_message(status, view.names.status, time.time()))
+            self._publish_status_locked(time.monotonic())
+
+    def _publish_status_locked(self, now: float) -> None:
+        """Broadcast each camera's STATUS that changed (holding ``_lock``, so the order of
+        STATUS and frames on the wire is the order they were decided in)."""
+        out: list[bytes] = []
+        for view in self._cams.values():
+            status = self._status(view, now)
+            if status != view.sent:
+                view.sent = status
+                log.info("igtl: %s status %s: %s", view.names.camera_id, status.name, status.text)
+                out.append(status_message(status, view.names.status, time.time()))
         if out:
             self.server.broadcast(out)
 
@@ -319,7 +331,7 @@ class Bridge:
 
     def _once(self, kind: str, text: str) -> None:
         now = time.monotonic()
-        with self._lock:
+        with self._log_lock:
             if now - self._logged.get(kind, -1e9) < LOG_EVERY_S:
                 return
             self._logged[kind] = now

@@ -34,6 +34,7 @@ from ringlocd.modes import MODES
 HEADER = struct.Struct(">H12s20sIIQQ")  # version, type, device, seconds, fraction, body size, CRC
 HEADER_SIZE = HEADER.size  # 58
 NAME_BYTES = 20
+MAX_ID = 999_999  # ring ids up to 6 digits keep Ring<id>ToCamera within NAME_BYTES
 # A client only sends queries (GET_*, STT_*, STP_*) or small messages; an image or a mesh has no
 # business arriving here, and a bigger body is a corrupt header.
 MAX_CLIENT_BODY = 64 * 1024
@@ -77,7 +78,8 @@ class Status:
 def status_of_health(health: dict[str, Any]) -> Status:
     """The STATUS of a ``ringloc.health/1`` document."""
     state = str(health.get("state", ""))
-    return Status(STATE_CODES.get(state, NOT_READY), state or "unknown", str(health.get("reason")))
+    reason = health.get("reason")
+    return Status(STATE_CODES.get(state, NOT_READY), state or "unknown", str(reason or ""))
 
 
 def cycle_s(mode: str) -> float:
@@ -106,7 +108,7 @@ class Names:
 
     def too_long(self) -> str | None:
         """The first name over 20 bytes (with a 6-digit ring id), if any."""
-        for name in (self.transform(999999), self.points, self.status):
+        for name in (self.transform(MAX_ID), self.points, self.status):
             if len(name.encode()) > NAME_BYTES:
                 return name
         return None
@@ -285,8 +287,17 @@ def check_poses(doc: Any) -> None:
     if not isinstance(markers, list):
         raise ValueError("markers is not a list")
     for i, m in enumerate(markers):
-        if not isinstance(m, dict) or not isinstance(m.get("id"), int) or m["id"] < 0:
-            raise ValueError(f"markers[{i}].id is not a ring id")
+        if (
+            not isinstance(m, dict)
+            or not isinstance(m.get("id"), int)
+            or not 0 <= m["id"] <= MAX_ID
+        ):
+            raise ValueError(f"markers[{i}].id is not a ring id of at most 6 digits")
+        r95 = m.get("r95_mm")
+        if r95 is not None and not (
+            isinstance(r95, int | float) and math.isfinite(r95) and r95 >= 0
+        ):
+            raise ValueError(f"markers[{i}].r95_mm is not a finite radius")
         _vec3(m.get("entry_point_mm"), f"markers[{i}].entry_point_mm")
         if m.get("normal") is not None:
             n = _vec3(m["normal"], f"markers[{i}].normal")

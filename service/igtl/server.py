@@ -74,6 +74,7 @@ class FanOutServer:
         self._lock = threading.Lock()
         self._clients: dict[int, Client] = {}
         self.dropped = 0  # clients dropped for not reading or for bad input
+        self.failed = False  # the loop stopped on an error of its own
 
     @property
     def address(self) -> tuple[str, int]:
@@ -89,7 +90,8 @@ class FanOutServer:
         """Queue ``chunks`` for every client (thread-safe, never blocks)."""
         with self._lock:
             self._inbox.extend(chunks)
-        with contextlib.suppress(BlockingIOError):  # a full wake pipe already wakes the loop
+        # A full wake pipe already wakes the loop; a closed one means the server has stopped.
+        with contextlib.suppress(OSError):
             self._wake_w.send(b"x")
 
     def serve(self, stop: threading.Event) -> None:
@@ -97,11 +99,28 @@ class FanOutServer:
         try:
             while not stop.is_set():
                 for key, events in self._sel.select(TICK_S):
-                    self._on_event(key, events)
+                    self._guarded(key, events)
                 self._fan_out()
                 self._flush_all()
+        except Exception:
+            # Not one client's fault: the server cannot go on, and a bridge that serves nobody
+            # must not look alive. The caller sees ``failed`` and exits non-zero (systemd restarts).
+            log.exception("igtl: the server loop failed")
+            self.failed = True
+            stop.set()
         finally:
             self.close()
+
+    def _guarded(self, key: selectors.SelectorKey, events: int) -> None:
+        """One event; an error while serving one client drops that client, not the server."""
+        try:
+            self._on_event(key, events)
+        except Exception as exc:
+            client = self._clients.get(key.fd) if key.data == "client" else None
+            if client is None:
+                raise
+            log.exception("igtl: serving client %s failed", client.peer)
+            self._drop(client, f"internal error: {exc}")
 
     def close(self) -> None:
         """Close every client and the listening socket (idempotent)."""

@@ -41,9 +41,18 @@ int main(int argc, char* argv[]) {
     clock->GetTime();
     if (clock->GetTimeStamp() > deadline) break;
     header->InitPack();
-    int r = socket->Receive(header->GetPackPointer(), header->GetPackSize());
-    if (r == 0) break;  // closed by the server
-    if (r != header->GetPackSize()) continue;  // timed out
+    char* head = static_cast<char*>(header->GetPackPointer());
+    const int size = header->GetPackSize();
+    int got = socket->Receive(head, size);
+    if (got == 0) break;  // closed by the server
+    if (got < 0) continue;  // timed out with nothing read
+    // A header split across the timeout: read the rest, or the stream loses its framing.
+    while (got < size) {
+      int r = socket->Receive(head + got, size - got);
+      if (r == 0) break;
+      if (r > 0) got += r;
+    }
+    if (got < size) break;
     header->Unpack();
     const std::string type = header->GetDeviceType();
     if (type == "TRANSFORM") {
