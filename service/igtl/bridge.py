@@ -69,8 +69,8 @@ LOG_EVERY_S = 5.0
 
 
 @dataclass
-class CameraView:
-    """What the bridge knows about one camera; guarded by ``Bridge._lock``."""
+class CameraFeed:
+    """What the bridge knows about one camera it follows; guarded by ``Bridge._lock``."""
 
     names: Names
     frame: list[bytes] = field(default_factory=list)  # the latest TRANSFORMs and POINT
@@ -100,7 +100,7 @@ class Bridge:
         self.cfg = cfg
         self._several = cfg.camera_id == "*"
         self._lock = threading.Lock()
-        self._cams: dict[str, CameraView] = {}
+        self._cams: dict[str, CameraFeed] = {}
         self._stop = threading.Event()
         self._logged: dict[str, float] = {}
         self._log_lock = threading.Lock()  # its own: _once is called with or without _lock
@@ -186,16 +186,20 @@ class Bridge:
         parts = key_expr.split("/")
         return parts[1] if len(parts) >= 3 else ""
 
-    def _view(self, cid: str) -> CameraView | None:
+    def _view(self, cid: str) -> CameraFeed | None:
         """The camera's view, made on first sight; None (with one log line) for a camera whose
         device names would not fit OpenIGTLink's 20 bytes."""
+        with self._lock:
+            known = self._cams.get(cid)
+        if known is not None:  # every frame after the first: no names to build and check
+            return known
         names = Names(cid, self._several)
         long = names.too_long()
         if long is not None:
             self._once(cid, f"igtl: camera {cid!r} skipped: device name {long!r} > 20 bytes")
             return None
         with self._lock:
-            return self._cams.setdefault(cid, CameraView(names))
+            return self._cams.setdefault(cid, CameraFeed(names))
 
     def _on_poses(self, sample: zenoh.Sample) -> None:
         cid = self._camera_of(str(sample.key_expr))
@@ -238,7 +242,7 @@ class Bridge:
         self._publish_status()
 
     # --- status ----------------------------------------------------------------------------------
-    def _status(self, view: CameraView, now: float) -> Status:
+    def _status(self, view: CameraFeed, now: float) -> Status:
         cid = view.names.camera_id
         if self._zenoh_error is not None:
             return Status(NOT_READY, "no_zenoh", self._zenoh_error)
@@ -261,7 +265,7 @@ class Bridge:
             )
         return status
 
-    def _fresh(self, view: CameraView, now: float) -> bool:
+    def _fresh(self, view: CameraFeed, now: float) -> bool:
         """Whether the camera's latest frame may still be given out: its STATUS would be OK."""
         return bool(view.frame) and self._status(view, now).code == OK
 
