@@ -20,6 +20,7 @@ state, the counters, the faults and the heartbeats; the mode is read and written
 from __future__ import annotations
 
 import contextlib
+import faulthandler
 import json
 import logging
 import queue
@@ -65,6 +66,9 @@ from ringlocd.tracking import RingTracker
 log = logging.getLogger(__name__)
 
 JOIN_S = 1.5  # at SIGTERM, how long the loops get to finish before the rest shuts down
+# At SIGTERM, how long the whole stop may take before faulthandler writes every thread's stack
+# and ends the process (exit 1): under the unit's TimeoutStopSec=5, whose SIGKILL says nothing.
+STOP_DEADLINE_S = 4.0
 JSON = zenoh.Encoding.APPLICATION_JSON
 LEAVES = ("health", "latency", "mode")  # the queryables
 T = TypeVar("T")
@@ -210,7 +214,12 @@ class Daemon:
             self._first_open.wait(timeout=60.0)
             if not self._stop.is_set():
                 self._notify.ready(self._health.status_line())
-            self._stop.wait()
+            # With a timeout: Python runs a signal handler only in the main thread, and a signal
+            # the kernel hands to another thread does not wake a wait without one.
+            while not self._stop.wait(0.5):
+                pass
+            if install_signals:  # we own the process: a hung teardown must still end it
+                faulthandler.dump_traceback_later(STOP_DEADLINE_S, exit=True)
             # The token goes first: subscribers (the OpenIGTLink bridge) learn at once that no
             # more poses come, not after the loops have joined.
             with self._outlet_lock:
@@ -222,6 +231,8 @@ class Daemon:
             self._join(threads, deadline=time.monotonic() + JOIN_S)
         log.info("stopped")
         self._notify.close()
+        if install_signals:
+            faulthandler.cancel_dump_traceback_later()
         return 0
 
     @staticmethod

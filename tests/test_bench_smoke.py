@@ -57,7 +57,8 @@ def test_soak_counts_the_faults_it_injected_and_the_poses_it_checked() -> None:
     from ringlocd.bench import soak
 
     report = soak.run(12, progress=False, timeout_s=300)
-    assert report["frames"] == 12 and not report["crashed"] and report["exit_code"] == 0
+    assert report["frames"] == 12 and not report["crashed"], report["log_tail"]
+    assert report["exit_code"] == 0, (report["exit_code"], report["stop_s"], report["log_tail"])
     assert report["bad_poses"] == 0 and report["poses"] >= 12  # every pose checked against truth
     assert report["worst_pose_error_mm"] < soak.BAD_POSE_MM
     assert report["faults"].get("bad frame", 0) >= 1  # corrupt_every=9 struck at least once

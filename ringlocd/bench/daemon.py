@@ -35,7 +35,8 @@ from ringlocd.recording import TakeWriter
 TAKE_URL = "sim://?seed=41&rings=2&distractors=1&tilt_deg=15&clock=virtual"
 TAKE_FRAMES = 12
 WARMUP_FRAMES = 200  # RSS before this counts as start-up, not growth
-STOP_WAIT_S = 30.0  # after SIGTERM, before the bench kills the daemon (its exit code is then -9)
+STOP_WAIT_S = 30.0  # after SIGTERM, before the bench aborts the daemon (its exit code is then -6)
+DUMP_WAIT_S = 5.0  # after SIGABRT (faulthandler writes every thread's stack to the log), before -9
 
 
 def rss_mb(pid: int) -> float:
@@ -141,15 +142,21 @@ def _start(source: str, detector: str, log: Any) -> tuple[subprocess.Popen[str],
 
 
 def _stop(proc: subprocess.Popen[str]) -> float:
-    """SIGTERM, then the seconds until it exited (killed after STOP_WAIT_S)."""
+    """SIGTERM, then the seconds until it exited. A daemon still up after STOP_WAIT_S gets
+    SIGABRT, so that its faulthandler writes where every thread hung into the log, and is killed
+    DUMP_WAIT_S later if even that did not end it."""
     t0 = time.monotonic()
     proc.send_signal(signal.SIGTERM)
     try:
         # Generous: the stop time is reported (stop_s); a kill would hide what went slow.
         proc.wait(timeout=STOP_WAIT_S)
     except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
+        proc.send_signal(signal.SIGABRT)
+        try:
+            proc.wait(timeout=DUMP_WAIT_S)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
     return time.monotonic() - t0
 
 

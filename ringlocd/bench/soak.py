@@ -66,6 +66,9 @@ def run(
         "worst_pose_error_mm": worst[0],
         "crashed": r.crashed,
         "exit_code": r.exit_code,
+        "stop_s": r.stop_s,
+        # Where it hung or what it said last, when it did not stop cleanly.
+        "log_tail": r.log[-6000:] if r.exit_code != 0 else "",
         "tracebacks": r.log.count("Traceback"),
         "faults": r.health.get("faults", {}),
         "health_frames": r.health.get("frames", {}),

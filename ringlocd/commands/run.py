@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import logging
 from pathlib import Path
 from typing import Any
@@ -54,6 +55,9 @@ def main(args: argparse.Namespace) -> int:
     from ringlocd.service.config import load_config
     from ringlocd.service.daemon import Daemon
 
+    # Every thread's stack to stderr (the journal) on SIGABRT, which is what systemd sends when
+    # the watchdog runs out, and on a crash in native code: a hang then says where it hung.
+    faulthandler.enable(all_threads=True)
     logging.getLogger().setLevel(logging.DEBUG if args.verbose else logging.INFO)
     cfg = load_config(
         args.config,

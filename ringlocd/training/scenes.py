@@ -28,6 +28,7 @@ from ringlocd.pipeline.detect import DETECT_SCALE, detection_image
 from ringlocd.pipeline.enhance import enhance
 
 STREAMS = {"train": 1, "heldout": 2, "validation": 3}
+NOMINAL_SHARE = 0.25  # scenes rendered with the nominal imaging; the rest draw a variation point
 RIM_POINTS = 48  # points per rim circle of the outline (top and bottom rims both go in)
 BORDER_PX = 1.0  # a ring whose box comes closer to the image edge than this is "cut", not a target
 
@@ -36,7 +37,11 @@ RECIPE = (
     "Uniform draws: distance 250-700 mm, tilt 0-60 deg, lux 130-750, black surround 60 %, "
     "1-4 rings (1 scene in 10 holds look-alikes only), 0-3 look-alikes (stickers, ECG "
     "electrodes), every quality mode (oneshot carries the projector's speckle), and a camera "
-    "shift of up to 70/50/10 mm (x/y/z) that stands for breathing and moves rings about the image."
+    "shift of up to 70/50/10 mm (x/y/z) that stands for breathing and moves rings about the image. "
+    "Imaging: 1 scene in 4 nominal, the others one random point of the simulator's variation "
+    "layer (drivers/sim/variation.py draw(): PSF 0.5-2.5 px Gaussian or disc, focus 300-700 mm, "
+    "hot spot, vignetting, exposure x0.25-x2, gamma 0.7-1.4, noise x0.5-x3, glaze, fillet, "
+    "surround width and reflectance, skin texture)."
 )
 
 
@@ -53,6 +58,8 @@ class SceneSpec:
     surround: bool
     mode: str
     shift_mm: tuple[float, float, float]  # camera moved off the scene axis (position variety)
+    # sim:// variation-layer parameters (name, value); empty for the nominal renderer
+    imaging: tuple[tuple[str, object], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -90,8 +97,13 @@ def outline_boxes(outlines: np.ndarray) -> np.ndarray:
 
 def draw_spec(stream: str, seed: int, index: int) -> SceneSpec:
     """The ``index``-th scene of ``stream`` for ``seed``, drawn as RECIPE says."""
+    from ringlocd.drivers.sim.variation import draw  # the simulator loads Open3D: lazily
+
     rng = np.random.default_rng([STREAMS[stream], seed, index])
     rings = 0 if rng.random() < 0.1 else int(rng.integers(1, 5))
+    # Its own generator, so the geometry draws above stay what they were for a given index.
+    irng = np.random.default_rng([STREAMS[stream], seed, index, 1])
+    imaging = () if irng.random() < NOMINAL_SHARE else tuple(sorted(draw(irng).items()))
     return SceneSpec(
         seed=int(rng.integers(0, 2**31 - 1)),
         rings=rings,
@@ -106,6 +118,7 @@ def draw_spec(stream: str, seed: int, index: int) -> SceneSpec:
             float(rng.uniform(-50.0, 50.0)),
             float(rng.uniform(-10.0, 10.0)),
         ),
+        imaging=imaging,
     )
 
 
@@ -177,6 +190,7 @@ def render(spec: SceneSpec) -> Sample:
     from ringlocd.drivers.sim.params import SimParams
     from ringlocd.drivers.sim.render import INTRINSICS, Renderer
     from ringlocd.drivers.sim.scene import build_scene
+    from ringlocd.drivers.sim.variation import imaging_of
 
     params = SimParams(
         seed=spec.seed,
@@ -186,9 +200,12 @@ def render(spec: SceneSpec) -> Sample:
         tilt_deg=spec.tilt_deg,
         lux=spec.lux,
         surround=spec.surround,
+        **dict(spec.imaging),  # type: ignore[arg-type]
     )
     scene = build_scene(params)
-    renderer = Renderer(scene)
+    renderer = Renderer(
+        scene, INTRINSICS, imaging_of(params), distance_mm=spec.distance_mm, seed=spec.seed
+    )
     origin = np.array(spec.shift_mm)
     rng = np.random.default_rng([spec.seed, 3])
     gray = renderer.gray(renderer.hits(origin), origin, MODES[spec.mode], spec.lux, rng)
