@@ -201,15 +201,18 @@ def skin_texture(points: np.ndarray, strength: float, seed: int) -> np.ndarray:
     f[spot & (np.linalg.norm(p - centre, axis=1) < radius)] *= 0.55
     # Hairs (0.15 mm dark lines), folds (1 mm shaded lines) and a tape edge (brighter half-plane).
     centre0 = np.median(p[np.isfinite(p).all(axis=1)], axis=0) if len(p) else np.zeros(3)
+    sq = np.einsum("ij,ij->i", p, p)
     for count, width, factor in ((int(40 * strength), 0.15, 0.5), (int(4 * strength), 1.0, 0.75)):
         for _ in range(count):
             a = centre0 + rng.uniform(-150, 150, size=3) * [1, 1, 0.2]
             d = rng.normal(size=3)
             d /= np.linalg.norm(d)
-            rel = p - a
-            dist = np.linalg.norm(rel - np.outer(rel @ d, d), axis=1)
-            along = np.abs(rel @ d)
-            f[(dist < width / 2) & (along < rng.uniform(10, 60))] *= factor
+            # |p - a|^2 and (p - a).d from one product with [a d]: the distance to the hair's
+            # line without an N x 3 temporary per hair (this loop dominated a textured render).
+            pa, pd = (p @ np.stack([a, d], axis=1)).T
+            along = pd - a @ d
+            dist_sq = sq - 2.0 * pa + a @ a - along * along
+            f[(dist_sq < (width / 2) ** 2) & (np.abs(along) < rng.uniform(10, 60))] *= factor
     if strength >= 0.5:
         n = rng.normal(size=3)
         n /= np.linalg.norm(n)

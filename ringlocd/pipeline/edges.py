@@ -79,13 +79,15 @@ def profile_width(grad: np.ndarray, peak: np.ndarray, step: float) -> np.ndarray
     rows = np.arange(len(peak))
     n = grad.shape[1]
     above = grad > (WIDTH_CUT * grad[rows, peak])[:, None]
-    offs = np.arange(n)
-    w = np.zeros_like(grad)
-    for idx in (peak[:, None] + offs[None, :], peak[:, None] - offs[None, :]):
-        inside = (idx >= 0) & (idx < n)
-        safe = np.clip(idx, 0, n - 1)
-        run = np.cumprod(inside & above[rows[:, None], safe], axis=1).astype(bool)
-        w[rows[:, None], safe] = np.where(run, grad[rows[:, None], safe], w[rows[:, None], safe])
+    idx = np.arange(n)[None, :]
+    # The stretch runs from just after the last sample below the cut left of the peak to just
+    # before the first one right of it (none: the profile's end).
+    right_below = ~above & (idx > peak[:, None])
+    right = np.where(right_below.any(axis=1), np.argmax(right_below, axis=1), n)
+    left_below = ~above & (idx < peak[:, None])
+    left = np.where(left_below.any(axis=1), n - 1 - np.argmax(left_below[:, ::-1], axis=1), -1)
+    run = (idx > left[:, None]) & (idx < right[:, None]) & above[rows, peak][:, None]
+    w = np.where(run, grad, 0.0)
     x = np.arange(n) * step
     mass = np.maximum(w.sum(axis=1), 1e-12)
     mean = (w * x).sum(axis=1) / mass
@@ -94,45 +96,73 @@ def profile_width(grad: np.ndarray, peak: np.ndarray, step: float) -> np.ndarray
 
 
 def _i0e(x: np.ndarray) -> np.ndarray:
-    """exp(-x) I0(x) for x >= 0: numpy's i0 below 50, the asymptotic series above."""
-    small = np.minimum(x, 50.0)
-    big = np.maximum(x, 50.0)
-    series = (1 + 1 / (8 * big) + 9 / (128 * big**2)) / np.sqrt(2 * np.pi * big)
-    return np.where(x < 50.0, np.i0(small) * np.exp(-small), series)
+    """exp(-x) I0(x) for x >= 0: numpy's i0 below 50, the asymptotic series above (numpy's i0 is
+    slow, and most of a large disc's arguments are above)."""
+    out = np.empty_like(x)
+    small = x < 50.0
+    out[small] = np.i0(x[small]) * np.exp(-x[small])
+    big = x[~small]
+    out[~small] = (1 + 1 / (8 * big) + 9 / (128 * big**2)) / np.sqrt(2 * np.pi * big)
+    return out
 
 
-def _disc_profile(radius_px: float, sigma_px: float) -> tuple[np.ndarray, np.ndarray]:
-    """Radial gradient of a uniform disc blurred by a Gaussian, around its rim: (rho, dI/drho).
+def _disc_profile(radius: float, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """Radial gradient of a uniform disc of ``radius`` blurred by a unit Gaussian, around its rim:
+    (rho, dI/drho), sampled every ``step``.
 
-    I(rho) = integral over r in [0, R] of r / s^2 exp(-(r - rho)^2 / 2 s^2) i0e(r rho / s^2) dr,
-    the exact radial profile of a blurred disc (i0e keeps the Bessel term finite).
+    I(rho) = integral over r in [0, R] of r exp(-(r - rho)^2 / 2) i0e(r rho) dr, the exact radial
+    profile of a blurred disc (i0e keeps the Bessel term finite).
     """
-    s2 = sigma_px * sigma_px
-    rho = np.arange(max(radius_px - 4 * sigma_px, 0.1), radius_px + 4 * sigma_px, STEP_PX / 2)
+    rho = np.arange(max(radius - 4.0, 0.05), radius + 4.0, step)
     # Only r within 5 sigma of some rho adds to the gradient there; the rest of the disc adds a
-    # constant. Steps of sigma / 12 keep the peak exact to ~0.01 px.
-    r = np.linspace(max(radius_px - 9 * sigma_px, 0.0), radius_px, 108)
+    # constant. Steps of sigma / 12 keep the peak exact to ~0.01 sigma.
+    r = np.linspace(max(radius - 9.0, 0.0), radius, 108)
     dr = r[1] - r[0]
-    kern = (r[None, :] / s2) * np.exp(-((r[None, :] - rho[:, None]) ** 2) / (2 * s2))
+    kern = r[None, :] * np.exp(-((r[None, :] - rho[:, None]) ** 2) / 2.0)
     # Trapezoid weights: the disc's sharp edge is an end point of the integral.
     weights = np.full(len(r), dr)
     weights[[0, -1]] = dr / 2
-    inten = (kern * _i0e(r[None, :] * rho[:, None] / s2)) @ weights
+    inten = (kern * _i0e(r[None, :] * rho[:, None])) @ weights
     return rho, -np.gradient(inten, rho)
 
 
-@lru_cache(maxsize=4096)
+# The model is scale-free: a disc of radius R blurred by sigma is the unit-sigma disc of radius
+# R / sigma, magnified sigma times. So it is tabulated once per process over x = R / sigma, on a
+# log grid (the hole at 700 mm under a 4 px blur is x ~ 1.3; the rim at 250 mm under 0.3 px,
+# x ~ 120), instead of computed for every ring (it was half of the fit stage's time).
+_TABLE_X = (1.0, 400.0)
+_TABLE_POINTS = 160
+_TABLE_STEP = 1.0 / 16.0  # of sigma: finer than edge_points samples any blur it can measure
+
+
+@lru_cache(maxsize=1)
+def _disc_table() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """log(R / sigma), the gradient peak's offset from R, and the blur sigma that the profile's
+    width shows, both in units of sigma, over the grid above."""
+    x = np.geomspace(*_TABLE_X, _TABLE_POINTS)
+    offsets, widths = np.empty_like(x), np.empty_like(x)
+    for i, radius in enumerate(x):
+        rho, g = _disc_profile(float(radius), _TABLE_STEP)
+        k = int(np.clip(np.argmax(g), 1, len(g) - 2))
+        g0, g1, g2 = g[k - 1], g[k], g[k + 1]
+        denom = g0 - 2 * g1 + g2
+        peak = rho[k] + (0.5 * (g0 - g2) / denom * _TABLE_STEP if denom < 0 else 0.0)
+        offsets[i] = peak - radius
+        widths[i] = profile_width(g[None, :], np.array([k]), _TABLE_STEP)[0]
+    return np.log(x), offsets, widths
+
+
 def _disc_edge(radius_px: float, sigma_px: float) -> tuple[float, float]:
-    """Where the gradient peak of a blurred disc sits (offset from its radius, px, negative:
-    inward) and the blur sigma its curvature shows, as ``edge_points`` measures them."""
-    rho, g = _disc_profile(radius_px, sigma_px)
-    k = int(np.clip(np.argmax(g), 1, len(g) - 2))
-    g0, g1, g2 = g[k - 1], g[k], g[k + 1]
-    denom = g0 - 2 * g1 + g2
-    step = rho[1] - rho[0]
-    peak = rho[k] + (0.5 * (g0 - g2) / denom * step if denom < 0 else 0.0)
-    apparent = float(profile_width(g[None, :], np.array([k]), step)[0])
-    return float(peak - radius_px), apparent
+    """Where the gradient peak of a disc of ``radius_px`` blurred by ``sigma_px`` sits (offset
+    from its radius, px, negative: inward) and the blur sigma its curvature shows, as
+    ``edge_points`` measures them. Outside the table's range the nearest end holds (beyond
+    R / sigma = 400 the offset is under 0.002 sigma)."""
+    log_x, offsets, widths = _disc_table()
+    u = np.log(max(radius_px, 1e-6) / sigma_px)
+    return (
+        float(np.interp(u, log_x, offsets)) * sigma_px,
+        float(np.interp(u, log_x, widths)) * sigma_px,
+    )
 
 
 def unblur_radii(
@@ -148,9 +178,8 @@ def unblur_radii(
     rim, hole = radii_px
     sigma = max(sigma_seen_px, 0.3)
     for _ in range(3):
-        # Rounded to 0.01 px: the model is smooth on that scale, and the cache then hits.
-        off_rim, seen = _disc_edge(round(rim, 2), round(sigma, 2))
+        off_rim, seen = _disc_edge(rim, sigma)
         sigma = max(sigma * sigma_seen_px / max(seen, 1e-6), 0.3)
         rim = radii_px[0] - off_rim
-        hole = radii_px[1] - _disc_edge(round(hole, 2), round(sigma, 2))[0]
+        hole = radii_px[1] - _disc_edge(hole, sigma)[0]
     return (rim, hole), sigma
