@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from ringlocd.frames import Intrinsics
+from ringlocd.pipeline import mask
 from ringlocd.pipeline.cloud import pixel_rays
 from ringlocd.pipeline.detect import Detection, nms
 from ringlocd.pipeline.enhance import enhance
@@ -96,3 +97,27 @@ def test_nms_keeps_the_ring_inside_a_halo() -> None:
     other = Detection((300, 100, 50, 50), 0.7, "original")
     kept = nms([halo, ring, other, Detection((102, 101, 50, 49), 0.75, "enhanced")])
     assert [d.box for d in kept] == [(100, 100, 50, 50), (300, 100, 50, 50)]
+
+
+def test_the_blob_is_the_ring_not_the_bright_skin_beside_it() -> None:
+    """A lit patch of skin nearly as bright as the ceramic touches the ring: at the middle level
+    ring and patch are one blob twice the box; the mask takes the level that parts them."""
+    img = np.full((200, 200), 70, np.uint8)
+    img[60:140, 100:200] = 190  # the patch (a tape edge under the flood), touching the ring
+    yy, xx = np.mgrid[0:200, 0:200]
+    rr = np.hypot(xx - 100.0, yy - 100.0)
+    img[(rr <= 24) & (rr >= 10)] = 235  # the ring: outer radius 24 px, hole 10 px
+    img = cv2.GaussianBlur(img, (0, 0), 1.0)
+    det = Detection((76, 76, 49, 49), 0.9, "original")
+    roi = mask.grow_box(det.box, img.shape)
+    x, y, w, h = roi
+    patch = cv2.GaussianBlur(cv2.equalizeHist(img[y : y + h, x : x + w]), (5, 5), 0)
+    centre = float(patch[h // 2, w // 2])
+    white = float(np.percentile(patch[24:73, 24:73], 90))
+    merged = mask._blob_at(patch, roi, det, centre + 0.5 * (white - centre))
+    assert merged is not None and not mask.plausible(merged, det.box)  # the trap is real
+    blob = mask.analyse_blob(img, det)
+    assert blob is not None and blob.hole is not None and mask.plausible(blob, det.box)
+    assert abs(max(blob.outer.a, blob.outer.b) - 24.0) < 2.0
+    # Only a seed: the edge stage searches +-6 px around it for the sub-pixel rim.
+    assert abs(blob.outer.cx - 100.0) < 3.0 and abs(blob.outer.cy - 100.0) < 3.0

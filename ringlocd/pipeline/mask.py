@@ -79,13 +79,36 @@ def touches_border(box: Box, shape: tuple[int, int], margin: int = 2) -> bool:
 
 
 # Binarisation levels, as fractions of the way from what the ROI's centre shows to the ring's
-# white, tried in turn until one gives a contour with a hole. Blur, a hot spot, a dim exposure or
-# a steep tilt move the best level; no single one holds for every image.
-LEVELS = (0.5, 0.35, 0.65, 0.25, 0.75)
+# white, tried in turn until one gives a plausible contour with a hole. Blur, a hot spot, a dim
+# exposure or a steep tilt move the best level; no single one holds for every image. The high
+# ones part a ring from skin almost as bright (a lit tape edge, a hot spot on textured skin).
+LEVELS = (0.5, 0.35, 0.65, 0.25, 0.75, 0.85)
+# The detector's box is the ring's outer outline (its training labels are the projected rims), so
+# the blob's major semi-axis is about half the box's longer side (0.85-1.0 of it measured on our
+# takes). Outside this band the blob took in skin as bright as the ring, or lost part of the
+# ring; the hole's outline is 10/24 of the ring's, less where a tilted wall hides part of it.
+OUTER_TO_BOX = (0.7, 1.25)
+HOLE_TO_OUTER_MAX = 0.7
+
+
+def plausible(blob: Blob, box: Box) -> bool:
+    """The blob's outline fits the detector's box, and its hole fits inside the ring."""
+    if blob.hole is None:
+        return False
+    outer = max(blob.outer.a, blob.outer.b)
+    half_box = max(box[2], box[3]) / 2.0
+    hole = max(blob.hole.a, blob.hole.b)
+    return bool(
+        OUTER_TO_BOX[0] * half_box <= outer <= OUTER_TO_BOX[1] * half_box
+        and hole <= HOLE_TO_OUTER_MAX * outer
+    )
 
 
 def analyse_blob(gray: np.ndarray, det: Detection, speckle: bool = False) -> Blob | None:
     """Equalise, blur and binarise the ROI; return the blob nearest its centre, or None.
+
+    The first level whose blob is ``plausible`` wins; failing that, the first with a hole (the
+    later stages then say what is wrong with it), or the first blob at all.
 
     ``speckle``: the gray image carries the projector's dots (oneshot), which a median filter
     removes first, as the edge stage does.
@@ -109,13 +132,16 @@ def analyse_blob(gray: np.ndarray, det: Detection, speckle: bool = False) -> Blo
     white = float(np.percentile(inner, 90))
     if white - centre_level < 20:
         return None
+    with_hole: Blob | None = None
     first: Blob | None = None
     for frac in LEVELS:
         blob = _blob_at(patch, roi, det, centre_level + frac * (white - centre_level))
-        if blob is not None and blob.hole is not None:
+        if blob is not None and plausible(blob, det.box):
             return blob
+        if blob is not None and blob.hole is not None:
+            with_hole = with_hole or blob
         first = first or blob
-    return first
+    return with_hole or first
 
 
 def _blob_at(patch: np.ndarray, roi: Box, det: Detection, level: float) -> Blob | None:
