@@ -67,8 +67,9 @@ log = logging.getLogger(__name__)
 
 JOIN_S = 1.5  # at SIGTERM, how long the loops get to finish before the rest shuts down
 # At SIGTERM, how long the whole stop may take before faulthandler writes every thread's stack
-# and ends the process (exit 1): under the unit's TimeoutStopSec=5, whose SIGKILL says nothing.
-STOP_DEADLINE_S = 4.0
+# and ends the process (exit 1): just under the unit's TimeoutStopSec=5, whose SIGKILL says
+# nothing. A normal stop takes 0.5-1.4 s, also beside other work on two cores.
+STOP_DEADLINE_S = 4.5
 JSON = zenoh.Encoding.APPLICATION_JSON
 LEAVES = ("health", "latency", "mode")  # the queryables
 T = TypeVar("T")
@@ -210,8 +211,12 @@ class Daemon:
             for t in threads:
                 t.daemon = True  # a thread stuck in a driver must not keep the process alive
                 t.start()
-            # READY once Zenoh is up and the camera has opened or been declared offline.
-            self._first_open.wait(timeout=60.0)
+            # READY once Zenoh is up and the camera has opened or been declared offline. In
+            # steps, as below: a SIGTERM during start-up must not wait out the 60 s.
+            ready_by = time.monotonic() + 60.0
+            while not self._first_open.wait(0.5) and not self._stop.is_set():
+                if time.monotonic() > ready_by:
+                    break
             if not self._stop.is_set():
                 self._notify.ready(self._health.status_line())
             # With a timeout: Python runs a signal handler only in the main thread, and a signal
