@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ringlocd.drivers.sim.variation import draw
 from ringlocd.errors import BadRecording
 from ringlocd.frames import Intrinsics, Truth
 from ringlocd.geometry import RING
@@ -97,8 +98,6 @@ def outline_boxes(outlines: np.ndarray) -> np.ndarray:
 
 def draw_spec(stream: str, seed: int, index: int) -> SceneSpec:
     """The ``index``-th scene of ``stream`` for ``seed``, drawn as RECIPE says."""
-    from ringlocd.drivers.sim.variation import draw  # the simulator loads Open3D: lazily
-
     rng = np.random.default_rng([STREAMS[stream], seed, index])
     rings = 0 if rng.random() < 0.1 else int(rng.integers(1, 5))
     # Its own generator, so the geometry draws above stay what they were for a given index.
