@@ -16,6 +16,10 @@ class RingGeometry:
     outer_diameter_mm: float = 24.0
     hole_diameter_mm: float = 10.0
     height_mm: float = 3.0
+    # The radius of the rounded top edges. The marker's ceramic is specified at 0.3-0.5 mm
+    # (issue 11). Sharp edges stay in the range: another maker's ring or another renderer may have
+    # them, and the pose's covariance must state a range that holds the truth.
+    fillet_mm: tuple[float, float] = (0.0, 0.5)
 
     @property
     def outer_radius_mm(self) -> float:

@@ -18,7 +18,7 @@ from ringlocd.drivers import camera_for_url
 from ringlocd.drivers.sim.variation import AXES, ImagingParams, draw, psf_kernel
 from ringlocd.errors import BadFrame, ConfigError
 from ringlocd.frames import DepthFrame, GrayFrame
-from ringlocd.pipeline import edges, locate_pair
+from ringlocd.pipeline import edges, fillet, locate_pair
 from ringlocd.pipeline.fit import correlation_inflation
 from ringlocd.pipeline.mask import Ellipse
 from ringlocd.pipeline.uncertainty import r95
@@ -147,6 +147,83 @@ def test_every_pose_states_a_covariance_and_errors_mostly_fall_inside() -> None:
                 inside += err <= m.r95_mm
                 total += 1
     assert inside >= total - 1  # 95 % radii: at most one of eight outside
+
+
+def _shaded_fillet(k: float, d: float, x: np.ndarray) -> np.ndarray:
+    """Brightness across a rounded edge of unit radius, found by tracing the arc (not by the
+    closed form under test): the arc at angle a lands at x_p(a) with Lambertian brightness b(a);
+    the top face is 1 and what lies beyond the silhouette is ``d``."""
+    end = np.arctan2(1.0, -k) if k < 0 else np.pi / 2
+    a = np.linspace(0.0, end, 4001)
+    xp = -1 + np.sin(a) + k * (1 - np.cos(a))
+    b = np.cos(a) + k * np.sin(a)
+    return np.where(x < xp[0], 1.0, np.where(x > xp[-1], d, np.interp(x, xp, b)))
+
+
+@pytest.mark.parametrize("k", [-1.0, -0.5, 0.0, 0.3])
+@pytest.mark.parametrize("d", [0.05, 0.4])
+def test_the_fillet_model_puts_the_edge_where_a_blurred_shaded_arc_has_its_gradient(
+    k: float, d: float
+) -> None:
+    x = np.linspace(-8.0, 8.0, 16001)
+    dx = x[1] - x[0]
+    seen = _shaded_fillet(k, d, x)
+    model = -float(fillet.edge_shift(np.array([k]), d)[0])
+    # The closed form is the step of equal area ...
+    assert model == pytest.approx(-8.0 + float(np.sum((seen - d) / (1 - d))) * dx, abs=2e-3)
+    # ... and where the edge search finds the gradient once a blur of 1-2 fillet radii (a 0.4 mm
+    # fillet at 400 mm is 0.8 px; the search's own pre-blur is 1 px) has spread it.
+    for sigma in (1.0, 2.0):
+        blurred = cv2.GaussianBlur(
+            seen[None, :], (0, 0), sigma / dx, borderType=cv2.BORDER_REPLICATE
+        )[0]
+        grad = -np.gradient(blurred, dx)
+        assert x[np.argmax(grad)] == pytest.approx(model, abs=0.03), sigma
+    # Seen straight down the edge moves in by 1 - pi/4 of the radius, against a black surround.
+    assert fillet.edge_shift(np.array([0.0]), 0.0)[0] == pytest.approx(1 - np.pi / 4)
+
+
+def test_rounded_edges_at_either_end_of_their_range_stay_inside_r95(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """At 40 degrees a 0.5 mm fillet pulls the uncorrected centre toward the camera by about
+    0.2 mm; corrected for the middle of the range, what is left lies inside each pose's r95,
+    for sharp edges as for the roundest."""
+
+    def errors(fillet_mm: float) -> list[tuple[float, float, float]]:
+        url = (
+            f"sim://?seed=8&rings=2&distractors=0&tilt_deg=40&distance_mm=420&fillet_mm={fillet_mm}"
+        )
+        gray, depth, intr = _pair(url + "&clock=virtual")
+        res = locate_pair(gray, depth, intr)
+        assert depth.truth is not None and len(res.markers) == 2, [r.reason for r in res.rejected]
+        out = []
+        for m in res.markers:
+            t = min(
+                depth.truth.markers,
+                key=lambda t: np.linalg.norm(np.subtract(m.entry_point_mm, t.entry_point_mm)),
+            )
+            n = np.array(t.normal)
+            top = np.array(t.entry_point_mm) + 3.0 * n
+            toward = -top / np.linalg.norm(top)
+            toward -= (toward @ n) * n
+            err = np.subtract(m.entry_point_mm, t.entry_point_mm)
+            assert m.r95_mm is not None
+            out.append(
+                (float(np.linalg.norm(err)), float(err @ toward / np.linalg.norm(toward)), m.r95_mm)
+            )
+        return out
+
+    for fillet_mm in (0.0, 0.5):
+        for err, _, radius in errors(fillet_mm):
+            assert err <= radius, fillet_mm
+    corrected = [toward for _, toward, _ in errors(0.5)]
+    monkeypatch.setattr(fillet, "correction_mm", lambda: (0.0, 0.0))
+    uncorrected = [toward for _, toward, _ in errors(0.5)]
+    assert min(uncorrected) > 0.1  # toward the camera, as the model says
+    # The correction for a 0.25 mm fillet takes about half of it back, ring by ring.
+    for before, after in zip(uncorrected, corrected, strict=True):
+        assert 0.04 < before - after < 0.2
 
 
 # --- one entry point per frame pair --------------------------------------------------------------

@@ -2,7 +2,8 @@
 
 Our renderer's nominal image is one point in the space of plausible images; a real OAK-D Pro, or
 another renderer, lands somewhere else in it. Each axis below is a ``sim://`` parameter (defaults:
-the nominal image, so old URLs and takes keep their meaning) and is drawn at random by
+the nominal image; since issue 11 the nominal ring has the specified 0.4 mm rounded edges, so an
+old URL renders that ring, while a recorded take keeps its images) and is drawn at random by
 :func:`draw` for benches and training. :data:`AXES` lists, per axis, the levels from nominal to the
 end of its range that ``ringlocd bench robustness`` sweeps.
 
@@ -51,7 +52,9 @@ class ImagingParams:
     noise: float = field(default=1.0, metadata={"range": (0.0, 5.0)})
     # Ring and skin.
     specular: float = field(default=0.0, metadata={"range": (0.0, 2.0)})
-    fillet_mm: float = field(default=0.0, metadata={"range": (0.0, 0.8)})
+    # The nominal ring is the specified one (0.3-0.5 mm rounded top edges, geometry.RING), not a
+    # sharp-edged ideal: a rounded edge moves the gray edges the pipeline measures (fillet.py).
+    fillet_mm: float = field(default=0.4, metadata={"range": (0.0, 0.8)})
     surround_mm: float = field(default=SURROUND_OUTER_RADIUS_MM, metadata={"range": (13.0, 30.0)})
     surround_albedo: float = field(default=0.04, metadata={"range": (0.01, 0.4)})
     texture: float = field(default=0.0, metadata={"range": (0.0, 1.0)})

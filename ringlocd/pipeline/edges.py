@@ -66,6 +66,22 @@ def edge_points(
     return edges[keep], g1[keep], sigma[keep]
 
 
+def side_levels(
+    patch: np.ndarray, origin: tuple[int, int], ellipse: Ellipse, inner_px: float, outer_px: float
+) -> tuple[float, float]:
+    """The median brightness ``inner_px`` inside ``ellipse`` and ``outer_px`` outside it: the
+    two sides of an edge, away from its blur."""
+    pts, normals = ellipse.points(SAMPLES)
+    sides = []
+    for off in (-inner_px, outer_px):
+        at = (pts + off * normals - np.array(origin)).astype(np.float32)
+        vals = cv2.remap(
+            patch, at[:, :1], at[:, 1:], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
+        )
+        sides.append(float(np.median(vals)))
+    return sides[0], sides[1]
+
+
 WIDTH_CUT = 0.2  # the gradient is measured down to this fraction of its peak
 # A Gaussian cut at WIDTH_CUT of its peak keeps |x| < 1.794 s, whose second moment is
 # s^2 (1 - 2 * 1.794 phi(1.794) / (2 Phi(1.794) - 1)) = 0.6916 s^2.

@@ -206,6 +206,25 @@ def fit_concentric(sets: list[np.ndarray], min_points: int = 12) -> Circles:
     )
 
 
+def radial_response(
+    sets: list[np.ndarray], circles: Circles, shifts: list[np.ndarray]
+) -> np.ndarray:
+    """How the fitted (centre x, centre y, radius per set) move if every point moves radially
+    (outward from the centre) by its ``shifts`` entry: the fit's linear response, to first
+    order around ``circles``."""
+    jac, rhs = [], []
+    for k, (pts, shift) in enumerate(zip(sets, shifts, strict=True)):
+        diff = pts - circles.centre
+        dist = np.maximum(np.linalg.norm(diff, axis=1), 1e-9)
+        block = np.zeros((len(pts), 2 + len(sets)))
+        block[:, 0:2] = -diff / dist[:, None]
+        block[:, 2 + k] = -1.0
+        jac.append(block)
+        rhs.append(-shift)  # the residuals grow by the shift; the step that cancels it
+    step, *_ = np.linalg.lstsq(np.vstack(jac), np.concatenate(rhs), rcond=None)
+    return np.asarray(step)
+
+
 def robust_mean(values: np.ndarray, iterations: int = 4, floor: float = 0.5) -> float:
     """Tukey-biweight location of ``values``: a mean that ignores gross outliers.
 

@@ -24,13 +24,13 @@ the ring during the depth step, and the covariance carries the rest of that moti
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
 from ringlocd.frames import Intrinsics
 from ringlocd.geometry import RING
-from ringlocd.pipeline import edges
+from ringlocd.pipeline import edges, fillet
 from ringlocd.pipeline.cloud import back_project, pixel_rays
 from ringlocd.pipeline.coregister import Shift, estimate_shift
 from ringlocd.pipeline.fit import (
@@ -39,6 +39,7 @@ from ringlocd.pipeline.fit import (
     fit_concentric,
     fit_plane,
     plane_basis,
+    radial_response,
     robust_mean,
 )
 from ringlocd.pipeline.gate import GateLimits, check_height, check_radii, check_registration
@@ -81,12 +82,15 @@ def _outside(e: Ellipse, u: np.ndarray, v: np.ndarray, margin_px: float) -> np.n
 
 @dataclass(frozen=True)
 class _Edges:
-    """Sub-pixel edge pixels of the rim and the hole (full-image coordinates, (N, 2)), and the
-    blur sigma (px) the rim's profiles show."""
+    """Sub-pixel edge pixels of the rim and the hole (full-image coordinates, (N, 2)), the blur
+    sigma (px) the rim's profiles show, and how bright what lies beyond each edge is relative to
+    the top face (the fillet model's background, fillet.py)."""
 
     rim: np.ndarray
     hole: np.ndarray
     blur_px: float
+    rim_dark: float
+    hole_dark: float
 
 
 def _find_edges(gray: np.ndarray, blob: Blob, speckle: bool) -> _Edges:
@@ -100,7 +104,17 @@ def _find_edges(gray: np.ndarray, blob: Blob, speckle: bool) -> _Edges:
     hole, _, _ = edges.edge_points(patch, origin, blob.hole, +1, half_h)
     if min(len(rim), len(hole)) < 12:
         raise _Reject(f"too few gray edge points (rim {len(rim)}, hole {len(hole)})")
-    return _Edges(rim, hole, float(np.nanmedian(blur)) if np.isfinite(blur).any() else 1.0)
+    # The backgrounds are sampled clear of the blur: beyond the rim by the search's half-length,
+    # and half-way into the hole.
+    top, beyond = edges.side_levels(patch, origin, blob.outer, half_o, half_o)
+    floor, _ = edges.side_levels(patch, origin, blob.hole, 0.5 * min(blob.hole.a, blob.hole.b), 0)
+    return _Edges(
+        rim,
+        hole,
+        float(np.nanmedian(blur)) if np.isfinite(blur).any() else 1.0,
+        beyond / max(top, 1e-6),
+        floor / max(top, 1e-6),
+    )
 
 
 def _hidden_wall(
@@ -142,13 +156,43 @@ def _circles_on(
     if min(len(rim), len(hole)) < limits.min_edge_points:
         raise _Reject(f"too few usable gray edge points (rim {len(rim)}, hole {len(hole)})")
     e1, e2 = plane_basis(plane.normal)
+    sets = [np.column_stack([(p - hint) @ e1, (p - hint) @ e2]) for p in (rim, hole)]
+    circles = _fillet_corrected(sets, hint, plane.normal, e1, e2, found)
+    return hint + circles.centre[0] * e1 + circles.centre[1] * e2, circles
+
+
+def _fillet_corrected(
+    sets: list[np.ndarray],
+    hint: np.ndarray,
+    normal: np.ndarray,
+    e1: np.ndarray,
+    e2: np.ndarray,
+    found: _Edges,
+) -> Circles:
+    """The concentric circles through the edge points (plane coordinates around ``hint``, rim
+    then hole) with the rounded edges' shift undone for the middle of the ring's fillet range;
+    the covariance carries the range's spread and the model's error (fillet.py)."""
+    toward = -hint / np.linalg.norm(hint)
+    cos_t = float(toward @ normal)
+    in_plane = toward - normal * cos_t
+    sin_t = float(np.linalg.norm(in_plane))
+    tau = np.array([in_plane @ e1, in_plane @ e2]) / max(sin_t, 1e-9)
+    tan_t = sin_t / max(cos_t, 1e-6)
+    shifts = [
+        fillet.point_shifts(pts, tau, tan_t, dark, rim)
+        for pts, dark, rim in ((sets[0], found.rim_dark, True), (sets[1], found.hole_dark, False))
+    ]
+    mid, sigma = fillet.correction_mm()
+    undone = [
+        pts - mid * g[:, None] * pts / np.maximum(np.linalg.norm(pts, axis=1, keepdims=True), 1e-9)
+        for pts, g in zip(sets, shifts, strict=True)
+    ]
     try:
-        circles = fit_concentric(
-            [np.column_stack([(p - hint) @ e1, (p - hint) @ e2]) for p in (rim, hole)]
-        )
+        circles = fit_concentric(undone)
     except ValueError as exc:
         raise _Reject(f"circle fit failed: {exc}") from None
-    return hint + circles.centre[0] * e1 + circles.centre[1] * e2, circles
+    response = radial_response(undone, circles, shifts)
+    return replace(circles, cov=circles.cov + sigma**2 * np.outer(response, response))
 
 
 def _radial(pts: np.ndarray, plane: Plane, centre: np.ndarray) -> np.ndarray:
@@ -251,7 +295,7 @@ def _refine(
     first = _first_plane(blob, pts, u, v, hint, limits)
     found = _find_edges(gray, blob, speckle)
     # Half-way through the bracket: where the ring was, on average, while depth was taken.
-    found = _Edges(found.rim + motion / 2, found.hole + motion / 2, found.blur_px)
+    found = replace(found, rim=found.rim + motion / 2, hole=found.hole + motion / 2)
     centre, _ = _circles_on(first, found, hint, intr, limits)
     u, v, pts, shift = _coregistered(u, v, z, pts, first, centre, intr)
     plane, floor, top_mask = _reselect(pts, first, centre, limits)

@@ -4,7 +4,9 @@ The entry point is built from three measured things, and its covariance adds the
 
 1. **The lateral centre**, from the gray edges fitted with concentric circles on the top plane
    (fit.py gives its 2x2 covariance from the edge residuals, inflated for their correlation along
-   the contour).
+   the contour), plus the rounded edges' part: the fit undoes their shift for the middle of the
+   ring's fillet range, and the rest of the range moves the centre toward or away from the camera
+   (fillet.py; refine._fillet_corrected adds it to the circles' covariance).
 2. **The top plane**, from the depth on the top face: its offset moves the centre along the line
    of sight, and its tilt moves the entry point, 3 mm below the top, sideways. Both follow from the
    plane residuals, inflated for the correlation of neighbouring depth pixels, which is measured on
