@@ -212,6 +212,9 @@ def run(
         "frames_per_scene": frames,
         "targets": TARGETS,
         "cells": matrix,
+        # A cell of 18 poses cannot tell 95 % coverage from 100 % (18 of 18 comes up 40 % of the
+        # time at 95 %); all cells together can.
+        "pooled": _summary([r for rs in results.values() for r in rs]),
         "short": [
             n for n, c in matrix.items() if not all(v is not False for v in c["pass"].values())
         ],
@@ -242,7 +245,8 @@ def text(report: dict[str, Any]) -> str:
         "frames per cell, 300-600 mm, 0-45 deg, 3 rings + 1 look-alike each",
         head,
     ]
-    for name, c in report["cells"].items():
+    rows = [*report["cells"].items(), ("all cells, pooled", report["pooled"])]
+    for name, c in rows:
         p = c["pass"]
 
         def mark(k: str, p: dict[str, bool | None] = p) -> str:

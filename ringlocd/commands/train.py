@@ -53,8 +53,10 @@ def add_parser(sub: Any) -> None:
 def main(args: argparse.Namespace) -> int:
     """Render simulated training images, train the ring detector, export ONNX and its model card.
 
-    Defaults (see TrainConfig in ringlocd/training/train.py) finish in well under an hour on two
-    CPU cores. The same arguments give the same model. Needs torch: pip install -e '.[train]'.
+    With the defaults (TrainConfig in ringlocd/training/train.py) two CPU cores take about 1 h 45:
+    48 min to render the 2000 training images over the variation layer, about 45 min for the 40
+    epochs, and 12 min for the held-out and calibration images. The same arguments give the same
+    model. Needs torch: pip install -e '.[train]'.
     """
     from dataclasses import replace
 

@@ -59,11 +59,85 @@ def edge_points(
     delta = np.where(np.abs(denom) > 1e-12, 0.5 * (g0 - g2) / np.where(denom == 0, 1, denom), 0.0)
     delta = np.clip(delta, -0.5, 0.5)
     along = offs[k] + delta * STEP_PX
-    edges = pts + along[:, None] * normals
     strong = g1 > 0.35 * np.median(g1[inner]) if inner.any() else np.zeros_like(inner)
     keep = inner & strong
     sigma = profile_width(grad, k, STEP_PX)
+    if keep.any():
+        along = apart_from_neighbours(offs, grad, along, float(np.median(sigma[keep])))
+    edges = pts + along[:, None] * normals
     return edges[keep], g1[keep], sigma[keep]
+
+
+NEIGHBOUR_SHARE = 0.25  # an opposite edge this strong (of the edge's own step) is modelled; noise
+# alone makes lobes of 0.15 within reach at noise x3
+_NEIGHBOUR_REACH = 4.0  # sigmas: an opposite edge farther off moves the peak by < 0.01 sigma
+_MAX_MOVE_PX = 1.5
+
+
+def apart_from_neighbours(
+    offs: np.ndarray, grad: np.ndarray, peak: np.ndarray, sigma: float
+) -> np.ndarray:
+    """The edge positions along each profile with the pull of a nearby opposite edge undone.
+
+    A thin dark band between the ring and brighter skin (a narrow black surround, or the sliver
+    of it a tilt leaves beyond the far rim) puts a rising step within a blur width of the falling
+    one. Their blurred gradients overlap, and the falling edge's peak moves away from the rising
+    one by up to one sigma: 0.2-0.4 px at a sigma of 1.3 px (measured on the simulator as a
+    0.2 mm centre shift toward the camera, inside no stated r95). Where such an opposite lobe
+    exists, the gradient is fitted as two Gaussian lobes of one common width, A1 g(x - x0) -
+    A2 g(x - x1), by damped Gauss-Newton over every such profile at once, and x0 is the edge.
+    Profiles without one, or whose fit does not settle within _MAX_MOVE_PX, keep their peak.
+    """
+    rows = np.arange(len(peak))
+    near = np.abs(offs[None, :] - peak[:, None]) <= _NEIGHBOUR_REACH * sigma
+    opposite = np.where(near & (grad < 0), -grad, 0.0)
+    j = np.argmax(opposite, axis=1)
+    main = grad[rows, np.clip(np.searchsorted(offs, peak), 0, len(offs) - 1)]
+    has = opposite[rows, j] > NEIGHBOUR_SHARE * np.maximum(main, 1e-12)
+    if not has.any():
+        return peak
+    sel = np.flatnonzero(has)
+    x = offs[None, :]
+    g = grad[sel]
+    p = np.column_stack(
+        [main[sel], peak[sel], opposite[sel, j[sel]], offs[j[sel]], np.full(len(sel), sigma)]
+    )
+    lam = 1e-3
+    for _ in range(8):
+        p = p + _lobe_step(x, g, p, lam)
+        p[:, 4] = np.clip(p[:, 4], 0.3, 4.0)
+    out = peak.copy()
+    ok = np.isfinite(p[:, 1]) & (np.abs(p[:, 1] - peak[sel]) <= _MAX_MOVE_PX)
+    out[sel[ok]] = p[ok, 1]
+    return out
+
+
+def _lobe_step(x: np.ndarray, g: np.ndarray, p: np.ndarray, lam: float) -> np.ndarray:
+    """One damped Gauss-Newton step of the two-lobe fit (parameters A1, x0, A2, x1, sigma per
+    row), over the samples within 3 sigma of either lobe."""
+    a1, x0, a2, x1, s = (p[:, i : i + 1] for i in range(5))
+    e1 = np.exp(-0.5 * ((x - x0) / s) ** 2)
+    e2 = np.exp(-0.5 * ((x - x1) / s) ** 2)
+    lo, hi = np.minimum(x0, x1) - 3 * s, np.maximum(x0, x1) + 3 * s
+    w = ((x >= lo) & (x <= hi)).astype(float)
+    res = g - (a1 * e1 - a2 * e2)
+    jac = np.stack(
+        [
+            e1,
+            a1 * e1 * (x - x0) / s**2,
+            -e2,
+            -a2 * e2 * (x - x1) / s**2,
+            (a1 * e1 * (x - x0) ** 2 - a2 * e2 * (x - x1) ** 2) / s**3,
+        ],
+        axis=2,
+    )
+    jtj = np.einsum("rni,rn,rnj->rij", jac, w, jac)
+    jtr = np.einsum("rni,rn,rn->ri", jac, w, res)
+    damp = lam * np.einsum("rii->ri", jtj)[:, :, None] * np.eye(5)[None] + 1e-12 * np.eye(5)[None]
+    try:
+        return np.asarray(np.linalg.solve(jtj + damp, jtr[:, :, None])[:, :, 0])
+    except np.linalg.LinAlgError:
+        return np.zeros_like(p)
 
 
 def side_levels(
