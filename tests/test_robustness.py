@@ -112,6 +112,30 @@ def test_blur_no_longer_shrinks_the_radii(sigma: float) -> None:
         assert abs(fixed_hole - hole) < 0.5 * (hole - seen_hole)
 
 
+def test_a_narrow_dark_band_before_brighter_skin_does_not_pull_the_rim_in(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The ring (200), a black band 2.5 px wide (10), then skin (100), blurred by 1 px and the
+    search's own 1 px: the skin's rising edge sits within two blur widths of the rim's."""
+    h, c, radius = 160, 80.3, 25.0
+    yy, xx = np.mgrid[0:h, 0:h]
+    r = np.hypot(xx - c, yy - c)
+    img = np.where(r < radius, 200.0, np.where(r < radius + 2.5, 10.0, 100.0)).astype(np.float32)
+    patch = cv2.GaussianBlur(cv2.GaussianBlur(img, (0, 0), 1.0), (0, 0), edges.PRE_BLUR_PX)
+    e = Ellipse(c, c, radius + 0.5, radius + 0.5, 0.0)
+
+    def measured() -> float:
+        pts, _, _ = edges.edge_points(patch, (0, 0), e, -1, 6.0)
+        return float(np.hypot(pts[:, 0] - c, pts[:, 1] - c).mean())
+
+    fitted = measured()
+    monkeypatch.setattr(edges, "NEIGHBOUR_SHARE", np.inf)  # the plain gradient peak
+    peak = measured()
+    assert radius - peak > 0.2  # pulled in by the band's far edge
+    # What is left is the pixel sampling of a hard-edged disc and its curvature (~0.04 px).
+    assert abs(fitted - radius) < 0.1
+
+
 # --- uncertainty --------------------------------------------------------------------------------
 def test_r95_of_known_gaussians() -> None:
     # An isotropic sigma: the chi distribution with 3 dof has its 95th percentile at 2.7955.

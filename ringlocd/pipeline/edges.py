@@ -68,8 +68,11 @@ def edge_points(
     return edges[keep], g1[keep], sigma[keep]
 
 
-NEIGHBOUR_SHARE = 0.25  # an opposite edge this strong (of the edge's own step) is modelled; noise
-# alone makes lobes of 0.15 within reach at noise x3
+# An opposite lobe this strong (of the edge's own) is fitted; the fit is kept where the opposite
+# step it finds is at least NEIGHBOUR_STEP of the edge's (noise alone makes lobes of 0.15 at noise
+# x3, but no step; an overlapping real one shows a lobe smaller than its step).
+NEIGHBOUR_SHARE = 0.15
+NEIGHBOUR_STEP = 0.25
 _NEIGHBOUR_REACH = 4.0  # sigmas: an opposite edge farther off moves the peak by < 0.01 sigma
 _MAX_MOVE_PX = 1.5
 
@@ -86,7 +89,8 @@ def apart_from_neighbours(
     0.2 mm centre shift toward the camera, inside no stated r95). Where such an opposite lobe
     exists, the gradient is fitted as two Gaussian lobes of one common width, A1 g(x - x0) -
     A2 g(x - x1), by damped Gauss-Newton over every such profile at once, and x0 is the edge.
-    Profiles without one, or whose fit does not settle within _MAX_MOVE_PX, keep their peak.
+    Profiles without one, or whose fit does not settle within _MAX_MOVE_PX on an opposite step
+    of at least NEIGHBOUR_STEP, keep their peak.
     """
     rows = np.arange(len(peak))
     near = np.abs(offs[None, :] - peak[:, None]) <= _NEIGHBOUR_REACH * sigma
@@ -102,12 +106,15 @@ def apart_from_neighbours(
     p = np.column_stack(
         [main[sel], peak[sel], opposite[sel, j[sel]], offs[j[sel]], np.full(len(sel), sigma)]
     )
-    lam = 1e-3
-    for _ in range(8):
-        p = p + _lobe_step(x, g, p, lam)
+    for _ in range(20):  # lobes a sigma apart converge slowly
+        p = p + _lobe_step(x, g, p, 1e-3)
         p[:, 4] = np.clip(p[:, 4], 0.3, 4.0)
     out = peak.copy()
-    ok = np.isfinite(p[:, 1]) & (np.abs(p[:, 1] - peak[sel]) <= _MAX_MOVE_PX)
+    ok = (
+        np.isfinite(p).all(axis=1)
+        & (np.abs(p[:, 1] - peak[sel]) <= _MAX_MOVE_PX)
+        & (p[:, 2] >= NEIGHBOUR_STEP * p[:, 0])
+    )
     out[sel[ok]] = p[ok, 1]
     return out
 
