@@ -3,8 +3,8 @@
 Depth pixels are 0.45 mm apart at 400 mm and noisy; the ring's white rim against the skin (or the
 black surround) is a sharp, high-contrast edge, so the gray image locates the lateral centre far
 better. Along the normal of an initial ellipse we sample the blurred intensity profile at 1/4 px
-steps, take the position of the strongest gradient of the expected sign, and refine it with a
-parabola through the three samples around the peak.
+steps, find the strongest gradient of the expected sign, and take the first moment of the
+gradient bump around it.
 """
 
 from __future__ import annotations
@@ -54,14 +54,14 @@ def edge_points(
     rows = np.arange(len(k))
     inner = (k > 0) & (k < len(offs) - 1)
     k = np.clip(k, 1, len(offs) - 2)
-    g0, g1, g2 = grad[rows, k - 1], grad[rows, k], grad[rows, k + 1]
-    denom = g0 - 2 * g1 + g2
-    delta = np.where(np.abs(denom) > 1e-12, 0.5 * (g0 - g2) / np.where(denom == 0, 1, denom), 0.0)
-    delta = np.clip(delta, -0.5, 0.5)
-    along = offs[k] + delta * STEP_PX
+    g1 = grad[rows, k]
     strong = g1 > 0.35 * np.median(g1[inner]) if inner.any() else np.zeros_like(inner)
     keep = inner & strong
-    sigma = profile_width(grad, k, STEP_PX)
+    # The bump's first moment, not its peak: a shaded rounded edge or a defocus disc makes the
+    # bump lopsided or flat-topped, and the moment stays where the step's area puts it, which is
+    # what fillet.py models (the peak moved up to 0.3 mm from it on mixed imaging).
+    moment, sigma = profile_moments(grad, k, STEP_PX)
+    along = offs[0] + moment
     if keep.any():
         along = apart_from_neighbours(offs, grad, along, float(np.median(sigma[keep])))
     edges = pts + along[:, None] * normals
@@ -173,6 +173,16 @@ def profile_width(grad: np.ndarray, peak: np.ndarray, step: float) -> np.ndarray
     """Per row, the sigma of the gradient bump around index ``peak``: its second moment over the
     contiguous stretch above WIDTH_CUT of the peak, corrected for the cut. Robust to the
     piecewise-linear interpolation that makes a three-point curvature meaningless."""
+    return profile_moments(grad, peak, step)[1]
+
+
+def profile_moments(
+    grad: np.ndarray, peak: np.ndarray, step: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per row, the first moment of the gradient bump around index ``peak`` (its distance from
+    the row's first sample) and its sigma (``profile_width``), over the same stretch. A search
+    too short for the whole bump cuts the moment short toward its middle, so the searches are
+    made long enough for the widest blur measured (refine._find_edges)."""
     rows = np.arange(len(peak))
     n = grad.shape[1]
     above = grad > (WIDTH_CUT * grad[rows, peak])[:, None]
@@ -189,7 +199,7 @@ def profile_width(grad: np.ndarray, peak: np.ndarray, step: float) -> np.ndarray
     mass = np.maximum(w.sum(axis=1), 1e-12)
     mean = (w * x).sum(axis=1) / mass
     var = (w * (x - mean[:, None]) ** 2).sum(axis=1) / mass
-    return np.asarray(np.sqrt(np.maximum(var, 0.0) / _CUT_MOMENT))
+    return np.asarray(mean), np.asarray(np.sqrt(np.maximum(var, 0.0) / _CUT_MOMENT))
 
 
 def _i0e(x: np.ndarray) -> np.ndarray:
@@ -241,11 +251,9 @@ def _disc_table() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     for i, radius in enumerate(x):
         rho, g = _disc_profile(float(radius), _TABLE_STEP)
         k = int(np.clip(np.argmax(g), 1, len(g) - 2))
-        g0, g1, g2 = g[k - 1], g[k], g[k + 1]
-        denom = g0 - 2 * g1 + g2
-        peak = rho[k] + (0.5 * (g0 - g2) / denom * _TABLE_STEP if denom < 0 else 0.0)
-        offsets[i] = peak - radius
-        widths[i] = profile_width(g[None, :], np.array([k]), _TABLE_STEP)[0]
+        moment, width = profile_moments(g[None, :], np.array([k]), _TABLE_STEP)
+        offsets[i] = rho[0] + moment[0] - radius
+        widths[i] = width[0]
     return np.log(x), offsets, widths
 
 

@@ -97,9 +97,11 @@ def _find_edges(gray: np.ndarray, blob: Blob, speckle: bool) -> _Edges:
     assert blob.hole is not None
     patch = edges.prepare(gray, blob.roi, speckle)
     origin = (blob.roi[0], blob.roi[1])
-    # Wide enough that a 2.5 px PSF's gradient fits whole (+-1.8 sigma), for the blur estimate.
+    # Wide enough that a 2.5 px PSF's gradient fits whole (+-1.8 sigma), for the blur estimate
+    # and the edge's moment; the hole's reaches half its radius at most (a 3 px limit cut
+    # the moment short and moved the hole's centre 0.04 mm away from the camera at 30-45 deg).
     half_o = max(6.0, 0.3 * min(blob.outer.a, blob.outer.b))
-    half_h = max(1.5, min(3.0, 0.4 * min(blob.hole.a, blob.hole.b)))
+    half_h = max(1.5, min(5.0, 0.5 * min(blob.hole.a, blob.hole.b)))
     rim, _, blur = edges.edge_points(patch, origin, blob.outer, -1, half_o)
     hole, _, _ = edges.edge_points(patch, origin, blob.hole, +1, half_h)
     if min(len(rim), len(hole)) < 12:
