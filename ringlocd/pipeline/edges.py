@@ -90,7 +90,7 @@ def apart_from_neighbours(
     exists, the gradient is fitted as two Gaussian lobes of one common width, A1 g(x - x0) -
     A2 g(x - x1), by damped Gauss-Newton over every such profile at once, and x0 is the edge.
     Profiles without one, or whose fit does not settle within _MAX_MOVE_PX on an opposite step
-    of at least NEIGHBOUR_STEP, keep their peak.
+    of at least NEIGHBOUR_STEP, keep the position they came with (``peak``: the bump's moment).
     """
     rows = np.arange(len(peak))
     near = np.abs(offs[None, :] - peak[:, None]) <= _NEIGHBOUR_REACH * sigma
