@@ -302,14 +302,7 @@ def _refine(
     u, v, pts, shift = _coregistered(u, v, z, pts, first, centre, intr)
     plane, floor, top_mask = _reselect(pts, first, centre, limits)
     top_points = int(top_mask.sum())
-    if plane.rms_mm > limits.max_plane_rms_mm:
-        raise _Reject(
-            f"top face not flat: plane rms {plane.rms_mm:.2f} mm > {limits.max_plane_rms_mm:.2f}"
-        )
-    height, height_from, floor_points = _height(plane, floor, pts, centre, limits)
-    reason = check_height(height, limits)
-    if reason:
-        raise _Reject(reason)
+    height, height_from, floor_points = _checked_top(plane, floor, pts, centre, limits)
     top_fit, circles = _circles_on(plane, found, centre, intr, limits)
     lap("fit")
     e1, _ = plane_basis(plane.normal)
@@ -349,13 +342,41 @@ def _refine(
     lap("gate")
     if reason is not None:
         raise _Reject(reason)
+    return _pose(entry, normal, top, quality, cov, blob.roi)
+
+
+def _checked_top(
+    plane: Plane, floor: np.ndarray, pts: np.ndarray, centre: np.ndarray, limits: GateLimits
+) -> tuple[float, str, int]:
+    """The reselected top face's flatness and height checks; its height, where it was measured
+    from, and on how many points."""
+    if plane.rms_mm > limits.max_plane_rms_mm:
+        raise _Reject(
+            f"top face not flat: plane rms {plane.rms_mm:.2f} mm > {limits.max_plane_rms_mm:.2f}"
+        )
+    height, height_from, floor_points = _height(plane, floor, pts, centre, limits)
+    reason = check_height(height, limits)
+    if reason:
+        raise _Reject(reason)
+    return height, height_from, floor_points
+
+
+def _pose(
+    entry: np.ndarray,
+    normal: np.ndarray,
+    top: np.ndarray,
+    quality: Quality,
+    cov: np.ndarray,
+    roi: tuple[int, int, int, int],
+) -> RingPose:
+    """The published pose, rounded where the wire format rounds it."""
     cov_mm2 = tuple(tuple(round(float(c), 6) for c in row) for row in cov)
     return RingPose(
         _vec(entry),
         _vec(normal),
         _vec(top),
         _rounded(asdict(quality)),
-        blob.roi,
+        roi,
         cov_mm2=cov_mm2,  # type: ignore[arg-type]
         r95_mm=round(quality.r95_mm, 4),
     )
