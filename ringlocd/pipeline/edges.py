@@ -36,7 +36,7 @@ def edge_points(
     """Sub-pixel edge points near ``ellipse`` (full-image px), their gradient strengths, and the
     blur sigma (px) each profile shows.
 
-    The blur is the width of the gradient around its peak (``profile_width``): a blurred step's
+    The blur is the width of the gradient around its peak (``profile_moments``): a blurred step's
     gradient is the PSF's line spread. It includes PRE_BLUR_PX, as the positions do.
 
     ``polarity`` is +1 where intensity rises going outward (the hole's edge) and -1 where it falls
@@ -169,20 +169,15 @@ WIDTH_CUT = 0.2  # the gradient is measured down to this fraction of its peak
 _CUT_MOMENT = 0.6916
 
 
-def profile_width(grad: np.ndarray, peak: np.ndarray, step: float) -> np.ndarray:
-    """Per row, the sigma of the gradient bump around index ``peak``: its second moment over the
-    contiguous stretch above WIDTH_CUT of the peak, corrected for the cut. Robust to the
-    piecewise-linear interpolation that makes a three-point curvature meaningless."""
-    return profile_moments(grad, peak, step)[1]
-
-
 def profile_moments(
     grad: np.ndarray, peak: np.ndarray, step: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per row, the first moment of the gradient bump around index ``peak`` (its distance from
-    the row's first sample) and its sigma (``profile_width``), over the same stretch. A search
-    too short for the whole bump cuts the moment short toward its middle, so the searches are
-    made long enough for the widest blur measured (refine._find_edges)."""
+    the row's first sample) and its sigma: the second moment, corrected for the cut, both over
+    the contiguous stretch above WIDTH_CUT of the peak. Robust to the piecewise-linear
+    interpolation that makes a three-point curvature meaningless. A search too short for the
+    whole bump cuts the moment short toward its middle, so the searches are made long enough
+    for the widest blur measured (refine._find_edges)."""
     rows = np.arange(len(peak))
     n = grad.shape[1]
     above = grad > (WIDTH_CUT * grad[rows, peak])[:, None]

@@ -137,6 +137,17 @@ def _algebraic(sets: list[np.ndarray]) -> tuple[np.ndarray, list[float]]:
     return c, radii
 
 
+def _jacobian(pts: np.ndarray, c: np.ndarray, k: int, n_sets: int) -> tuple[np.ndarray, np.ndarray]:
+    """The rows of set ``k``'s point-to-circle residuals |p - c| - r_k with respect to (cx, cy,
+    one radius per set), and the distances |p - c|."""
+    diff = pts - c
+    dist = np.maximum(np.linalg.norm(diff, axis=1), 1e-9)
+    block = np.zeros((len(pts), 2 + n_sets))
+    block[:, 0:2] = -diff / dist[:, None]
+    block[:, 2 + k] = -1.0
+    return block, dist
+
+
 def _geometric(
     sets: list[np.ndarray], c: np.ndarray, radii: list[float], iterations: int = 3
 ) -> tuple[np.ndarray, list[float]]:
@@ -144,12 +155,7 @@ def _geometric(
     for _ in range(iterations):
         jac, res = [], []
         for k, pts in enumerate(sets):
-            diff = pts - params[:2]
-            dist = np.linalg.norm(diff, axis=1)
-            dist = np.maximum(dist, 1e-9)
-            block = np.zeros((len(pts), len(params)))
-            block[:, 0:2] = -diff / dist[:, None]
-            block[:, 2 + k] = -1.0
+            block, dist = _jacobian(pts, params[:2], k, len(sets))
             jac.append(block)
             res.append(dist - params[2 + k])
         step, *_ = np.linalg.lstsq(np.vstack(jac), -np.concatenate(res), rcond=None)
@@ -168,11 +174,7 @@ def _covariance(sets: list[np.ndarray], c: np.ndarray, radii: list[float]) -> np
     variance inflated for the correlation along the contour."""
     info = np.zeros((2 + len(sets), 2 + len(sets)))
     for k, (pts, res) in enumerate(zip(sets, _residuals(sets, c, radii), strict=True)):
-        diff = pts - c
-        dist = np.maximum(np.linalg.norm(diff, axis=1), 1e-9)
-        jac = np.zeros((len(pts), 2 + len(sets)))
-        jac[:, 0:2] = -diff / dist[:, None]
-        jac[:, 2 + k] = -1.0
+        jac, _ = _jacobian(pts, c, k, len(sets))
         dof = max(len(pts) - 3, 1)
         var = float(res @ res) / dof * correlation_inflation(res)
         info += jac.T @ jac / max(var, 1e-12)
@@ -214,11 +216,7 @@ def radial_response(
     order around ``circles``."""
     jac, rhs = [], []
     for k, (pts, shift) in enumerate(zip(sets, shifts, strict=True)):
-        diff = pts - circles.centre
-        dist = np.maximum(np.linalg.norm(diff, axis=1), 1e-9)
-        block = np.zeros((len(pts), 2 + len(sets)))
-        block[:, 0:2] = -diff / dist[:, None]
-        block[:, 2 + k] = -1.0
+        block, _ = _jacobian(pts, circles.centre, k, len(sets))
         jac.append(block)
         rhs.append(-shift)  # the residuals grow by the shift; the step that cancels it
     step, *_ = np.linalg.lstsq(np.vstack(jac), np.concatenate(rhs), rcond=None)

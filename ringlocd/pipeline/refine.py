@@ -119,6 +119,15 @@ def _find_edges(gray: np.ndarray, blob: Blob, speckle: bool) -> _Edges:
     )
 
 
+def _view(centre: np.ndarray, normal: np.ndarray) -> tuple[float, float, np.ndarray]:
+    """How a plane with ``normal`` through ``centre`` is seen: cos and sin of its tilt from the
+    line of sight, and the in-plane part of the direction toward the camera (length sin)."""
+    toward = -centre / np.linalg.norm(centre)
+    cos_t = float(toward @ normal)
+    in_plane = toward - normal * cos_t
+    return cos_t, float(np.linalg.norm(in_plane)), in_plane
+
+
 def _hidden_wall(
     plane_pts: np.ndarray, centre: np.ndarray, normal: np.ndarray, radius: float, rim: bool
 ) -> np.ndarray:
@@ -131,10 +140,7 @@ def _hidden_wall(
     by max(0, r(d) - R) on the rim and max(0, R - r(d)) on the hole, where r(d) is the distance
     to the shifted circle. Points where that exceeds WALL_TOLERANCE_MM are left out.
     """
-    toward = -centre / np.linalg.norm(centre)
-    cos_t = float(toward @ normal)
-    in_plane = toward - normal * cos_t
-    sin_t = float(np.linalg.norm(in_plane))
+    cos_t, sin_t, in_plane = _view(centre, normal)
     shift = RING.height_mm * sin_t / max(cos_t, 1e-6)
     if shift <= WALL_TOLERANCE_MM:
         return np.ones(len(plane_pts), dtype=bool)
@@ -174,10 +180,7 @@ def _fillet_corrected(
     """The concentric circles through the edge points (plane coordinates around ``hint``, rim
     then hole) with the rounded edges' shift undone for the middle of the ring's fillet range;
     the covariance carries the range's spread and the model's error (fillet.py)."""
-    toward = -hint / np.linalg.norm(hint)
-    cos_t = float(toward @ normal)
-    in_plane = toward - normal * cos_t
-    sin_t = float(np.linalg.norm(in_plane))
+    cos_t, sin_t, in_plane = _view(hint, normal)
     tau = np.array([in_plane @ e1, in_plane @ e2]) / max(sin_t, 1e-9)
     tan_t = sin_t / max(cos_t, 1e-6)
     shifts = [
