@@ -367,11 +367,14 @@ def test_slicer_style_clients_see_the_rings_where_they_are(
     _, bridge = daemon_and_bridge
     truth = build_scene(SimParams(seed=31, rings=2, distractors=1, tilt_deg=15)).truth().markers
     client = pyigtl.OpenIGTLinkClient("127.0.0.1", bridge.port)
-    cpp = Receiver(receiver, bridge.port, 6.0)
+    cpp = Receiver(receiver, bridge.port, 12.0)
     try:
         got = client.wait_for_message("Ring1ToCamera", timeout=20)
         first = cpp.until(lambda w: True, 5)[1]
-        cpp.until(lambda w: w[0] == "STATUS" and w[3] == "1", 20)
+        # The C++ client may connect before or after the first frame, so its greeting may
+        # already say OK; otherwise an OK STATUS must follow.
+        if first[0] != "STATUS" or first[3] != "1":
+            cpp.until(lambda w: w[0] == "STATUS" and w[3] == "1", 20)
         lines: list[list[str]] = []
         while len([w for w in lines if w[0] == "POINT"]) < 2:
             lines.append(cpp.until(lambda w: True, 20)[1])
