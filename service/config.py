@@ -45,7 +45,9 @@ class DaemonConfig:
     latency_window: int = 200
     backoff_initial_s: float = 0.5
     backoff_max_s: float = 10.0
-    workers: int = 2  # threads the pipeline may use for one frame
+    # Threads one frame's localisation may use. 1: the pipeline's Python is GIL-bound, and on
+    # 2 cores `bench latency --workers 2` measured 81.6 ms p50 for 4 rings against 63 ms with 1.
+    workers: int = 1
     detector: str = DEFAULT_DETECTOR
     model: str = ""  # an ONNX file for the onnx detector; empty: the model shipped in the package
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from concurrent.futures import Executor, ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -19,8 +20,28 @@ SCENES = {
 CAPTURES = 4  # distinct captures per scene; the frames cycle through them
 
 
-def run(frames: int, detector: Detector | None = None, progress: bool = True) -> dict[str, Any]:
-    """Time ``frames`` pipeline runs per scene; report p50/p95/p99/max per stage."""
+def run(
+    frames: int, detector: Detector | None = None, progress: bool = True, workers: int = 1
+) -> dict[str, Any]:
+    """Time ``frames`` pipeline runs per scene; report p50/p95/p99/max per stage.
+
+    ``workers`` threads run each frame, as the daemon's ``[pipeline] workers`` does.
+    """
+    with ThreadPoolExecutor(workers, thread_name_prefix="pipeline") as pool:
+        scenes, width, height, name = _timed_scenes(frames, detector, progress, pool)
+    return {
+        "frames": frames,
+        "workers": workers,
+        "width": width,
+        "height": height,
+        "detector": name,
+        "scenes": scenes,
+    }
+
+
+def _timed_scenes(
+    frames: int, detector: Detector | None, progress: bool, pool: Executor
+) -> tuple[dict[str, Any], int, int, str]:
     config = PipelineConfig() if detector is None else PipelineConfig(detector=detector)
     bar = Progress(frames * len(SCENES), "bench latency", enabled=progress)
     scenes: dict[str, Any] = {}
@@ -30,11 +51,11 @@ def run(frames: int, detector: Detector | None = None, progress: bool = True) ->
             intr = cam.intrinsics
             width, height = intr.width, intr.height
             pairs = [cam.acquire("static_balance") for _ in range(CAPTURES)]
-        locate_pair(*pairs[0], intr, config)  # warm caches
+        locate_pair(*pairs[0], intr, config, executor=pool)  # warm caches
         laps: dict[str, list[float]] = {}
         for i in range(frames):
             gray, depth = pairs[i % CAPTURES]
-            res = locate_pair(gray, depth, intr, config)
+            res = locate_pair(gray, depth, intr, config, executor=pool)
             for stage, ms in res.latency_ms.items():
                 laps.setdefault(stage, []).append(ms)
             bar.update()
@@ -47,10 +68,4 @@ def run(frames: int, detector: Detector | None = None, progress: bool = True) ->
             }
             for s, v in laps.items()
         }
-    return {
-        "frames": frames,
-        "width": width,
-        "height": height,
-        "detector": config.detector.name,
-        "scenes": scenes,
-    }
+    return scenes, width, height, config.detector.name

@@ -184,7 +184,7 @@ def latency_text(report: dict[str, Any]) -> str:
     for scene, stages in report["scenes"].items():
         lines.append(
             f"{scene} ({report['frames']} frames, {report['width']}x{report['height']}, "
-            f"{report.get('detector', '?')} detector)"
+            f"{report.get('detector', '?')} detector, {report.get('workers', 1)} worker(s))"
         )
         lines.append(f"  {'stage':<10} {'p50':>8} {'p95':>8} {'p99':>8} {'max':>8}   ms")
         for stage, q in stages.items():

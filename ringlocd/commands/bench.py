@@ -68,7 +68,7 @@ def _daemon(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
 def _latency(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
     from ringlocd.bench import latency, report
 
-    result = latency.run(args.frames, detector_of(args), progress=not args.json)
+    result = latency.run(args.frames, detector_of(args), progress=not args.json, workers=args.workers)
     return result, report.latency_text(result)
 
 
@@ -180,6 +180,8 @@ def _add_daemon_benches(benches: Any) -> None:
 
 
 def _add_robustness_and_latency(benches: Any) -> None:
+    from ringlocd.service.config import DaemonConfig  # the daemon's default is the bench's
+
     b = _bench(
         benches,
         "robustness",
@@ -199,5 +201,12 @@ def _add_robustness_and_latency(benches: Any) -> None:
         benches, "latency", _latency, "per-stage p50/p95/p99 per 1280x800 frame, 1 and 4 rings"
     )
     b.add_argument("--frames", type=positive, default=60, help="frames per scene (default: 60)")
+    b.add_argument(
+        "--workers",
+        type=positive,
+        default=DaemonConfig.workers,
+        help="threads per frame, as the daemon's [pipeline] workers "
+        f"(default: {DaemonConfig.workers}, the daemon's default)",
+    )
     add_detector(b)
     _json(b)
