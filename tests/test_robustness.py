@@ -310,6 +310,25 @@ def test_robustness_matrix_covers_every_axis_and_one_cell_runs(tmp_path: Path) -
     assert "nominal=-" in robustness.text(report)
 
 
+def test_coverage_is_judged_by_its_exact_interval() -> None:
+    from ringlocd.bench.matching import share_interval
+
+    lo, hi = share_interval(18, 18)
+    assert hi == 1.0 and lo == pytest.approx(0.025 ** (1 / 18), abs=1e-6)  # closed form at k = n
+    lo, hi = share_interval(5, 10)
+    assert (lo, hi) == pytest.approx((0.1871, 0.8129), abs=1e-4)  # the published table's row
+    assert share_interval(0, 5)[1] == pytest.approx(1 - 0.025 ** (1 / 5), abs=1e-6)
+    with pytest.raises(ValueError, match="3 of 2"):
+        share_interval(3, 2)
+    # 18 of 18 is consistent with 0.90-0.99; 12 of 18 is not, nor is 1060 of 1061.
+    passes = robustness._passes
+    base = {"recall": 1.0, "false_positives": 0, "err_p95_mm": 0.1}
+    base |= {"mdm_near_mm": None, "mdm_far_mm": None}
+    for k, n, ok in ((18, 18, True), (12, 18, False), (1060, 1061, False), (1030, 1061, True)):
+        cell = {**base, "coverage": k / n, "coverage_ci": share_interval(k, n)}
+        assert passes(cell)["coverage"] is ok, (k, n)
+
+
 def test_edge_fattening_bleeds_across_a_step_but_leaves_a_steep_plane_alone() -> None:
     from ringlocd.drivers.sim.variation import fatten
 

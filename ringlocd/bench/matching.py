@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from math import lgamma
 
 import numpy as np
 
@@ -52,3 +53,32 @@ def repeatability(positions: np.ndarray) -> tuple[np.ndarray, float]:
     mean = positions.mean(axis=0)
     sigma = positions.std(axis=0, ddof=1) if len(positions) > 1 else np.zeros(3)
     return sigma, float(np.linalg.norm(positions - mean, axis=1).mean())
+
+
+def share_interval(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """The exact (Clopper-Pearson) interval of a share seen as ``k`` of ``n``.
+
+    A bench cell of 18 poses cannot tell a calibrated 95 % coverage from 100 % (18 of 18 comes
+    up 40 % of the time at 95 %), so a cell's coverage is judged by whether this interval meets
+    the target band, not by its point value.
+    """
+    if not 0 <= k <= n or n == 0:
+        raise ValueError(f"a share needs 0 <= k <= n and n > 0, got {k} of {n}")
+    tail = (1.0 - confidence) / 2.0
+    i = np.arange(n + 1)
+    log_comb = lgamma(n + 1) - np.array([lgamma(j + 1) + lgamma(n - j + 1) for j in range(n + 1)])
+
+    def at_most(m: int, p: float) -> float:  # P(X <= m) for X ~ Binomial(n, p): falls with p
+        j = i[: m + 1]
+        return float(np.exp(log_comb[: m + 1] + j * np.log(p) + (n - j) * np.log1p(-p)).sum())
+
+    def solve(m: int, target: float) -> float:  # the p where P(X <= m) = target, by bisection
+        a, b = 1e-12, 1.0 - 1e-12
+        for _ in range(45):
+            mid = (a + b) / 2
+            a, b = (mid, b) if at_most(m, mid) > target else (a, mid)
+        return (a + b) / 2
+
+    lower = 0.0 if k == 0 else solve(k - 1, 1.0 - tail)  # P(X >= k) = tail
+    upper = 1.0 if k == n else solve(k, tail)  # P(X <= k) = tail
+    return lower, upper

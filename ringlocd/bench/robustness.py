@@ -21,7 +21,7 @@ from urllib.parse import urlencode
 
 import numpy as np
 
-from ringlocd.bench.matching import match, repeatability
+from ringlocd.bench.matching import match, repeatability, share_interval
 from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
 from ringlocd.drivers.sim.variation import AXES, draw
@@ -139,6 +139,7 @@ def run_scene(task: tuple[Cell, int, int]) -> dict[str, Any]:
 def _summary(scenes: list[dict[str, Any]]) -> dict[str, Any]:
     truth = sum(s["truth"] for s in scenes)
     det = sum(s["detected"] for s in scenes)
+    inside = sum(s["inside_r95"] for s in scenes)
     errs = [e for s in scenes for e in s["errors_mm"]]
     near = [m for s in scenes if s["distance_mm"] <= NEAR_MM for m in s["mdm_mm"]]
     far = [m for s in scenes if s["distance_mm"] > NEAR_MM for m in s["mdm_mm"]]
@@ -153,7 +154,8 @@ def _summary(scenes: list[dict[str, Any]]) -> dict[str, Any]:
         "err_p95_mm": float(np.percentile(errs, 95)) if errs else None,
         "mdm_near_mm": float(np.mean(near)) if near else None,
         "mdm_far_mm": float(np.mean(far)) if far else None,
-        "coverage": sum(s["inside_r95"] for s in scenes) / det if det else None,
+        "coverage": inside / det if det else None,
+        "coverage_ci": share_interval(inside, det) if det else None,
         "rejections": dict(sorted(reasons.items(), key=lambda kv: -kv[1])),
     }
     out["pass"] = _passes(out)
@@ -164,7 +166,7 @@ def _passes(c: dict[str, Any]) -> dict[str, bool | None]:
     def le(v: float | None, t: float) -> bool | None:
         return None if v is None else v <= t
 
-    cov = c["coverage"]
+    ci = c["coverage_ci"]
     lo, hi = COVERAGE
     return {
         "recall": None if c["recall"] is None else c["recall"] >= TARGETS["recall"],
@@ -172,7 +174,9 @@ def _passes(c: dict[str, Any]) -> dict[str, bool | None]:
         "err_p95_mm": le(c["err_p95_mm"], TARGETS["err_p95_mm"]),
         "mdm_near_mm": le(c["mdm_near_mm"], TARGETS["mdm_near_mm"]),
         "mdm_far_mm": le(c["mdm_far_mm"], TARGETS["mdm_far_mm"]),
-        "coverage": None if cov is None else lo <= cov <= hi,
+        # Short only where the coverage's 95 % interval misses the band: a few poses cannot
+        # show more (matching.share_interval).
+        "coverage": None if ci is None else ci[1] >= lo and ci[0] <= hi,
     }
 
 
@@ -213,7 +217,7 @@ def run(
         "targets": TARGETS,
         "cells": matrix,
         # A cell of 18 poses cannot tell 95 % coverage from 100 % (18 of 18 comes up 40 % of the
-        # time at 95 %); all cells together can.
+        # time at 95 %); all cells together can, and their interval is narrow.
         "pooled": _summary([r for rs in results.values() for r in rs]),
         "short": [
             n for n, c in matrix.items() if not all(v is not False for v in c["pass"].values())
@@ -234,11 +238,15 @@ def _fmt(v: float | None, f: str) -> str:
     return "-" if v is None else format(v, f)
 
 
+def _interval(ci: tuple[float, float] | None) -> str:
+    return "-" if ci is None else f"{ci[0]:.2f}-{ci[1]:.2f}"
+
+
 def text(report: dict[str, Any]) -> str:
     """A readable matrix: a row per cell, a mark on every figure short of its target."""
     head = (
         f"{'cell':<24} {'rings':>5} {'recall':>7} {'FP':>3} {'p95 mm':>7} {'MDM<=450':>8} "
-        f"{'MDM>450':>8} {'cover':>6}  main rejection"
+        f"{'MDM>450':>8} {'cover':>6} {'95% CI':>10}  main rejection"
     )
     lines = [
         f"bench robustness: {report['scenes_per_cell']} scenes x {report['frames_per_scene']} "
@@ -259,15 +267,15 @@ def text(report: dict[str, Any]) -> str:
             f"{_fmt(c['err_p95_mm'], '.3f'):>6}{mark('err_p95_mm')} "
             f"{_fmt(c['mdm_near_mm'], '.3f'):>7}{mark('mdm_near_mm')} "
             f"{_fmt(c['mdm_far_mm'], '.3f'):>7}{mark('mdm_far_mm')} "
-            f"{_fmt(c['coverage'], '.3f'):>5}{mark('coverage')}  "
+            f"{_fmt(c['coverage'], '.3f'):>5}{mark('coverage')} {_interval(c['coverage_ci']):>10}  "
             f"{'' if top is None else f'{top[0]} ({top[1]})'}"
         )
     t = report["targets"]
     lines.append(
         f"targets: recall >= {t['recall']}, FP 0, p95 <= {t['err_p95_mm']} mm, MDM <= "
         f"{t['mdm_near_mm']} / {t['mdm_far_mm']} mm, coverage {t['coverage'][0]}-"
-        f"{t['coverage'][1]}; ! = short. {len(report['short'])} of {len(report['cells'])} "
-        "cells short."
+        f"{t['coverage'][1]} (short where its 95 % interval misses that band); ! = short. "
+        f"{len(report['short'])} of {len(report['cells'])} cells short."
     )
     for f in report.get("plots", []):
         lines.append(f"wrote {f}")

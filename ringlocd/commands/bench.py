@@ -68,7 +68,9 @@ def _daemon(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
 def _latency(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
     from ringlocd.bench import latency, report
 
-    result = latency.run(args.frames, detector_of(args), progress=not args.json, workers=args.workers)
+    result = latency.run(
+        args.frames, detector_of(args), progress=not args.json, workers=args.workers
+    )
     return result, report.latency_text(result)
 
 
