@@ -35,7 +35,7 @@ from ringlocd.pipeline.mask import Blob, analyse_blob, label_mask, masked_depth,
 from ringlocd.pipeline.motion import roi_shift
 from ringlocd.pipeline.refine import refine_ring
 from ringlocd.pipeline.traditional import locate_traditional
-from ringlocd.pipeline.types import FrameResult, Rejection, RingPose
+from ringlocd.pipeline.types import Detection, FrameResult, Rejection, RingPose
 
 METHODS = ("refined", "traditional")
 STAGES = ("enhance", "detect", "mask", "cloud", "fit", "register", "gate")
@@ -153,6 +153,41 @@ def _one_roi(
     return result, laps
 
 
+def _detections(
+    gray: np.ndarray, detector: Detector, pool: Executor | _Inline, laps: _Laps
+) -> list[Detection]:
+    """Proposals from the original and the enhanced image (full-resolution boxes, after NMS)."""
+    small = detection_image(gray)
+    laps("enhance")  # the downscale prepares both images
+    branch = pool.submit(_enhanced_branch, detector, small, laps.clock)
+    # Inline, the branch has just run and timed itself; threaded, it runs beside what follows.
+    # Either way the original image's detection is timed from here, so nothing counts twice.
+    laps.last = laps.clock()
+    original = detector.detect(small, "original")
+    laps("detect")
+    enhanced, branch_laps = branch.result()
+    laps.add(branch_laps)
+    laps.last = laps.clock()
+    return to_full_resolution(nms(original + enhanced))
+
+
+def _blobs(
+    gray: np.ndarray, detections: list[Detection], speckle: bool, method: str
+) -> tuple[list[Blob], list[Rejection]]:
+    """Each proposal's blob, or the reason it has none the pipeline can use."""
+    rejected: list[Rejection] = []
+    blobs = []
+    for det in detections:
+        blob = analyse_blob(gray, det, speckle)
+        if blob is None:
+            rejected.append(Rejection("blob analysis found no ring contour", det.box))
+        elif touches_border(blob.roi, gray.shape) and method == "refined":
+            rejected.append(Rejection("ROI touches the image border", blob.roi))
+        else:
+            blobs.append(blob)
+    return blobs, rejected
+
+
 def locate_frame(
     gray: np.ndarray,
     depth: np.ndarray,
@@ -180,28 +215,8 @@ def locate_frame(
         check_inputs(after, depth, intr, gray_name="after-gray")
     pool: Executor | _Inline = executor or _Inline()
     laps = _Laps(clock)
-    small = detection_image(gray)
-    laps("enhance")  # the downscale prepares both images
-    branch = pool.submit(_enhanced_branch, cfg.detector, small, clock)
-    # Inline, the branch has just run and timed itself; threaded, it runs beside what follows.
-    # Either way the original image's detection is timed from here, so nothing counts twice.
-    laps.last = clock()
-    original = cfg.detector.detect(small, "original")
-    laps("detect")
-    enhanced, branch_laps = branch.result()
-    laps.add(branch_laps)
-    laps.last = clock()
-    detections = to_full_resolution(nms(original + enhanced))
-    rejected: list[Rejection] = []
-    blobs = []
-    for det in detections:
-        blob = analyse_blob(gray, det, speckle)
-        if blob is None:
-            rejected.append(Rejection("blob analysis found no ring contour", det.box))
-        elif touches_border(blob.roi, gray.shape) and cfg.method == "refined":
-            rejected.append(Rejection("ROI touches the image border", blob.roi))
-        else:
-            blobs.append(blob)
+    detections = _detections(gray, cfg.detector, pool, laps)
+    blobs, rejected = _blobs(gray, detections, speckle, cfg.method)
     mask = label_mask(gray.shape, blobs)
     laps("mask")
     futures = [
