@@ -117,7 +117,21 @@ def test_the_blob_is_the_ring_not_the_bright_skin_beside_it() -> None:
     merged = mask._blob_at(patch, roi, det, centre + 0.5 * (white - centre))
     assert merged is not None and not mask.plausible(merged, det.box)  # the trap is real
     blob = mask.analyse_blob(img, det)
-    assert blob is not None and blob.hole is not None and mask.plausible(blob, det.box)
+    assert isinstance(blob, mask.Blob) and blob.hole is not None and mask.plausible(blob, det.box)
     assert abs(max(blob.outer.a, blob.outer.b) - 24.0) < 2.0
     # Only a seed: the edge stage searches +-6 px around it for the sub-pixel rim.
     assert abs(blob.outer.cx - 100.0) < 3.0 and abs(blob.outer.cy - 100.0) < 3.0
+
+
+def test_a_clipped_ring_is_refused_with_the_exposure_named() -> None:
+    """Ceramic and the skin through its hole both at full scale: nothing parts them, and the
+    reason says so (an ops engineer can act on it), as does a box with nothing in it."""
+    yy, xx = np.mgrid[0:200, 0:200]
+    rr = np.hypot(xx - 100.0, yy - 100.0)
+    det = Detection((76, 76, 49, 49), 0.9, "original")
+    clipped = np.full((200, 200), 255, np.uint8)
+    clipped[(rr > 24) & (rr < 30)] = 60  # a grey surround: the only edge left
+    why = mask.analyse_blob(clipped, det)
+    assert isinstance(why, str) and "clipped" in why and "exposure too high" in why
+    why = mask.analyse_blob(np.full((200, 200), 90, np.uint8), det)  # equalising finds 5 DN
+    assert isinstance(why, str) and "under 20 levels" in why

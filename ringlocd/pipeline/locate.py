@@ -179,8 +179,8 @@ def _blobs(
     blobs = []
     for det in detections:
         blob = analyse_blob(gray, det, speckle)
-        if blob is None:
-            rejected.append(Rejection("blob analysis found no ring contour", det.box))
+        if isinstance(blob, str):
+            rejected.append(Rejection(blob, det.box))
         elif touches_border(blob.roi, gray.shape) and method == "refined":
             rejected.append(Rejection("ROI touches the image border", blob.roi))
         else:

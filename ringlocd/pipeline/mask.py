@@ -104,8 +104,9 @@ def plausible(blob: Blob, box: Box) -> bool:
     )
 
 
-def analyse_blob(gray: np.ndarray, det: Detection, speckle: bool = False) -> Blob | None:
-    """Equalise, blur and binarise the ROI; return the blob nearest its centre, or None.
+def analyse_blob(gray: np.ndarray, det: Detection, speckle: bool = False) -> Blob | str:
+    """Equalise, blur and binarise the ROI; return the blob nearest its centre, or why there is
+    none (the rejection's reason).
 
     The first level whose blob is ``plausible`` wins; failing that, the first with a hole (the
     later stages then say what is wrong with it), or the first blob at all.
@@ -116,7 +117,7 @@ def analyse_blob(gray: np.ndarray, det: Detection, speckle: bool = False) -> Blo
     roi = grow_box(det.box, gray.shape)
     x, y, w, h = roi
     if w < 8 or h < 8:
-        return None
+        return f"blob analysis found no ring contour: the ROI is {w}x{h} px"
     window = gray[y : y + h, x : x + w]
     if speckle:
         window = cv2.medianBlur(window, 5)
@@ -131,7 +132,7 @@ def analyse_blob(gray: np.ndarray, det: Detection, speckle: bool = False) -> Blo
     centre_level = float(np.median(patch[cv_ - r : cv_ + r + 1, cu - r : cu + r + 1]))
     white = float(np.percentile(inner, 90))
     if white - centre_level < 20:
-        return None
+        return _no_contrast(gray, det.box)
     with_hole: Blob | None = None
     first: Blob | None = None
     for frac in LEVELS:
@@ -141,7 +142,27 @@ def analyse_blob(gray: np.ndarray, det: Detection, speckle: bool = False) -> Blo
         if blob is not None and blob.hole is not None:
             with_hole = with_hole or blob
         first = first or blob
-    return with_hole or first
+    return with_hole or first or "blob analysis found no ring contour at any level"
+
+
+CLIPPED_DN = 254  # 8-bit values at or above this are taken as clipped
+
+
+def _no_contrast(gray: np.ndarray, box: Box) -> str:
+    """Why the ring does not stand out of its centre: clipped (the ceramic and the skin seen
+    through the hole both at full scale, so no level parts them), or too little light."""
+    x, y, w, h = box
+    inner = gray[y : y + h, x : x + w]
+    clipped = float(np.mean(inner >= CLIPPED_DN))
+    if clipped >= 0.25:  # the annulus alone covers 65 % of its box; a quarter is no highlight
+        return (
+            f"blob analysis found no ring contour: {clipped:.0%} of the box is clipped at "
+            f"{CLIPPED_DN}+ DN (exposure too high for this ring)"
+        )
+    return (
+        "blob analysis found no ring contour: the ring stands under 20 levels out of its "
+        "centre after equalising"
+    )
 
 
 def _blob_at(patch: np.ndarray, roi: Box, det: Detection, level: float) -> Blob | None:
