@@ -45,9 +45,9 @@ class DaemonConfig:
     latency_window: int = 200
     backoff_initial_s: float = 0.5
     backoff_max_s: float = 10.0
-    # Threads one frame's localisation may use. 1: the pipeline's Python is GIL-bound, and on
-    # 2 cores `bench latency --workers 2` measured 81.6 ms p50 for 4 rings against 63 ms with 1.
-    workers: int = 1
+    # Threads one frame's localisation may use. Most per-ring work is Python holding the GIL, so
+    # on 2 cores 2 threads gain little: 70.9 against 74.2 ms p50 for 4 rings, runs interleaved.
+    workers: int = 2
     detector: str = DEFAULT_DETECTOR
     model: str = ""  # an ONNX file for the onnx detector; empty: the model shipped in the package
 

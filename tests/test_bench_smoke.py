@@ -29,7 +29,7 @@ def test_accuracy_figures_follow_what_was_located(tmp_path: Path) -> None:
 
 def test_latency_figures_are_the_stages_measured() -> None:
     report = latency.run(3, progress=False)
-    assert report["workers"] == 1  # as the daemon runs by default
+    assert report["workers"] == 1  # the library's default; the CLI passes the daemon's
     assert set(report["scenes"]) == {"1 ring", "4 rings"}
     for stages in report["scenes"].values():
         assert {"enhance", "detect", "fit", "register", "total"} <= set(stages)
