@@ -45,8 +45,10 @@ class DaemonConfig:
     latency_window: int = 200
     backoff_initial_s: float = 0.5
     backoff_max_s: float = 10.0
-    # Threads one frame's localisation may use. Most per-ring work is Python holding the GIL, so
-    # on 2 cores 2 threads gain little: 70.9 against 74.2 ms p50 for 4 rings, runs interleaved.
+    # Pool threads one frame's localisation may use beside the calling thread (which detects on
+    # the original image while the pool does the enhanced one, then waits for the rings). Most
+    # per-ring work is Python holding the GIL, so on 2 cores a pool of 2 gains little over 1:
+    # 70.9 against 74.2 ms p50 for 4 rings, runs interleaved.
     workers: int = 2
     detector: str = DEFAULT_DETECTOR
     model: str = ""  # an ONNX file for the onnx detector; empty: the model shipped in the package

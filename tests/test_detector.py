@@ -16,7 +16,7 @@ from ringlocd.cli import main as cli_main
 from ringlocd.drivers import camera_for_url
 from ringlocd.errors import BadFrame, BadRecording, ConfigError, ModelError
 from ringlocd.frames import Intrinsics
-from ringlocd.pipeline import locate_frame, locate_pair
+from ringlocd.pipeline import PipelineConfig, locate_frame, locate_pair
 from ringlocd.pipeline.detect import DETECT_SCALE, ClassicalDetector, make_detector, proposals
 from ringlocd.pipeline.learned import (
     INPUT_SIZE,
@@ -43,11 +43,12 @@ def _truth_boxes(truth: object, intr: object) -> np.ndarray:
     return scenes.outline_boxes(outlines) * DETECT_SCALE
 
 
-def _found_every_ring(mode: str) -> tuple[int, int, int, int]:
-    """(rings, rings found, detections on no ring, poses on no ring) of the shipped model and
-    the refined pipeline on FIXED_SCENE."""
+def _found_every_ring(mode: str) -> tuple[int, int, int, int, int]:
+    """(rings, rings found, detections on no ring, poses on a ring, poses on no ring) of the
+    shipped model and the refined pipeline on FIXED_SCENE."""
     det = OnnxDetector()
-    rings = hits = stray = false_poses = 0
+    config = PipelineConfig(detector=det)
+    rings = hits = stray = true_poses = false_poses = 0
     with camera_for_url(FIXED_SCENE) as cam:
         for _ in range(2):
             gray, depth = cam.acquire(mode)
@@ -66,20 +67,24 @@ def _found_every_ring(mode: str) -> tuple[int, int, int, int]:
                 hits += bool(near)
                 used.update(near)
             stray += len(found) - len(used)
-            result = locate_pair(gray, depth, cam.intrinsics)
+            result = locate_pair(gray, depth, cam.intrinsics, config)
             entries = [np.array(m.entry_point_mm) for m in gray.truth.markers]
-            false_poses += sum(
-                min(np.linalg.norm(np.subtract(p.entry_point_mm, e)) for e in entries) > 5.0
+            off = [
+                min(np.linalg.norm(np.subtract(p.entry_point_mm, e)) for e in entries)
                 for p in result.markers
-            )
-    return rings, hits, stray, false_poses
+            ]
+            true_poses += sum(d <= 0.5 for d in off)
+            false_poses += sum(d > 5.0 for d in off)
+    return rings, hits, stray, true_poses, false_poses
 
 
 @pytest.mark.parametrize("mode", ["static_balance", "oneshot"])
 def test_shipped_model_finds_every_ring_and_no_stray_proposal_becomes_a_pose(mode: str) -> None:
-    rings, hits, stray, false_poses = _found_every_ring(mode)
+    rings, hits, stray, true_poses, false_poses = _found_every_ring(mode)
     assert rings == 6
     assert hits == rings
+    assert true_poses == rings  # each ring located, within 0.5 mm
+    assert stray <= 2 * rings  # a model that floods the ROIs with skin fails here
     # Trained over the variation layer, the model trades precision for recall (its card: 0.33
     # on varied held-out images), so the sticker, the electrode or skin may be proposed (here
     # `stray` of them); what matters is that the gates refuse every one.

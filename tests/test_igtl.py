@@ -367,7 +367,7 @@ def test_slicer_style_clients_see_the_rings_where_they_are(
     _, bridge = daemon_and_bridge
     truth = build_scene(SimParams(seed=31, rings=2, distractors=1, tilt_deg=15)).truth().markers
     client = pyigtl.OpenIGTLinkClient("127.0.0.1", bridge.port)
-    cpp = Receiver(receiver, bridge.port, 12.0)
+    cpp = Receiver(receiver, bridge.port, 45.0)  # outlives every wait below
     try:
         got = client.wait_for_message("Ring1ToCamera", timeout=20)
         first = cpp.until(lambda w: True, 5)[1]
@@ -380,6 +380,7 @@ def test_slicer_style_clients_see_the_rings_where_they_are(
             lines.append(cpp.until(lambda w: True, 20)[1])
     finally:
         client.stop()
+        cpp.proc.terminate()
     assert got is not None  # pyigtl's client reads the TRANSFORM
     assert first[:2] == ["STATUS", "cam0"]  # a new client hears the state at once
     assert all(w[0] != "BADCRC" for w in lines)

@@ -133,5 +133,5 @@ def test_a_clipped_ring_is_refused_with_the_exposure_named() -> None:
     clipped[(rr > 24) & (rr < 30)] = 60  # a grey surround: the only edge left
     why = mask.analyse_blob(clipped, det)
     assert isinstance(why, str) and "clipped" in why and "exposure too high" in why
-    why = mask.analyse_blob(np.full((200, 200), 90, np.uint8), det)  # equalising finds 5 DN
+    why = mask.analyse_blob(np.full((200, 200), 90, np.uint8), det)  # a flat box: no contrast
     assert isinstance(why, str) and "under 20 levels" in why

@@ -25,7 +25,8 @@ def run(
 ) -> dict[str, Any]:
     """Time ``frames`` pipeline runs per scene; report p50/p95/p99/max per stage.
 
-    ``workers`` threads run each frame, as the daemon's ``[pipeline] workers`` does.
+    Each frame runs on a pool of ``workers`` threads beside the calling one, as the daemon's
+    ``[pipeline] workers`` does.
     """
     with ThreadPoolExecutor(workers, thread_name_prefix="pipeline") as pool:
         scenes, width, height, name = _timed_scenes(frames, detector, progress, pool)

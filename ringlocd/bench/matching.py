@@ -58,9 +58,11 @@ def repeatability(positions: np.ndarray) -> tuple[np.ndarray, float]:
 def share_interval(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
     """The exact (Clopper-Pearson) interval of a share seen as ``k`` of ``n``.
 
-    A bench cell of 18 poses cannot tell a calibrated 95 % coverage from 100 % (18 of 18 comes
-    up 40 % of the time at 95 %), so a cell's coverage is judged by whether this interval meets
-    the target band, not by its point value.
+    A bench cell of a few dozen poses cannot tell a calibrated 95 % coverage from 100 % (18 of
+    18, at ``--scenes 2 --frames 3``, comes up 40 % of the time at 95 %), so a cell's coverage is
+    judged by whether this interval meets the target band, not by its point value. The price:
+    with 18 poses, 13 of 18 (0.72) still meets 0.90 within the interval, so per cell only gross
+    under-coverage shows; the pooled row, about +-0.01 wide, is the calibration check.
     """
     if not 0 <= k <= n or n == 0:
         raise ValueError(f"a share needs 0 <= k <= n and n > 0, got {k} of {n}")

@@ -239,14 +239,14 @@ def _fmt(v: float | None, f: str) -> str:
 
 
 def _interval(ci: tuple[float, float] | None) -> str:
-    return "-" if ci is None else f"{ci[0]:.2f}-{ci[1]:.2f}"
+    return "-" if ci is None else f"{ci[0]:.3f}-{ci[1]:.3f}"
 
 
 def text(report: dict[str, Any]) -> str:
     """A readable matrix: a row per cell, a mark on every figure short of its target."""
     head = (
         f"{'cell':<24} {'rings':>5} {'recall':>7} {'FP':>3} {'p95 mm':>7} {'MDM<=450':>8} "
-        f"{'MDM>450':>8} {'cover':>6} {'95% CI':>10}  main rejection"
+        f"{'MDM>450':>8} {'cover':>6} {'95% CI':>12}  main rejection"
     )
     lines = [
         f"bench robustness: {report['scenes_per_cell']} scenes x {report['frames_per_scene']} "
@@ -257,8 +257,12 @@ def text(report: dict[str, Any]) -> str:
     for name, c in rows:
         p = c["pass"]
 
-        def mark(k: str, p: dict[str, bool | None] = p) -> str:
-            return "!" if p[k] is False else " "
+        def mark(k: str, p: dict[str, bool | None] = p, c: dict[str, Any] = c) -> str:
+            if p[k] is False:
+                return "!"
+            lo, hi = COVERAGE  # a coverage outside the band that its interval cannot rule out
+            soft = k == "coverage" and c[k] is not None and not lo <= c[k] <= hi
+            return "?" if soft else " "
 
         top = next(iter(c["rejections"].items()), None)
         lines.append(
@@ -267,14 +271,15 @@ def text(report: dict[str, Any]) -> str:
             f"{_fmt(c['err_p95_mm'], '.3f'):>6}{mark('err_p95_mm')} "
             f"{_fmt(c['mdm_near_mm'], '.3f'):>7}{mark('mdm_near_mm')} "
             f"{_fmt(c['mdm_far_mm'], '.3f'):>7}{mark('mdm_far_mm')} "
-            f"{_fmt(c['coverage'], '.3f'):>5}{mark('coverage')} {_interval(c['coverage_ci']):>10}  "
+            f"{_fmt(c['coverage'], '.3f'):>5}{mark('coverage')} {_interval(c['coverage_ci']):>12}  "
             f"{'' if top is None else f'{top[0]} ({top[1]})'}"
         )
     t = report["targets"]
     lines.append(
         f"targets: recall >= {t['recall']}, FP 0, p95 <= {t['err_p95_mm']} mm, MDM <= "
         f"{t['mdm_near_mm']} / {t['mdm_far_mm']} mm, coverage {t['coverage'][0]}-"
-        f"{t['coverage'][1]} (short where its 95 % interval misses that band); ! = short. "
+        f"{t['coverage'][1]} (short where its 95 % interval misses that band); ! = short, "
+        "? = coverage outside the band but within its interval. "
         f"{len(report['short'])} of {len(report['cells'])} cells short."
     )
     for f in report.get("plots", []):

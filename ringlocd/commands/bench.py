@@ -207,7 +207,7 @@ def _add_robustness_and_latency(benches: Any) -> None:
         "--workers",
         type=positive,
         default=DaemonConfig.workers,
-        help="threads per frame, as the daemon's [pipeline] workers "
+        help="pool threads per frame beside the caller's, as the daemon's [pipeline] workers "
         f"(default: {DaemonConfig.workers}, the daemon's default)",
     )
     add_detector(b)

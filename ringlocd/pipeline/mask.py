@@ -150,7 +150,8 @@ CLIPPED_DN = 254  # 8-bit values at or above this are taken as clipped
 
 def _no_contrast(gray: np.ndarray, box: Box) -> str:
     """Why the ring does not stand out of its centre: clipped (the ceramic and the skin seen
-    through the hole both at full scale, so no level parts them), or too little light."""
+    through the hole both at full scale, so no level parts them), or no contrast at all (too
+    little light, or nothing but flat skin in the box)."""
     x, y, w, h = box
     inner = gray[y : y + h, x : x + w]
     clipped = float(np.mean(inner >= CLIPPED_DN))
