@@ -53,10 +53,11 @@ def add_parser(sub: Any) -> None:
 def main(args: argparse.Namespace) -> int:
     """Render simulated training images, train the ring detector, export ONNX and its model card.
 
-    With the defaults (TrainConfig in ringlocd/training/train.py) two CPU cores take about 1 h 45:
-    48 min to render the 2000 training images over the variation layer, about 45 min for the 40
-    epochs, and 12 min for the held-out and calibration images. The same arguments give the same
-    model. Needs torch: pip install -e '.[train]'.
+    With the defaults (TrainConfig in ringlocd/training/train.py) two otherwise idle CPU cores
+    take about 1 h 30 (the shipped model: 40 min to render the 2000 training images over the
+    variation layer, 37 min for the 40 epochs, 9 min for the calibration and held-out images;
+    other work beside it stretches that). The same arguments give the same model. Needs torch:
+    pip install -e '.[train]'.
     """
     from dataclasses import replace
 
