@@ -123,6 +123,30 @@ def test_the_blob_is_the_ring_not_the_bright_skin_beside_it() -> None:
     assert abs(blob.outer.cx - 100.0) < 3.0 and abs(blob.outer.cy - 100.0) < 3.0
 
 
+def test_a_merged_blob_that_still_fits_the_box_loses_to_a_true_ellipse() -> None:
+    """A smaller lit patch merges with the ring at the middle level, and the merged blob still
+    fits the detector's box; its bulged outline strays from its ellipse by pixels, so the level
+    whose outline is a true ellipse wins."""
+    img = np.full((200, 200), 70, np.uint8)
+    yy, xx = np.mgrid[0:200, 0:200]
+    img[np.hypot(xx - 131.0, yy - 100.0) <= 9] = 225  # the patch, touching the rim at 3 o'clock
+    rr = np.hypot(xx - 100.0, yy - 100.0)
+    img[(rr <= 24) & (rr >= 10)] = 235
+    img = cv2.GaussianBlur(img, (0, 0), 1.0)
+    det = Detection((76, 76, 49, 49), 0.9, "original")
+    roi = mask.grow_box(det.box, img.shape)
+    x, y, w, h = roi
+    patch = cv2.GaussianBlur(cv2.equalizeHist(img[y : y + h, x : x + w]), (5, 5), 0)
+    centre = float(patch[h // 2, w // 2])
+    white = float(np.percentile(patch[24:73, 24:73], 90))
+    merged = mask._blob_at(patch, roi, det, centre + 0.5 * (white - centre))
+    assert merged is not None and mask.plausible(merged, det.box)  # the trap: it fits the box
+    assert mask.outline_rms_px(merged) > 1.0 + mask.GRID_PX
+    blob = mask.analyse_blob(img, det)
+    assert isinstance(blob, mask.Blob) and mask.outline_rms_px(blob) < mask.GRID_PX
+    assert abs(blob.outer.cx - 100.0) < 0.5 and abs(blob.outer.a - blob.outer.b) < 1.0
+
+
 def test_a_clipped_ring_is_refused_with_the_exposure_named() -> None:
     """Ceramic and the skin through its hole both at full scale: nothing parts them, and the
     reason says so (an ops engineer can act on it), as does a box with nothing in it."""

@@ -88,6 +88,7 @@ LEVELS = (0.5, 0.35, 0.65, 0.25, 0.75, 0.85)
 # takes). Outside this band the blob took in skin as bright as the ring, or lost part of the
 # ring; the hole's outline is 10/24 of the ring's, less where a tilted wall hides part of it.
 OUTER_TO_BOX = (0.7, 1.25)
+GRID_PX = 0.5  # a traced contour's pixel steps: outlines closer than this fit equally well
 HOLE_TO_OUTER_MAX = 0.7
 
 
@@ -104,12 +105,28 @@ def plausible(blob: Blob, box: Box) -> bool:
     )
 
 
+def outline_rms_px(blob: Blob) -> float:
+    """How far (rms, px) the blob's outer contour strays from the ellipse fitted to it.
+
+    A ring's outline is an ellipse to within the pixel grid; a blob that took in a patch of skin
+    as bright as the ceramic has a bulge, and so strays by pixels. To first order in the
+    distance, (level - 1) times the mean semi-axis is the distance along the ray from the centre.
+    """
+    pts = blob.contour.reshape(-1, 2).astype(np.float64)
+    e = blob.outer
+    off = (e.level(pts[:, 0], pts[:, 1]) - 1.0) * np.sqrt(e.a * e.b)
+    return float(np.sqrt(np.mean(off * off)))
+
+
 def analyse_blob(gray: np.ndarray, det: Detection, speckle: bool = False) -> Blob | str:
     """Equalise, blur and binarise the ROI; return the blob nearest its centre, or why there is
     none (the rejection's reason).
 
-    The first level whose blob is ``plausible`` wins; failing that, the first with a hole (the
-    later stages then say what is wrong with it), or the first blob at all.
+    Of the levels whose blob is ``plausible``, the earliest whose outline is within GRID_PX of
+    the truest ellipse among them wins (``outline_rms_px``); failing that, the first with a
+    hole (the later stages then say what is wrong with it), or the first blob at all. Taking
+    the first plausible level instead took, on dim or hot-spotted skin, a blob merged with the
+    skin that still fitted the box, and the edge search then missed the hole.
 
     ``speckle``: the gray image carries the projector's dots (oneshot), which a median filter
     removes first, as the edge stage does.
@@ -133,15 +150,23 @@ def analyse_blob(gray: np.ndarray, det: Detection, speckle: bool = False) -> Blo
     white = float(np.percentile(inner, 90))
     if white - centre_level < 20:
         return _no_contrast(gray, det.box)
+    candidates: list[Blob] = []
     with_hole: Blob | None = None
     first: Blob | None = None
     for frac in LEVELS:
         blob = _blob_at(patch, roi, det, centre_level + frac * (white - centre_level))
         if blob is not None and plausible(blob, det.box):
-            return blob
+            candidates.append(blob)
         if blob is not None and blob.hole is not None:
             with_hole = with_hole or blob
         first = first or blob
+    if candidates:
+        # Outlines within the pixel grid's half pixel of the truest are equally good; of those
+        # the earliest level wins (the middle one first: it cuts a blurred step nearest its
+        # edge, while the lower ones grow the outline into the blur and shrink the hole).
+        fits = [outline_rms_px(b) for b in candidates]
+        best = min(fits)
+        return next(b for b, f in zip(candidates, fits, strict=True) if f <= best + GRID_PX)
     return with_hole or first or "blob analysis found no ring contour at any level"
 
 
