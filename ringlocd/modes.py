@@ -16,6 +16,12 @@ On the OAK-D Pro every illumination switch (flood on for gray, projector on for 
 two stereo frame periods (~67 ms at 30 fps): frames already in flight were exposed under the old
 light and are discarded by timestamp (drivers/oak/camera.py). The gray_s budgets include it.
 
+Brightness: the table shortens the gray exposure where motion would blur it (8000 us static, down to
+2000 us dynamic_fast). Light collected falls with it, and a sensor at a fixed gain would show the
+ring four times darker in dynamic_fast; so each mode's sensor gain (``gray_gain``, relative to
+REFERENCE_ISO) makes up the difference, and every mode's gray image is as bright as one exposed
+REFERENCE_EXPOSURE_US at REFERENCE_ISO. The cost is noise: the same image from fewer electrons.
+
 Resolution: every mode delivers gray and depth on the same 1280x800 pixel grid (the contract).
 ``depth_resolution`` is the grid stereo matching runs on. 800P needs extended disparity at 400 mm
 (without it the minimum depth is about 700 mm); 400P halves the focal length in pixels and so
@@ -28,6 +34,9 @@ from dataclasses import dataclass
 from types import MappingProxyType
 
 from ringlocd.errors import ConfigError
+
+REFERENCE_EXPOSURE_US = 8000  # the gray exposure that needs no extra gain (static modes)
+REFERENCE_ISO = 400  # the sensor gain at that exposure
 
 
 @dataclass(frozen=True)
@@ -45,6 +54,12 @@ class QualityMode:
     acquisition_s: float  # expected total: gray step plus depth step (or one oneshot capture)
     gray_s: float  # the gray step's share of acquisition_s (0 for oneshot: one exposure)
     oneshot: bool = False
+
+    @property
+    def gray_gain(self) -> float:
+        """The sensor gain, relative to REFERENCE_ISO, that makes this mode's gray exposure as
+        bright as the reference one (module docstring, "Brightness")."""
+        return REFERENCE_EXPOSURE_US / self.gray_exposure_us
 
     @property
     def depth_s(self) -> float:

@@ -6,6 +6,7 @@ import json
 import subprocess
 import sys
 import time
+from dataclasses import replace
 
 import depthai as dai
 import numpy as np
@@ -16,12 +17,13 @@ from ringlocd.cli import main as cli_main
 from ringlocd.drivers import camera_for_url
 from ringlocd.drivers.oak import camera as oak_camera
 from ringlocd.drivers.oak import depthai_backend
+from ringlocd.drivers.oak import settings as oak_settings
 from ringlocd.drivers.oak.camera import OakCamera, average_depth
 from ringlocd.drivers.oak.depthai_backend import prepare_pipeline
-from ringlocd.drivers.oak.settings import stream_settings
+from ringlocd.drivers.oak.settings import gray_iso, stream_settings
 from ringlocd.drivers.oak.usb import list_cameras, port_path, reset
 from ringlocd.errors import BadFrame, CameraUnavailable, CaptureTimeout, ConfigError
-from ringlocd.modes import MODES
+from ringlocd.modes import MODES, REFERENCE_EXPOSURE_US, REFERENCE_ISO
 
 from .conftest import camera_attached
 from .daemon_util import client, endpoint, free_port, get_json
@@ -93,6 +95,40 @@ def test_v3_settings_reach_depthai_as_meant() -> None:
             assert preset in dai.node.StereoDepth.PresetMode.__members__
             assert not preset.startswith("FAST_")  # deprecated in v3
     assert oak.calibration_writes == 0 and oak.connects >= 3
+
+
+def _lit_level(oak: FakeOak, mode: str) -> float:
+    """The mean gray level below the fake's black strip, in ``mode``."""
+    with OakCamera("oak://", backend=oak.backend()) as cam:
+        image = cam.capture_gray(mode).image
+    return float(image[image.shape[0] // 10 :].mean())
+
+
+def test_every_mode_exposes_the_gray_image_as_brightly(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The ISO makes up each mode's shorter exposure, on depthai's own CameraControl; the fake's
+    sensor, whose level goes with exposure x ISO, shows every mode alike. At one fixed ISO the
+    2000 us of dynamic_fast would show the flood at a quarter of its level."""
+    levels = {}
+    for name, mode in MODES.items():
+        oak = FakeOak()
+        levels[name] = _lit_level(oak, name)
+        control = oak.devices[-1].pipeline.cameras[0].initialControl  # type: ignore[union-attr]
+        assert control.getExposureTime().total_seconds() * 1e6 == mode.gray_exposure_us
+        assert control.getSensitivity() == gray_iso(mode)
+        assert control.getSensitivity() * mode.gray_exposure_us == pytest.approx(
+            REFERENCE_ISO * REFERENCE_EXPOSURE_US, rel=0.01
+        )
+    full_flood = [levels[n] for n, m in MODES.items() if m.flood == 1.0]  # oneshot dims it
+    assert len(full_flood) == 5 and max(full_flood) - min(full_flood) < 2.0, levels
+    monkeypatch.setattr(oak_settings, "gray_iso", lambda mode: REFERENCE_ISO)
+    fixed = _lit_level(FakeOak(), "dynamic_fast")
+    assert fixed < levels["dynamic_fast"] - 60  # the flood's 120 DN, cut to 30
+
+
+def test_a_mode_the_sensor_gain_cannot_brighten_is_refused() -> None:
+    short = replace(MODES["dynamic_fast"], name="too_short", gray_exposure_us=1000)
+    with pytest.raises(ConfigError, match=r"too_short: a 1000 us exposure needs ISO 3200"):
+        stream_settings(short)
 
 
 def test_depthai_defaults_would_spoil_the_capture() -> None:

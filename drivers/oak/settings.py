@@ -14,6 +14,11 @@ What depthai v3 would otherwise decide for us, and why we set it (depthai_backen
 - **Alignment** to the rectified left image, the frame the gray image comes from.
 - **Auto-calibration off.** v3's default (ON_START) runs 2.5-25 s at every pipeline build (every
   mode change) and may write a user calibration to the device.
+- **Gain per mode.** ``setManualExposure`` takes an exposure and an ISO, and the image's
+  brightness goes with their product. The mode table shortens the exposure for motion (2000 us in
+  dynamic_fast against 8000 us static); at one ISO for all modes a dynamic_fast ring would sit at a
+  quarter of the level every stage was made for. The ISO makes up the exposure's shortfall
+  (``QualityMode.gray_gain``), within the OV9282's 100..1600.
 - **No reconnection.** v3 retries a lost device for up to 10 s while the streams just go idle,
   and a device that comes back has rebooted (emitters off, sequence numbers at zero). We stop at
   the loss instead, and the daemon's reopen rebuilds everything.
@@ -22,12 +27,13 @@ What depthai v3 would otherwise decide for us, and why we set it (depthai_backen
 from __future__ import annotations
 
 from ringlocd.drivers.oak.backend import StreamSettings
-from ringlocd.modes import QualityMode
+from ringlocd.errors import ConfigError
+from ringlocd.modes import REFERENCE_ISO, QualityMode
 
 OUTPUT = (1280, 800)  # every mode delivers on the 800P rectified-left grid (the contract)
 STEREO_GRID = {"800P": (1280, 800), "400P": (640, 400)}
 FPS = 30.0
-ISO = 400
+ISO_RANGE = (100, 1600)  # what the OV9282 mono sensors accept (depthai's CameraControl)
 # Frames exposed after an illumination switch is commanded: a frame is clean when its exposure
 # *started* this many frame periods after the command (the LED driver's settling and the command's
 # trip over XLink fit in it). At 30 fps that costs about two frame periods (~67 ms) per switch,
@@ -38,6 +44,18 @@ SETTLE_FRAMES = 2
 CONFIDENCE = {"static": 55, "dynamic": 25}
 DECIMATION = 1
 MAX_RECONNECTION_ATTEMPTS = 0
+
+
+def gray_iso(mode: QualityMode) -> int:
+    """The ISO that makes ``mode``'s gray exposure as bright as the reference one; ConfigError
+    where the sensor cannot reach it (a mode whose exposure is too short or too long)."""
+    iso = round(REFERENCE_ISO * mode.gray_gain)
+    if not ISO_RANGE[0] <= iso <= ISO_RANGE[1]:
+        raise ConfigError(
+            f"mode {mode.name}: a {mode.gray_exposure_us} us exposure needs ISO {iso}, outside "
+            f"the sensor's {ISO_RANGE[0]}..{ISO_RANGE[1]}"
+        )
+    return iso
 
 
 def stream_settings(mode: QualityMode) -> StreamSettings:
@@ -56,6 +74,6 @@ def stream_settings(mode: QualityMode) -> StreamSettings:
         spatial_filter=static,
         confidence=CONFIDENCE["static" if static else "dynamic"],
         exposure_us=mode.gray_exposure_us,
-        iso=ISO,
+        iso=gray_iso(mode),
         fps=FPS,
     )

@@ -31,7 +31,7 @@ from ringlocd.drivers.sim import variation as var
 from ringlocd.drivers.sim.scene import ALBEDO, Scene
 from ringlocd.drivers.sim.variation import ImagingParams
 from ringlocd.frames import Intrinsics
-from ringlocd.modes import QualityMode
+from ringlocd.modes import REFERENCE_EXPOSURE_US, QualityMode
 
 # --- the simulated device (one place for its physical constants) ------------------------------
 INTRINSICS = Intrinsics(
@@ -49,8 +49,7 @@ EDGE_JUMP_MM = 1.5  # a 3x3 depth range above this is an occluding edge
 FLOOD_DN = 200.0  # white (albedo 1) facing the camera at 400 mm, at the reference exposure
 AMBIENT_DN_PER_LUX = 40.0 / 500.0
 SPECKLE_DN = 150.0  # peak of one projector dot on white at 400 mm
-REF_EXPOSURE_US = 8000.0  # exposure at which gain is 1
-ELECTRONS_PER_DN = 10.0  # at gain 1
+ELECTRONS_PER_DN = 10.0  # at gain 1 (modes.REFERENCE_EXPOSURE_US at REFERENCE_ISO)
 READ_NOISE_E = 6.0
 FOCUS_MM = 400.0
 BLUR_MIN_PX = 0.7
@@ -337,12 +336,15 @@ def _expose(
     noise_gain: float = 1.0,
     gamma: float = 1.0,
 ) -> np.ndarray:
-    """Electrons with shot and read noise, gain back to the reference brightness, the sensor's
-    tone curve, 8-bit. ``noise_gain`` scales both noises (a noisier or quieter sensor)."""
-    electrons = np.maximum(radiance_dn, 0.0) * ELECTRONS_PER_DN * (exposure_us / REF_EXPOSURE_US)
+    """Electrons with shot and read noise, the mode's gain back to the reference brightness
+    (QualityMode.gray_gain, as the OAK driver's ISO does), the sensor's tone curve, 8-bit.
+    ``noise_gain`` scales both noises (a noisier or quieter sensor)."""
+    electrons = (
+        np.maximum(radiance_dn, 0.0) * ELECTRONS_PER_DN * (exposure_us / REFERENCE_EXPOSURE_US)
+    )
     sd = noise_gain * np.sqrt(electrons + READ_NOISE_E**2)
     noisy = electrons + rng.standard_normal(electrons.shape) * sd
-    dn = var.response(noisy / ELECTRONS_PER_DN * (REF_EXPOSURE_US / exposure_us), gamma)
+    dn = var.response(noisy / ELECTRONS_PER_DN * (REFERENCE_EXPOSURE_US / exposure_us), gamma)
     return np.clip(np.rint(dn), 0, 255).astype(np.uint8)
 
 

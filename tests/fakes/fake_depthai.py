@@ -20,7 +20,9 @@ from what we meant shows up here as it would on the device:
   from 0), else its queues close;
 - **light**: an emitter change takes effect ``light_delay_s`` late, and a frame shows the light
   in force when its exposure *started* (the timestamp is its end, as depthai's is);
-- **400P**: the rectified left image comes at the stereo grid's size.
+- **400P**: the rectified left image comes at the stereo grid's size;
+- **exposure**: the gray level the flood gives goes with exposure time x ISO (LIT_DN at
+  LIT_EXPOSURE), so a short exposure at a low ISO is dark.
 
 Frames are made when read (the newest the queue would hold, at ``fps``), not by a thread. Gray
 pixel (0, 2) of the output grid (PROJECTOR_PX) is 255 when the projector lit the exposure and
@@ -49,6 +51,8 @@ MISALIGNED_ROWS = 6
 SCENE_MM = 400
 PROJECTOR_PX = (0, 2)  # where, on the 1280x800 output grid, the gray image shows the light
 FLOOD_PX = (0, 12)
+LIT_DN = 120  # what the full flood adds to the fake scene's gray level ...
+LIT_EXPOSURE = 8000 * 400  # ... at this exposure time (us) x ISO
 
 
 def _closed() -> Exception:
@@ -312,12 +316,13 @@ class FakeStereo:
         )
 
     # --- images ---------------------------------------------------------------------------------
-    def image(self, stream: str, projector: float, flood: float) -> np.ndarray:
+    def image(self, stream: str, projector: float, flood: float, exposure: float) -> np.ndarray:
+        """The frame a stream shows under the given light; ``exposure`` is time (us) x ISO."""
         w, h = self.size
         strip = h // 20
         if stream == "gray":
             img = self._rng.integers(20, 60, (h, w), dtype=np.uint8)
-            img += np.uint8(round(120 * flood))
+            img += np.uint8(min(round(LIT_DN * flood * exposure / LIT_EXPOSURE), 195))
             img[:strip] = 5
             b = w // 160  # marker blocks scale with the grid, so 400P upsampled still shows them
             img[:2, :b] = 255 if projector > 0 else 0
@@ -380,9 +385,11 @@ class FakeQueue:
 
     def _frame(self, k: int, end: float, period: float) -> dai.ImgFrame:
         pipeline = self.stereo.pipeline
-        exposure = pipeline.cameras[0].initialControl.getExposureTime()
+        control = pipeline.cameras[0].initialControl
+        exposure = control.getExposureTime()
         projector, flood = pipeline.device.light_at(end - exposure.total_seconds())
-        data = self.stereo.image(self.stream, projector, flood)
+        exposure_iso = exposure.total_seconds() * 1e6 * control.getSensitivity()
+        data = self.stereo.image(self.stream, projector, flood, exposure_iso)
         frame = dai.ImgFrame()
         frame.setType(dai.ImgFrame.Type.GRAY8 if self.stream == "gray" else dai.ImgFrame.Type.RAW16)
         frame.setWidth(data.shape[1])
@@ -391,6 +398,7 @@ class FakeQueue:
         frame.setSequenceNum(k)
         settings = frame.cam
         settings.exposureTimeUs = int(exposure.total_seconds() * 1e6)
+        settings.sensitivityIso = control.getSensitivity()
         frame.cam = settings
         frame.setTimestamp(datetime.timedelta(seconds=end))
         frame.setTimestampDevice(datetime.timedelta(seconds=end - pipeline.t0 + 100.0))
