@@ -26,6 +26,13 @@ Frames
     own CLOCK_REALTIME stamp in ns, the device time where the device has one, and a sequence
     number that never goes backwards. Live cameras count every capture; replay re-emits the
     take's frame index, which the gray and depth of one pair share.
+``set_exposure(scale)``
+    From the next capture on, expose at ``scale`` times the mode's exposure (light collected x
+    gain), within EXPOSURE_RANGE; returns the scale asked for after that clamp. Each backend
+    does what its sensor allows (the OAK-D Pro brightens only by gain, up to ISO 1600), and each
+    gray frame says what it had (``GrayFrame.exposure``), so a controller reads the truth from
+    the frames. A take cannot change its exposure and reports what it recorded. Both steps of an
+    acquisition use it: the projector's dots brighten with the flood's ring.
 ``facts()`` and ``measure_switch(mode)``
     What only a device can say about itself, for ``ringlocd check``: USB speed, calibration,
     chip temperature, clock offset, frames discarded at light switches, and the measured number
@@ -42,17 +49,23 @@ from __future__ import annotations
 
 import abc
 import logging
+import math
 from dataclasses import dataclass, replace
 from types import TracebackType
 
 import numpy as np
 
 from ringlocd.clock import Clock, SystemClock
-from ringlocd.errors import BadFrame, CameraUnavailable
+from ringlocd.errors import BadFrame, CameraUnavailable, ConfigError
 from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
 from ringlocd.modes import QualityMode, get_mode
 
 log = logging.getLogger(__name__)
+
+# What set_exposure accepts, as multiples of a mode's exposure: from a ring at 300 mm under a hot
+# spot (about x2 too bright) to one at 700 mm at a vignetted corner (about x3 too dim), with a
+# step of headroom each way.
+EXPOSURE_RANGE = (0.125, 4.0)
 
 
 @dataclass(frozen=True)
@@ -76,6 +89,7 @@ class Camera(abc.ABC):
         self.url = url
         self._online = False
         self._last_seq: int | None = None
+        self._exposure = 1.0
 
     # --- lifecycle -----------------------------------------------------------------------------
     def open(self) -> None:
@@ -145,6 +159,17 @@ class Camera(abc.ABC):
         return None
 
     # --- acquisition -----------------------------------------------------------------------------
+    def set_exposure(self, scale: float) -> float:
+        """Expose the following captures at ``scale`` x the mode's exposure (clamped to
+        EXPOSURE_RANGE); returns the clamped scale. ConfigError unless ``scale`` is a positive
+        finite number."""
+        if not isinstance(scale, int | float) or not math.isfinite(scale) or scale <= 0:
+            raise ConfigError(
+                f"{self.url}: exposure scale must be a positive number, got {scale!r}"
+            )
+        self._exposure = float(min(max(scale, EXPOSURE_RANGE[0]), EXPOSURE_RANGE[1]))
+        return self._exposure
+
     def capture_gray(self, mode: str | QualityMode) -> GrayFrame:
         """Step one of the two-step acquisition: a gray image with the projector off."""
         row = get_mode(mode)

@@ -78,6 +78,9 @@ class FaultyCamera(Camera):
     def measure_switch(self, mode: str | QualityMode) -> int | None:
         return self.inner.measure_switch(mode)
 
+    def set_exposure(self, scale: float) -> float:
+        return self.inner.set_exposure(super().set_exposure(scale))
+
     def _open(self) -> None:
         wait = self._offline_until - self._clock.monotonic()
         if wait > 0:

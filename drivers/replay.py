@@ -118,7 +118,7 @@ class ReplayCamera(Camera):
     def _gray_at(self, i: int) -> GrayFrame:
         self._pace(self.take.entries[i].gray_stamp_ns)
         f = self._read(self.take.gray, i)
-        return GrayFrame(f.image, self._relabel(f.seq), f.stamp_ns, f.mode, f.device_ns, f.truth)
+        return replace(f, seq=self._relabel(f.seq))  # the exposure is what the take recorded
 
     def _depth_at(self, i: int) -> DepthFrame:
         self._pace(self.take.entries[i].depth_stamp_ns)

@@ -88,6 +88,8 @@ class GrayFrame:
 
     ``stamp_ns`` is CLOCK_REALTIME at the end of exposure; ``device_ns`` the device's own clock
     where it has one (None otherwise); ``seq`` increases by at least 1 per capture of a camera.
+    ``exposure`` is the exposure the image had, as a multiple of its mode's (light collected x
+    gain; Camera.set_exposure): 1.0 unless a source was asked for another and could give it.
     """
 
     image: np.ndarray
@@ -96,6 +98,7 @@ class GrayFrame:
     mode: str
     device_ns: int | None = None
     truth: Truth | None = None
+    exposure: float = 1.0
 
 
 @dataclass(frozen=True)

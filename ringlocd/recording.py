@@ -6,7 +6,9 @@ A take is a directory::
                      numbers, column-major) plus "schema", "camera_id" and "depth_scale"
                      (depth units per metre; 1000 means mm). Extra keys are allowed.
     frames.jsonl     {"index": i, "gray_stamp_ns": int, "depth_stamp_ns": int, "mode": "..."}
-                     one line per frame, indices strictly increasing. Extra keys are allowed.
+                     one line per frame, indices strictly increasing. Extra keys are allowed;
+                     ringlocd's own: the device clocks ("gray_device_ns", ...), the
+                     after-image's stamps, and "gray_exposure" (GrayFrame.exposure, when not 1).
     NNNNNN.gray.png  8-bit, one channel       (NNNNNN = zero-padded index)
     NNNNNN.depth.png 16-bit, one channel, 0 = invalid, registered to the gray image
     NNNNNN.after.png optional: 8-bit, the gray image after the depth step (DepthFrame.after),
@@ -66,6 +68,7 @@ class FrameEntry:
     depth_device_ns: int | None = None
     after_stamp_ns: int | None = None  # present when the take holds the after-image
     after_device_ns: int | None = None
+    gray_exposure: float = 1.0  # the exposure the gray image had, as a multiple of its mode's
 
 
 # --- camera.json ---------------------------------------------------------------------------------
@@ -175,6 +178,14 @@ def _int_field(where: str, doc: dict[str, Any], key: str) -> int:
     return value
 
 
+def _exposure_field(where: str, doc: dict[str, Any]) -> float:
+    value = doc.get("gray_exposure", 1.0)
+    ok = isinstance(value, int | float) and not isinstance(value, bool)
+    if not ok or not math.isfinite(value) or value <= 0:
+        raise BadRecording(where, f"'gray_exposure' must be a positive number, got {value!r}")
+    return float(value)
+
+
 def parse_frames(path: Path) -> list[FrameEntry]:
     """Read and check frames.jsonl."""
     entries: list[FrameEntry] = []
@@ -185,17 +196,18 @@ def parse_frames(path: Path) -> list[FrameEntry]:
         mode = doc.get("mode")
         if mode not in MODES:
             raise BadRecording(where, f"'mode' must be one of {', '.join(MODES)}, got {mode!r}")
-        optional = [
-            _int_field(where, doc, k) if k in doc else None
+        optional = {
+            k: _int_field(where, doc, k) if k in doc else None
             for k in ("gray_device_ns", "depth_device_ns", "after_stamp_ns", "after_device_ns")
-        ]
+        }
         entries.append(
             FrameEntry(
                 index,
                 _int_field(where, doc, "gray_stamp_ns"),
                 _int_field(where, doc, "depth_stamp_ns"),
                 str(mode),
-                *optional,
+                **optional,
+                gray_exposure=_exposure_field(where, doc),
             )
         )
     if not entries:
@@ -311,7 +323,13 @@ class Take:
         e = self.entries[i]
         image = read_image(self.root / gray_name(e.index), np.uint8, self.intrinsics.shape)
         return GrayFrame(
-            image, e.index, e.gray_stamp_ns, e.mode, e.gray_device_ns, self.truth.get(e.index)
+            image,
+            e.index,
+            e.gray_stamp_ns,
+            e.mode,
+            e.gray_device_ns,
+            self.truth.get(e.index),
+            e.gray_exposure,
         )
 
     def depth(self, i: int) -> DepthFrame:
@@ -321,7 +339,9 @@ class Take:
         after = None
         if e.after_stamp_ns is not None:
             image = read_image(self.root / after_name(e.index), np.uint8, self.intrinsics.shape)
-            after = GrayFrame(image, e.index, e.after_stamp_ns, e.mode, e.after_device_ns)
+            after = GrayFrame(
+                image, e.index, e.after_stamp_ns, e.mode, e.after_device_ns, None, e.gray_exposure
+            )
         return DepthFrame(
             depth,
             e.index,
@@ -366,6 +386,8 @@ class TakeWriter:
             line["gray_device_ns"] = gray.device_ns
         if depth.device_ns is not None:
             line["depth_device_ns"] = depth.device_ns
+        if gray.exposure != 1.0:
+            line["gray_exposure"] = gray.exposure
         if depth.after is not None:
             _write_png(self.root / after_name(index), depth.after.image)
             line["after_stamp_ns"] = depth.after.stamp_ns

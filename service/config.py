@@ -38,6 +38,8 @@ class DaemonConfig:
     source: str = "sim://"
     camera_id: str = "cam0"
     mode: str = DEFAULT_MODE
+    # Steer the exposure between acquisitions from the rings' own level (ringlocd/exposure.py).
+    auto_exposure: bool = True
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
     preview: bool = False
     preview_hz: float = 1.0
@@ -58,7 +60,12 @@ ZENOH_LOG_LEVELS = ("trace", "debug", "info", "warn", "error", "off")
 
 # section -> key -> (attribute path, type)
 _SCHEMA: dict[str, dict[str, tuple[str, type]]] = {
-    "camera": {"source": ("source", str), "id": ("camera_id", str), "mode": ("mode", str)},
+    "camera": {
+        "source": ("source", str),
+        "id": ("camera_id", str),
+        "mode": ("mode", str),
+        "auto_exposure": ("auto_exposure", bool),
+    },
     "zenoh": {
         "mode": ("zenoh.mode", str),
         "listen": ("zenoh.listen", list),

@@ -50,6 +50,7 @@ from ringlocd.errors import (
     ConfigError,
     EndOfStream,
 )
+from ringlocd.exposure import next_exposure
 from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
 from ringlocd.modes import MODES, get_mode
 from ringlocd.pipeline import FrameResult, PipelineConfig, locate_pair
@@ -162,6 +163,10 @@ class Daemon:
         self._outlet_lock = threading.Lock()
         self._outlets_closed = False
         self._tracker = RingTracker()
+        # The exposure the next acquisition asks for, and the last one a processed frame had
+        # (both multiples of the mode's): the processing thread decides, the acquiring one asks.
+        self._exposure_next = 1.0
+        self._exposure_last = 1.0
         # Built here, before anything starts, so that a missing model stops the start (exit 2).
         self._pipeline = PipelineConfig(detector=make_detector(cfg.detector, cfg.model or None))
 
@@ -333,6 +338,8 @@ class Daemon:
                 backoff = self._reopen(camera, backoff)
                 continue
             try:
+                if self.cfg.auto_exposure:
+                    camera.set_exposure(self._exposure_next)
                 gray, depth = camera.acquire(self.mode)
             except EndOfStream as exc:
                 ended = True
@@ -384,6 +391,9 @@ class Daemon:
                 self._health.settle()
                 continue
             self._publish(outlets.poses, pair, result)
+            self._exposure_last = pair.gray.exposure
+            if self.cfg.auto_exposure:
+                self._exposure_next = next_exposure(pair.gray, result)
             if (
                 outlets.preview is not None
                 and time.monotonic() - last_preview >= 1.0 / self.cfg.preview_hz
@@ -482,6 +492,11 @@ class Daemon:
             "camera": camera,
             **snap,
             "mode": mode,
+            "exposure": {
+                "auto": self.cfg.auto_exposure,
+                "last": round(self._exposure_last, 4),
+                "next": round(self._exposure_next, 4),
+            },
             "detector": self._detector_info(),
             "version": __version__,
         }

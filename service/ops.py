@@ -131,6 +131,10 @@ def health_text(h: dict[str, Any]) -> str:
     intr = cam.get("intrinsics")
     if intr:
         lines[-1] += f", {intr['width']}x{intr['height']}, fx {intr['fx']:.1f}"
+    exp = h.get("exposure")
+    if exp:
+        steer = "auto" if exp["auto"] else "fixed"
+        lines[-1] += f", exposure x{exp['last']:.2f} ({steer}, next x{exp['next']:.2f})"
     lines.append(
         f"frames:  captured {f['captured']}, processed {f['processed']}, "
         f"dropped {f['dropped']}, rejected ROIs {f['rejected']}, errors {f['errors']}"

@@ -91,6 +91,44 @@ def test_poses_match_the_truth_with_stable_ids(daemon: DaemonProcess) -> None:
     assert len({next(iter(i)) for i in ids_per_ring.values()}) == 2
 
 
+# A scene three times too bright for the mode's exposure: every ring clipped at the first frame.
+CLIPPED_SIM = "sim://?seed=31&rings=2&tilt_deg=15&exposure=3&clock=virtual"
+
+
+@pytest.mark.parametrize("auto", [True, False])
+def test_the_exposure_follows_the_rings_until_they_stop_clipping(
+    auto: bool, tmp_path: Path
+) -> None:
+    """With auto exposure the daemon darkens a clipped scene within a few frames and then
+    publishes every ring; without it the same scene stays refused, each ring with the reason."""
+    config = tmp_path / "ringlocd.toml"
+    config.write_text(f"[camera]\nauto_exposure = {'true' if auto else 'false'}\n")
+    d = DaemonProcess(CLIPPED_SIM, extra=("--config", str(config)))
+    try:
+        d.wait_ready()
+        msgs = _poses(d.port, "ringloc/cam0/poses", 6)
+        with client(d.port) as s:
+            health, _ = get_json(s, "ringloc/cam0/health")
+    finally:
+        d.terminate()
+    validate("health", health)
+    truth = build_scene(SimParams(seed=31, rings=2, tilt_deg=15)).truth()
+    last = msgs[-1]
+    if not auto:
+        assert health["exposure"] == {"auto": False, "last": 1.0, "next": 1.0}
+        assert all(not m["markers"] for m in msgs)
+        assert sum("clipped" in r["reason"] for r in last["rejected"]) == 2  # one per ring
+        return
+    assert health["exposure"]["auto"] and 0.2 < health["exposure"]["last"] < 0.5
+    assert len(last["markers"]) == 2
+    for m in last["markers"]:
+        err = min(
+            np.linalg.norm(np.subtract(m["entry_point_mm"], t.entry_point_mm))
+            for t in truth.markers
+        )
+        assert err < 0.5
+
+
 def test_health_latency_and_mode_answer(daemon: DaemonProcess) -> None:
     with client(daemon.port) as s:
         health, _ = get_json(s, "ringloc/cam0/health")

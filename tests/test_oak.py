@@ -125,6 +125,43 @@ def test_every_mode_exposes_the_gray_image_as_brightly(monkeypatch: pytest.Monke
     assert fixed < levels["dynamic_fast"] - 60  # the flood's 120 DN, cut to 30
 
 
+def test_an_exposure_change_counts_only_from_frames_that_show_it() -> None:
+    """set_exposure reaches both mono cameras on depthai's own CameraControl, darker by time and
+    brighter by gain; the sensor takes it 0.1 s late (three frames, more than the two a light
+    switch waits), and the driver keeps only frames whose metadata shows it."""
+    oak = FakeOak(control_delay_s=0.1)
+    with OakCamera("oak://", backend=oak.backend()) as cam:
+        nominal = cam.capture_gray("static_balance")
+        assert cam.set_exposure(0.5) == 0.5
+        darker = cam.capture_gray("static_balance")
+        cameras = oak.devices[-1].pipeline.cameras  # type: ignore[union-attr]
+        assert len(cameras) == 2
+        for camera in cameras:
+            (_, ctrl), *_ = camera.controls
+            assert (ctrl.getExposureTime().total_seconds() * 1e6, ctrl.getSensitivity()) == (
+                4000,
+                REFERENCE_ISO,
+            )
+        assert (nominal.exposure, darker.exposure) == (1.0, 0.5)
+        lit = float(nominal.image[80:].mean()) - 39.5  # the fake's unlit level is 20..59
+        assert float(darker.image[80:].mean()) - 39.5 == pytest.approx(lit / 2, abs=1.5)
+        cam.set_exposure(2.0)
+        assert cam.capture_gray("static_balance").exposure == 2.0  # ISO 800 at 8000 us
+        assert cam.capture_gray("dynamic_fast").exposure == 1.0  # ISO 1600 already: no more
+
+
+def test_without_the_metadata_check_the_old_exposure_leaks(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr(oak_camera, "_exposed_as", lambda frame, exposure: True)
+    with OakCamera("oak://", backend=FakeOak(control_delay_s=0.1).backend()) as cam:
+        nominal = float(cam.capture_gray("static_balance").image[80:].mean())
+        cam.set_exposure(0.5)
+        first = cam.capture_gray("static_balance")
+    assert first.exposure == 1.0  # the frame says so: it still had the old exposure
+    assert float(first.image[80:].mean()) == pytest.approx(nominal, abs=1.5)
+
+
 def test_a_mode_the_sensor_gain_cannot_brighten_is_refused() -> None:
     short = replace(MODES["dynamic_fast"], name="too_short", gray_exposure_us=1000)
     with pytest.raises(ConfigError, match=r"too_short: a 1000 us exposure needs ISO 3200"):

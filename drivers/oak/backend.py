@@ -35,6 +35,7 @@ class RawFrame:
     host_s: float  # host-synced start of the exposure (time.monotonic() clock)
     device_s: float  # the device's own clock, at the same moment
     exposure_s: float = 0.0  # so the end of the exposure, which frame stamps mean, is known
+    iso: int = 0  # the gain the frame was taken at (0: the frame does not say)
 
 
 @dataclass(frozen=True)
@@ -79,6 +80,11 @@ class OakLink(Protocol):
 
     def set_illumination(self, projector: float, flood: float) -> None:
         """Dot projector and flood light intensities, 0..1."""
+        ...
+
+    def set_exposure(self, exposure_us: int, iso: int) -> None:
+        """Both mono cameras' manual exposure from now on. The sensors take it some frames
+        later, so frames say what they had (RawFrame.exposure_s, RawFrame.iso)."""
         ...
 
     def next_gray(self, timeout_s: float) -> RawFrame | None:

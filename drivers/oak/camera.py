@@ -25,7 +25,12 @@ import numpy as np
 from ringlocd.drivers.base import Camera, DeviceFacts
 from ringlocd.drivers.oak import usb
 from ringlocd.drivers.oak.backend import DeviceLost, DeviceRecord, OakBackend, OakLink, RawFrame
-from ringlocd.drivers.oak.settings import SETTLE_FRAMES, stream_settings
+from ringlocd.drivers.oak.settings import (
+    SETTLE_FRAMES,
+    exposure_for,
+    exposure_scale,
+    stream_settings,
+)
 from ringlocd.errors import BadFrame, CameraUnavailable, CaptureTimeout
 from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
 from ringlocd.modes import DEFAULT_MODE, QualityMode, get_mode
@@ -71,6 +76,7 @@ class OakCamera(Camera):
         self._clock_offset_s: float | None = None  # host-synced minus device time, last frame
         self._last_mode = get_mode(DEFAULT_MODE)
         self._last_reset = -1e9
+        self._sent: tuple[int, int] | None = None  # (exposure us, ISO) last set on the link
 
     # --- lifecycle -------------------------------------------------------------------------------
     def _get_backend(self) -> OakBackend:
@@ -132,6 +138,7 @@ class OakCamera(Camera):
         except (DeviceLost, RuntimeError) as exc:
             raise CameraUnavailable(f"{self.url}: cannot start the device: {exc}") from None
         self._link, self.device, self._last_mode = link, device, mode
+        self._sent = (link.settings.exposure_us, link.settings.iso)  # the initial control
         k = link.intrinsics()
         s = link.settings
         self._intr = Intrinsics(s.width, s.height, k.fx, k.fy, k.cx, k.cy, 1000.0, source=k.source)
@@ -173,8 +180,11 @@ class OakCamera(Camera):
         count: int,
         deadline_s: float,
         what: str,
+        exposure: tuple[int, int] | None = None,
     ) -> list[RawFrame]:
-        """``count`` frames exposed after ``after_s``, discarding older ones in flight."""
+        """``count`` frames exposed after ``after_s``, discarding older ones in flight, and,
+        given ``exposure`` (us, ISO), those whose own metadata shows another: the sensors take a
+        new exposure some frames after it is sent, and no timestamp says which."""
         frames: list[RawFrame] = []
         while len(frames) < count:
             left = deadline_s - time.monotonic()
@@ -186,7 +196,7 @@ class OakCamera(Camera):
             frame = read(min(left, 0.5))
             if frame is None:
                 continue
-            if frame.host_s < after_s:
+            if frame.host_s < after_s or not _exposed_as(frame, exposure):
                 self.discarded += 1
                 continue
             frames.append(frame)
@@ -196,6 +206,15 @@ class OakCamera(Camera):
         """Set the emitters; return the host time after which frames carry the new light."""
         link.set_illumination(projector, flood)
         return time.monotonic() + SETTLE_FRAMES / link.settings.fps
+
+    def _set_exposure(self, link: OakLink, mode: QualityMode) -> tuple[int, int]:
+        """Send the exposure the camera was asked for (set_exposure) where the link has
+        another; return it as (us, ISO)."""
+        want = exposure_for(mode, self._exposure)
+        if want != self._sent:
+            link.set_exposure(*want)
+            self._sent = want
+        return want
 
     def _stamp(self, frame: RawFrame) -> tuple[int, int]:
         """CLOCK_REALTIME and device ns of the end of the frame's exposure (the contract's)."""
@@ -259,16 +278,29 @@ class OakCamera(Camera):
     # --- captures --------------------------------------------------------------------------------
     def _gray(self, mode: QualityMode) -> GrayFrame:
         link = self._ready(mode)
+        exposure = self._set_exposure(link, mode)
         after = self._switch(link, 0.0, mode.flood)
         deadline = time.monotonic() + mode.gray_s + TIMEOUT_MARGIN_S
-        (frame,) = self._clean_frames(link.next_gray, after, 1, deadline, "gray")
+        (frame,) = self._clean_frames(link.next_gray, after, 1, deadline, "gray", exposure)
+        return self._gray_frame(frame, mode, self._next_seq(), exposure)
+
+    def _gray_frame(
+        self, frame: RawFrame, mode: QualityMode, seq: int, exposure: tuple[int, int]
+    ) -> GrayFrame:
         stamp, dev = self._stamp(frame)
+        had = (frame.exposure_s * 1e6, frame.iso) if frame.iso else exposure
         return GrayFrame(
-            np.ascontiguousarray(frame.data, np.uint8), self._next_seq(), stamp, mode.name, dev
+            np.ascontiguousarray(frame.data, np.uint8),
+            seq,
+            stamp,
+            mode.name,
+            dev,
+            exposure=exposure_scale(mode, *had),
         )
 
     def _depth(self, mode: QualityMode) -> DepthFrame:
         link = self._ready(mode)
+        self._set_exposure(link, mode)  # already in force after the gray step of the pair
         after = self._switch(link, mode.projector, 0.0)
         deadline = time.monotonic() + mode.depth_s + TIMEOUT_MARGIN_S
         frames = self._clean_frames(link.next_depth, after, mode.depth_frames, deadline, "depth")
@@ -278,22 +310,25 @@ class OakCamera(Camera):
 
     def _oneshot(self, mode: QualityMode) -> tuple[GrayFrame, DepthFrame]:
         link = self._ready(mode)
+        exposure = self._set_exposure(link, mode)
         after = self._switch(link, mode.projector, mode.flood)
         deadline = time.monotonic() + mode.acquisition_s + TIMEOUT_MARGIN_S
+        (gray,) = self._clean_frames(link.next_gray, after, 1, deadline, "gray", exposure)
         (depth,) = self._clean_frames(link.next_depth, after, 1, deadline, "depth")
-        (gray,) = self._clean_frames(link.next_gray, after, 1, deadline, "gray")
         # The same exposure on both streams: step the one that is behind until the sequence
         # numbers meet. A slow host may find the other queue has already dropped the match.
         while gray.sequence != depth.sequence:
             if gray.sequence < depth.sequence:
-                (gray,) = self._clean_frames(link.next_gray, after, 1, deadline, "gray")
+                (gray,) = self._clean_frames(link.next_gray, after, 1, deadline, "gray", exposure)
             else:
                 (depth,) = self._clean_frames(link.next_depth, after, 1, deadline, "depth")
-        stamp, dev = self._stamp(depth)
         seq = self._next_seq()
+        gray_frame = self._gray_frame(gray, mode, seq, exposure)
         return (
-            GrayFrame(np.ascontiguousarray(gray.data, np.uint8), seq, stamp, mode.name, dev),
-            DepthFrame(self._to_grid(depth.data), seq, stamp, mode.name, dev),
+            gray_frame,
+            DepthFrame(
+                self._to_grid(depth.data), seq, gray_frame.stamp_ns, mode.name, gray_frame.device_ns
+            ),
         )
 
     def _to_grid(self, depth: np.ndarray) -> np.ndarray:
@@ -319,6 +354,13 @@ class OakCamera(Camera):
 
     def _capture_oneshot(self, mode: QualityMode) -> tuple[GrayFrame, DepthFrame]:
         return self._guard(lambda: self._oneshot(mode))
+
+
+def _exposed_as(frame: RawFrame, exposure: tuple[int, int] | None) -> bool:
+    """The frame's own metadata shows ``exposure`` (us, ISO), or says nothing, or none is asked."""
+    if exposure is None or not frame.iso:
+        return True
+    return frame.iso == exposure[1] and abs(frame.exposure_s * 1e6 - exposure[0]) <= 1.0
 
 
 def realtime_minus_monotonic_ns() -> int:

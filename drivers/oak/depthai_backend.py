@@ -16,7 +16,7 @@ from __future__ import annotations
 import datetime
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import cv2
@@ -115,14 +115,14 @@ class DepthaiLink:
         try:
             # Set before anything can fail: a device that drops out must end this link at once.
             self._device.setMaxReconnectionAttempts(MAX_RECONNECTION_ATTEMPTS)
-            self._pipeline, self._gray_q, self._depth_q = self._build(api, settings)
+            self._pipeline, self._gray_q, self._depth_q, self._controls = self._build(api, settings)
             self._pipeline.start()
             self._intr = self._read_intrinsics()
         except Exception:
             self._device.close()
             raise
 
-    def _build(self, api: DaiApi, s: StreamSettings) -> tuple[Any, Any, Any]:
+    def _build(self, api: DaiApi, s: StreamSettings) -> tuple[Any, Any, Any, list[Any]]:
         p = api.pipeline(self._device)
         prepare_pipeline(p)
         size = (s.stereo_width, s.stereo_height)
@@ -142,7 +142,9 @@ class DepthaiLink:
         configure_stereo(stereo.initialConfig, s)
         gray_q = stereo.rectifiedLeft.createOutputQueue(maxSize=4, blocking=False)
         depth_q = stereo.depth.createOutputQueue(maxSize=8, blocking=False)
-        return p, gray_q, depth_q
+        # Input queues exist only if made before the pipeline starts.
+        controls = [cam.inputControl.createInputQueue() for cam in (left, right)]
+        return p, gray_q, depth_q, controls
 
     def _read_intrinsics(self) -> LinkIntrinsics:
         """From the first rectified-left frame's own transformation; else from CAM_C.
@@ -176,6 +178,17 @@ class DepthaiLink:
         if not (ok_p and ok_f):
             raise DeviceLost("no IR driver answered (is this an OAK-D Pro?)")
 
+    def set_exposure(self, exposure_us: int, iso: int) -> None:
+        ctrl = dai.CameraControl()
+        ctrl.setManualExposure(int(exposure_us), int(iso))
+        try:
+            for queue in self._controls:
+                queue.send(ctrl)
+        except Exception as exc:
+            if _lost(exc):
+                raise DeviceLost(f"setting the exposure: {exc}") from None
+            raise
+
     def _get(self, queue: Any, timeout_s: float) -> Any:
         try:
             msg = queue.get(datetime.timedelta(seconds=timeout_s))
@@ -199,6 +212,7 @@ class DepthaiLink:
             msg.getTimestamp(START).total_seconds(),
             msg.getTimestampDevice(START).total_seconds(),
             msg.getExposureTime().total_seconds(),
+            int(msg.getSensitivity()),
         )
 
     def next_gray(self, timeout_s: float) -> RawFrame | None:
@@ -214,7 +228,7 @@ class DepthaiLink:
             )
         # 400P modes match on 640x400; the gray image stays on the 800P grid of the contract.
         big = cv2.resize(frame.data, (s.width, s.height), interpolation=cv2.INTER_LINEAR)
-        return RawFrame(big, frame.sequence, frame.host_s, frame.device_s, frame.exposure_s)
+        return replace(frame, data=big)
 
     def next_depth(self, timeout_s: float) -> RawFrame | None:
         return self._next(self._depth_q, timeout_s)

@@ -58,6 +58,23 @@ def gray_iso(mode: QualityMode) -> int:
     return iso
 
 
+def exposure_for(mode: QualityMode, scale: float) -> tuple[int, int]:
+    """(exposure us, ISO) that expose ``mode``'s gray image at ``scale`` x its own exposure.
+
+    Darker by a shorter exposure at the mode's gain (less motion blur, the same noise per
+    electron); brighter by gain alone, up to the sensor's ISO limit, because the mode's exposure
+    is its motion budget. So dynamic_fast, already at ISO 1600, cannot be brightened."""
+    iso = gray_iso(mode)
+    if scale <= 1.0:
+        return max(1, round(mode.gray_exposure_us * scale)), iso
+    return mode.gray_exposure_us, min(ISO_RANGE[1], round(iso * scale))
+
+
+def exposure_scale(mode: QualityMode, exposure_us: float, iso: float) -> float:
+    """What ``exposure_us`` at ``iso`` is, as a multiple of ``mode``'s own gray exposure."""
+    return float(exposure_us * iso) / float(mode.gray_exposure_us * gray_iso(mode))
+
+
 def stream_settings(mode: QualityMode) -> StreamSettings:
     """The pipeline settings for ``mode``."""
     sw, sh = STEREO_GRID[mode.depth_resolution]

@@ -9,6 +9,7 @@ import numpy as np
 
 from ringlocd.clock import Clock, SystemClock, VirtualClock
 from ringlocd.drivers.base import Camera
+from ringlocd.drivers.oak import settings as oak_settings
 from ringlocd.drivers.sim.params import SimParams
 from ringlocd.drivers.sim.render import INTRINSICS, Renderer
 from ringlocd.drivers.sim.scene import Scene, build_scene
@@ -105,10 +106,12 @@ class SimCamera(Camera):
         offset += moved_mm
         renderer, scene, origin = self._render(offset)
         seq = self._next_seq()
+        sensor = oak_settings.exposure_for(mode, self._exposure)
         image = renderer.gray(
-            renderer.hits(origin), origin, mode, self.params.lux, self._rng(seq, 1)
+            renderer.hits(origin), origin, mode, self.params.lux, self._rng(seq, 1), sensor
         )
-        return GrayFrame(image, seq, stamp, mode.name, dev, scene.truth(offset))
+        exposure = oak_settings.exposure_scale(mode, *sensor)
+        return GrayFrame(image, seq, stamp, mode.name, dev, scene.truth(offset), exposure)
 
     def _depth(self, mode: QualityMode, step_s: float) -> DepthFrame:
         offset, stamp, dev = self._expose(step_s)
@@ -138,10 +141,12 @@ class SimCamera(Camera):
         renderer, scene, origin = self._render(offset)
         hits = renderer.hits(origin)
         seq = self._next_seq()
-        image = renderer.gray(hits, origin, mode, self.params.lux, self._rng(seq, 1))
+        sensor = oak_settings.exposure_for(mode, self._exposure)
+        image = renderer.gray(hits, origin, mode, self.params.lux, self._rng(seq, 1), sensor)
         depth = renderer.depth(hits, origin, mode, self._rng(seq, 2))
         truth = scene.truth(offset)
+        exposure = oak_settings.exposure_scale(mode, *sensor)
         return (
-            GrayFrame(image, seq, stamp, mode.name, dev, truth),
+            GrayFrame(image, seq, stamp, mode.name, dev, truth, exposure),
             DepthFrame(depth, seq, stamp, mode.name, dev, truth),
         )

@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 import open3d as o3d
 
+from ringlocd.drivers.oak import settings as oak_settings
 from ringlocd.drivers.sim import variation as var
 from ringlocd.drivers.sim.scene import ALBEDO, Scene
 from ringlocd.drivers.sim.variation import ImagingParams
@@ -212,8 +213,11 @@ class Renderer:
         mode: QualityMode,
         lux: float,
         rng: np.random.Generator,
+        sensor: tuple[int, int] | None = None,
     ) -> np.ndarray:
-        """The 8-bit gray image for ``mode`` (projector on only in oneshot)."""
+        """The 8-bit gray image for ``mode`` (projector on only in oneshot). ``sensor`` is the
+        (exposure us, ISO) the driver set (drivers/oak/settings.exposure_for); None: the mode's
+        own."""
         im = self.imaging
         flood = hits.radiance_flood
         if im.specular > 0:
@@ -223,7 +227,11 @@ class Renderer:
         if mode.oneshot:
             radiance = radiance + mode.projector * self._speckle_term(hits, origin)
         radiance = self._blur(radiance * im.exposure, hits.z)
-        return _expose(radiance, mode.gray_exposure_us, rng, im.noise, im.gamma)
+        exposure_us, gain = float(mode.gray_exposure_us), mode.gray_gain
+        if sensor is not None:  # a driver's exposure: time collects light, ISO amplifies it
+            exposure_us = float(sensor[0])
+            gain = mode.gray_gain * sensor[1] / oak_settings.gray_iso(mode)
+        return _expose(radiance, exposure_us, gain, rng, im.noise, im.gamma)
 
     def _speckle_term(self, hits: Hits, origin: np.ndarray) -> np.ndarray:
         p = hits.points - (origin + np.array([PROJECTOR_X_MM, 0.0, 0.0]))
@@ -332,19 +340,21 @@ def _correlated_noise(shape: tuple[int, int], rng: np.random.Generator) -> np.nd
 def _expose(
     radiance_dn: np.ndarray,
     exposure_us: float,
+    gain: float,
     rng: np.random.Generator,
     noise_gain: float = 1.0,
     gamma: float = 1.0,
 ) -> np.ndarray:
-    """Electrons with shot and read noise, the mode's gain back to the reference brightness
-    (QualityMode.gray_gain, as the OAK driver's ISO does), the sensor's tone curve, 8-bit.
+    """Electrons collected in ``exposure_us`` with shot and read noise, amplified by ``gain``
+    (relative to REFERENCE_ISO: a mode's QualityMode.gray_gain brings its exposure back to the
+    reference brightness, as the OAK driver's ISO does), the sensor's tone curve, 8-bit.
     ``noise_gain`` scales both noises (a noisier or quieter sensor)."""
     electrons = (
         np.maximum(radiance_dn, 0.0) * ELECTRONS_PER_DN * (exposure_us / REFERENCE_EXPOSURE_US)
     )
     sd = noise_gain * np.sqrt(electrons + READ_NOISE_E**2)
     noisy = electrons + rng.standard_normal(electrons.shape) * sd
-    dn = var.response(noisy / ELECTRONS_PER_DN * (REFERENCE_EXPOSURE_US / exposure_us), gamma)
+    dn = var.response(noisy / ELECTRONS_PER_DN * gain, gamma)
     return np.clip(np.rint(dn), 0, 255).astype(np.uint8)
 
 

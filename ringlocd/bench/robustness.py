@@ -6,6 +6,11 @@ cell holds ``scenes`` static scenes at random distance (300-600 mm) and tilt (0-
 rings and a look-alike (sticker or electrode), each captured ``frames`` times. Per cell: recall,
 false poses, entry error p95, MDM (the paper's mean deviation from the mean, split at 450 mm),
 and the coverage of the stated ``r95_mm`` (the share of true errors inside it).
+
+The captures of a scene follow one another as in the daemon: with auto exposure (its default),
+each asks for the exposure the previous one's rings called for (ringlocd/exposure.py), from 1.0 at
+the first, so a scene too bright or too dim for the mode loses its first capture or two, as a
+daemon does after it starts or the scene changes. ``--fixed-exposure`` keeps every capture at 1.0.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ from ringlocd.bench.matching import match, repeatability, share_interval
 from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
 from ringlocd.drivers.sim.variation import AXES, draw
+from ringlocd.exposure import next_exposure
 from ringlocd.pipeline import locate_pair
 from ringlocd.progress import Progress
 
@@ -88,21 +94,25 @@ def scene_url(cell: Cell, k: int) -> tuple[str, str, float]:
     return "sim://?" + urlencode(params), mode, distance
 
 
-def run_scene(task: tuple[Cell, int, int]) -> dict[str, Any]:
+def run_scene(task: tuple[Cell, int, int, bool]) -> dict[str, Any]:
     """Capture one scene ``frames`` times and score every frame against its truth."""
-    cell, k, frames = task
+    cell, k, frames, auto_exposure = task
     url, mode, distance = scene_url(cell, k)
     truth_n = detected = fps = 0
     errors: list[float] = []
     inside = 0
     tracks: dict[int, list[tuple[float, float, float]]] = {}
     reasons: dict[str, int] = {}
+    exposures: list[float] = []
     with camera_for_url(url, clock=VirtualClock()) as cam:
         for _ in range(frames):
             gray, depth = cam.acquire(mode)
             assert depth.truth is not None
             truth = depth.truth.markers
             res = locate_pair(gray, depth, cam.intrinsics)
+            exposures.append(gray.exposure)
+            if auto_exposure:
+                cam.set_exposure(next_exposure(gray, res))
             m = match(res.markers, truth)
             truth_n += len(truth)
             fps += len(m.false_positives)
@@ -133,6 +143,7 @@ def run_scene(task: tuple[Cell, int, int]) -> dict[str, Any]:
         "inside_r95": inside,
         "mdm_mm": mdms,
         "rejections": reasons,
+        "exposures": exposures,
     }
 
 
@@ -180,10 +191,12 @@ def _passes(c: dict[str, Any]) -> dict[str, bool | None]:
     }
 
 
-def _tasks(selected: list[Cell], scenes: int, frames: int) -> Iterator[tuple[Cell, int, int]]:
+def _tasks(
+    selected: list[Cell], scenes: int, frames: int, auto_exposure: bool
+) -> Iterator[tuple[Cell, int, int, bool]]:
     for c in selected:
         for k in range(scenes):
-            yield (c, k, frames)
+            yield (c, k, frames, auto_exposure)
 
 
 def run(
@@ -193,10 +206,11 @@ def run(
     progress: bool = True,
     only: str | None = None,
     workers: int = 2,
+    auto_exposure: bool = True,
 ) -> dict[str, Any]:
     """Run the matrix (or the cells whose name contains ``only``); write JSON and a heatmap."""
     selected = [c for c in cells() if only is None or only in c.name]
-    tasks = list(_tasks(selected, scenes, frames))
+    tasks = list(_tasks(selected, scenes, frames, auto_exposure))
     bar = Progress(len(tasks), "bench robustness", enabled=progress)
     results: dict[str, list[dict[str, Any]]] = {c.name: [] for c in selected}
     if workers > 1:
@@ -214,6 +228,7 @@ def run(
         "bench": "robustness",
         "scenes_per_cell": scenes,
         "frames_per_scene": frames,
+        "auto_exposure": auto_exposure,
         "targets": TARGETS,
         "cells": matrix,
         # A cell of 18 poses cannot tell 95 % coverage from 100 % (18 of 18 comes up 40 % of the
@@ -250,7 +265,8 @@ def text(report: dict[str, Any]) -> str:
     )
     lines = [
         f"bench robustness: {report['scenes_per_cell']} scenes x {report['frames_per_scene']} "
-        "frames per cell, 300-600 mm, 0-45 deg, 3 rings + 1 look-alike each",
+        "frames per cell, 300-600 mm, 0-45 deg, 3 rings + 1 look-alike each, "
+        + ("auto exposure" if report.get("auto_exposure", True) else "fixed exposure"),
         head,
     ]
     rows = [*report["cells"].items(), ("all cells, pooled", report["pooled"])]

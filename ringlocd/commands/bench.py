@@ -33,7 +33,12 @@ def _robustness(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
     from ringlocd.bench import robustness
 
     result = robustness.run(
-        args.scenes, args.frames, args.out, progress=not args.json, only=args.only
+        args.scenes,
+        args.frames,
+        args.out,
+        progress=not args.json,
+        only=args.only,
+        auto_exposure=not args.fixed_exposure,
     )
     return result, robustness.text(result)
 
@@ -196,6 +201,12 @@ def _add_robustness_and_latency(benches: Any) -> None:
     b.add_argument("--frames", type=positive, default=4, help="captures per scene (default: 4)")
     b.add_argument(
         "--only", default=None, metavar="TEXT", help="only the cells whose name contains TEXT"
+    )
+    b.add_argument(
+        "--fixed-exposure",
+        action="store_true",
+        help="every capture at the mode's exposure (default: each capture at the exposure the "
+        "previous one's rings asked for, as the daemon does)",
     )
     _out(b, "robustness.json and .png")
     _json(b)

@@ -22,7 +22,10 @@ from what we meant shows up here as it would on the device:
   in force when its exposure *started* (the timestamp is its end, as depthai's is);
 - **400P**: the rectified left image comes at the stereo grid's size;
 - **exposure**: the gray level the flood gives goes with exposure time x ISO (LIT_DN at
-  LIT_EXPOSURE), so a short exposure at a low ISO is dark.
+  LIT_EXPOSURE), so a short exposure at a low ISO is dark; a CameraControl sent on a camera's
+  ``inputControl`` queue takes effect ``control_delay_s`` late (a few frames, as the sensor's
+  register update does), only on a queue made before the pipeline started, and each frame says
+  the exposure and ISO it had.
 
 Frames are made when read (the newest the queue would hold, at ``fps``), not by a thread. Gray
 pixel (0, 2) of the output grid (PROJECTOR_PX) is 255 when the projector lit the exposure and
@@ -68,6 +71,7 @@ class FakeOak:
         appear_after_s: float | None = None,
         speed: str = "SUPER",
         light_delay_s: float = 0.02,
+        control_delay_s: float = 0.1,
         reconnect_idle_s: float = 10.0,
         autocal_s: float = 2.5,
         temperature_c: float = 46.5,
@@ -76,6 +80,7 @@ class FakeOak:
         self.temperature_c = temperature_c
         self.speed = speed
         self.light_delay_s = light_delay_s
+        self.control_delay_s = control_delay_s
         self.reconnect_idle_s = reconnect_idle_s
         self.autocal_s = autocal_s
         self.generation = 0  # an unplug ends every device handle opened before it
@@ -252,8 +257,18 @@ class FakeCamera:
     def __init__(self, pipeline: FakePipeline) -> None:
         self.pipeline = pipeline
         self.initialControl = dai.CameraControl()
+        self.inputControl = FakeControlInput(self)
         self.socket: Any = None
         self.fps = 30.0
+        self.controls: list[tuple[float, dai.CameraControl]] = []  # (in force from, control)
+
+    def control_at(self, t: float) -> dai.CameraControl:
+        """The control in force for an exposure that starts at ``t``."""
+        now = self.initialControl
+        for since, ctrl in self.controls:
+            if since <= t:
+                now = ctrl
+        return now
 
     def build(self, socket: Any) -> FakeCamera:
         self.socket = socket
@@ -262,6 +277,29 @@ class FakeCamera:
     def requestOutput(self, size: tuple[int, int], type: Any, fps: float) -> tuple[int, int]:
         self.fps = float(fps)
         return size
+
+
+class FakeControlInput:
+    """A camera's ``inputControl``: its queue must exist before the pipeline starts."""
+
+    def __init__(self, camera: FakeCamera) -> None:
+        self.camera = camera
+
+    def createInputQueue(self) -> FakeControlQueue:
+        if self.camera.pipeline.isRunning():
+            raise RuntimeError("Cannot create input queue after the pipeline was started")
+        return FakeControlQueue(self.camera)
+
+
+class FakeControlQueue:
+    def __init__(self, camera: FakeCamera) -> None:
+        self.camera = camera
+
+    def send(self, ctrl: dai.CameraControl) -> None:
+        device = self.camera.pipeline.device
+        if device._state() == "closed":
+            raise _closed()
+        self.camera.controls.append((time.monotonic() + device.oak.control_delay_s, ctrl))
 
 
 class FakeOutput:
@@ -385,7 +423,8 @@ class FakeQueue:
 
     def _frame(self, k: int, end: float, period: float) -> dai.ImgFrame:
         pipeline = self.stereo.pipeline
-        control = pipeline.cameras[0].initialControl
+        # The exposure in force one frame period before the end: the start of the longest one.
+        control = pipeline.cameras[0].control_at(end - period)
         exposure = control.getExposureTime()
         projector, flood = pipeline.device.light_at(end - exposure.total_seconds())
         exposure_iso = exposure.total_seconds() * 1e6 * control.getSensitivity()

@@ -1,0 +1,68 @@
+"""Exposure control on the rings: the next acquisition's exposure from this one's ring levels.
+
+A fixed exposure suits one distance. The flood's light on the ceramic falls with the square of the
+distance (x1.8 at 300 mm against 400 mm, x0.44 at 600 mm), the flood's hot spot and the lens's
+vignetting add up to x2 across the field, and a real unit's flood power, the room's ambient light
+and the glaze differ from any model of them. A clipped ring has no edges (mask.py refuses it and
+says so) and a dim one has noisy ones, so the daemon steers the exposure between acquisitions,
+from what the rings themselves show. Skin and the black surround fill most of the image: a mean
+over it would leave the ceramic clipped.
+
+The rule, per frame:
+
+- **Level**: the median, over the detector's proposals, of each box's LEVEL_PERCENTILE-th
+  percentile. The annulus covers 65 % of its box at any tilt (an ellipse fills pi/4 of its box,
+  the hole takes (5/12)^2 of it), so that percentile lies in the ceramic, below the glaze's small
+  highlight. The median ignores a lone white sticker or a lit patch of skin.
+- **Clipped** (the level at CLIPPED_DN): the next exposure is half this one. The level no longer
+  says how far over it is, so the step is fixed; a few frames bring it down from x4.
+- **Outside LOW_DN..HIGH_DN**: scale by TARGET_DN / level. TARGET_DN is 70 % of full scale, so a
+  ring 40 % brighter than the median one (the hot spot, or a ring 18 % nearer) still does not
+  clip; HIGH_DN keeps a tenth of the range free, LOW_DN is half the target, where the edges'
+  signal-to-noise ratio has halved. Inside the band the exposure holds, so ring-to-ring spread
+  does not make it hunt.
+- **No proposal**: hold. Nothing to measure is no evidence of a wrong exposure.
+
+The frame's own ``GrayFrame.exposure`` is the present value: a camera that could not give what
+was asked (a take, or the OAK's gain limit) reports what it gave, so the controller never winds
+up. The result is a pure function of the frame and its result, so the same take gives the same
+exposures.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ringlocd.frames import GrayFrame
+from ringlocd.pipeline.mask import CLIPPED_DN
+from ringlocd.pipeline.types import FrameResult
+
+LEVEL_PERCENTILE = 80.0
+TARGET_DN = 180.0
+HIGH_DN = 230.0
+LOW_DN = 90.0
+CLIPPED_STEP = 0.5
+
+
+def ring_level(image: np.ndarray, result: FrameResult) -> float | None:
+    """The rings' level (DN) in ``image``: the median of the proposals' box percentiles; None
+    without a proposal."""
+    levels = []
+    for det in result.proposals:
+        x, y, w, h = det.box
+        box = image[max(y, 0) : y + h, max(x, 0) : x + w]
+        if box.size:
+            levels.append(float(np.percentile(box, LEVEL_PERCENTILE)))
+    return float(np.median(levels)) if levels else None
+
+
+def next_exposure(gray: GrayFrame, result: FrameResult) -> float:
+    """The exposure (a multiple of the mode's) to ask for next, after ``gray`` gave ``result``."""
+    level = ring_level(gray.image, result)
+    if level is None:
+        return gray.exposure
+    if level >= CLIPPED_DN:
+        return gray.exposure * CLIPPED_STEP
+    if level > HIGH_DN or level < LOW_DN:
+        return gray.exposure * TARGET_DN / max(level, 1.0)
+    return gray.exposure
