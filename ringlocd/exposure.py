@@ -25,8 +25,8 @@ The rule, per frame:
 
 The frame's own ``GrayFrame.exposure`` is the present value: a camera that could not give what
 was asked (a take, or the OAK's gain limit) reports what it gave, so the controller never winds
-up. The result is a pure function of the frame and its result, so the same take gives the same
-exposures.
+up. The decision is a pure function of the frame and its result. Which acquisition it reaches
+depends on timing: the daemon captures the next pair while it processes this one.
 """
 
 from __future__ import annotations

@@ -381,6 +381,10 @@ class Daemon:
                 continue
             try:
                 result = locate_pair(pair.gray, pair.depth, pair.intrinsics, config, executor=pool)
+                # Decided here, inside the guard: the next acquisition's exposure, from this
+                # frame's rings (the acquiring thread reads it; a float assignment is atomic).
+                if self.cfg.auto_exposure:
+                    self._exposure_next = next_exposure(pair.gray, result)
             except (BadFrame, CameraError) as exc:
                 self._health.error("bad frame", exc)
                 self._health.settle()
@@ -392,8 +396,6 @@ class Daemon:
                 continue
             self._publish(outlets.poses, pair, result)
             self._exposure_last = pair.gray.exposure
-            if self.cfg.auto_exposure:
-                self._exposure_next = next_exposure(pair.gray, result)
             if (
                 outlets.preview is not None
                 and time.monotonic() - last_preview >= 1.0 / self.cfg.preview_hz

@@ -153,13 +153,24 @@ def test_an_exposure_change_counts_only_from_frames_that_show_it() -> None:
 def test_without_the_metadata_check_the_old_exposure_leaks(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    monkeypatch.setattr(oak_camera, "_exposed_as", lambda frame, exposure: True)
+    monkeypatch.setattr(OakCamera, "_exposed_as", lambda self, frame, exposure: True)
     with OakCamera("oak://", backend=FakeOak(control_delay_s=0.1).backend()) as cam:
         nominal = float(cam.capture_gray("static_balance").image[80:].mean())
         cam.set_exposure(0.5)
         first = cam.capture_gray("static_balance")
     assert first.exposure == 1.0  # the frame says so: it still had the old exposure
     assert float(first.image[80:].mean()) == pytest.approx(nominal, abs=1.5)
+
+
+def test_frames_without_exposure_metadata_are_settled_by_time() -> None:
+    """Should the device's frames not say what exposure they had, a change still lands: frames
+    exposed within CONTROL_SETTLE_FRAMES of it are discarded, and a warning says why."""
+    with OakCamera("oak://", backend=FakeOak(exposure_metadata=False).backend()) as cam:
+        nominal = float(cam.capture_gray("static_balance").image[80:].mean())
+        cam.set_exposure(0.5)
+        darker = cam.capture_gray("static_balance")
+    assert darker.exposure == 0.5  # as commanded: nothing else to go by
+    assert float(darker.image[80:].mean()) - 39.5 == pytest.approx((nominal - 39.5) / 2, abs=1.5)
 
 
 def test_a_mode_the_sensor_gain_cannot_brighten_is_refused() -> None:

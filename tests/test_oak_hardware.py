@@ -37,6 +37,22 @@ def test_two_step_frames_keep_the_contract_and_the_lights_apart() -> None:
     assert high_freq(speckled.image) > 1.5 * high_freq(gray.image)
 
 
+def test_an_exposure_change_reaches_the_sensor_and_the_frames_say_so() -> None:
+    """The runtime CameraControl lands, the driver waits for frames that show it, and the
+    image darkens with it; every mode's gray image is about as bright at exposure 1, and every
+    mode's depth still fills (the gain per mode brightens the projector's dots too)."""
+    with camera_for_url("oak://") as cam:
+        levels = {m: float(np.mean(cam.capture_gray(m).image)) for m in MODES if m != "oneshot"}
+        fill = {m: float((cam.acquire(m)[1].depth > 0).mean()) for m in MODES}
+        full = cam.capture_gray("static_balance")
+        cam.set_exposure(0.5)
+        half = cam.capture_gray("static_balance")
+    assert full.exposure == 1.0 and half.exposure == pytest.approx(0.5, abs=0.01)
+    assert float(np.mean(half.image)) < 0.8 * float(np.mean(full.image))
+    assert max(levels.values()) < 1.5 * min(levels.values()), levels
+    assert min(fill.values()) > 0.3, fill  # the per-mode gain also brightens the dots
+
+
 def test_a_ring_in_view_is_located() -> None:
     with camera_for_url("oak://") as cam:
         gray, depth = cam.acquire("static_quality")

@@ -26,6 +26,8 @@ from ringlocd.drivers.base import Camera, DeviceFacts
 from ringlocd.drivers.oak import usb
 from ringlocd.drivers.oak.backend import DeviceLost, DeviceRecord, OakBackend, OakLink, RawFrame
 from ringlocd.drivers.oak.settings import (
+    CONTROL_SETTLE_FRAMES,
+    EXPOSURE_MATCH,
     SETTLE_FRAMES,
     exposure_for,
     exposure_scale,
@@ -77,6 +79,8 @@ class OakCamera(Camera):
         self._last_mode = get_mode(DEFAULT_MODE)
         self._last_reset = -1e9
         self._sent: tuple[int, int] | None = None  # (exposure us, ISO) last set on the link
+        self._control_after = 0.0  # frames without exposure metadata count from this host time
+        self._no_metadata_logged = False
 
     # --- lifecycle -------------------------------------------------------------------------------
     def _get_backend(self) -> OakBackend:
@@ -196,7 +200,7 @@ class OakCamera(Camera):
             frame = read(min(left, 0.5))
             if frame is None:
                 continue
-            if frame.host_s < after_s or not _exposed_as(frame, exposure):
+            if frame.host_s < after_s or not self._exposed_as(frame, exposure):
                 self.discarded += 1
                 continue
             frames.append(frame)
@@ -214,7 +218,21 @@ class OakCamera(Camera):
         if want != self._sent:
             link.set_exposure(*want)
             self._sent = want
+            self._control_after = time.monotonic() + CONTROL_SETTLE_FRAMES / link.settings.fps
         return want
+
+    def _exposed_as(self, frame: RawFrame, exposure: tuple[int, int] | None) -> bool:
+        """The frame had ``exposure`` (us, ISO): by its own metadata, within EXPOSURE_MATCH;
+        without metadata, by being exposed CONTROL_SETTLE_FRAMES after the last change."""
+        if exposure is None:
+            return True
+        if not frame.iso:
+            if not self._no_metadata_logged:
+                log.warning("%s: frames carry no exposure metadata; settling by time", self.url)
+                self._no_metadata_logged = True
+            return frame.host_s >= self._control_after
+        had = frame.exposure_s * 1e6 * frame.iso
+        return abs(had / (exposure[0] * exposure[1]) - 1.0) <= EXPOSURE_MATCH
 
     def _stamp(self, frame: RawFrame) -> tuple[int, int]:
         """CLOCK_REALTIME and device ns of the end of the frame's exposure (the contract's)."""
@@ -300,10 +318,12 @@ class OakCamera(Camera):
 
     def _depth(self, mode: QualityMode) -> DepthFrame:
         link = self._ready(mode)
-        self._set_exposure(link, mode)  # already in force after the gray step of the pair
+        exposure = self._set_exposure(link, mode)  # in force already after a pair's gray step
         after = self._switch(link, mode.projector, 0.0)
         deadline = time.monotonic() + mode.depth_s + TIMEOUT_MARGIN_S
-        frames = self._clean_frames(link.next_depth, after, mode.depth_frames, deadline, "depth")
+        frames = self._clean_frames(
+            link.next_depth, after, mode.depth_frames, deadline, "depth", exposure
+        )
         depth = self._to_grid(average_depth([f.data for f in frames]))
         stamp, dev = self._stamp(frames[-1])
         return DepthFrame(depth, self._next_seq(), stamp, mode.name, dev)
@@ -354,13 +374,6 @@ class OakCamera(Camera):
 
     def _capture_oneshot(self, mode: QualityMode) -> tuple[GrayFrame, DepthFrame]:
         return self._guard(lambda: self._oneshot(mode))
-
-
-def _exposed_as(frame: RawFrame, exposure: tuple[int, int] | None) -> bool:
-    """The frame's own metadata shows ``exposure`` (us, ISO), or says nothing, or none is asked."""
-    if exposure is None or not frame.iso:
-        return True
-    return frame.iso == exposure[1] and abs(frame.exposure_s * 1e6 - exposure[0]) <= 1.0
 
 
 def realtime_minus_monotonic_ns() -> int:

@@ -39,6 +39,12 @@ ISO_RANGE = (100, 1600)  # what the OV9282 mono sensors accept (depthai's Camera
 # trip over XLink fit in it). At 30 fps that costs about two frame periods (~67 ms) per switch,
 # which the mode table's gray_s and depth_s include.
 SETTLE_FRAMES = 2
+# A runtime exposure change reaches the sensor some frames after it is sent. Frames that say what
+# exposure they had are judged by that, within EXPOSURE_MATCH of the product exposure x ISO (the
+# sensor applies gain in steps and reports what it applied, so 533 may come back as 531); frames
+# that say nothing are discarded for CONTROL_SETTLE_FRAMES frame periods after a change.
+CONTROL_SETTLE_FRAMES = 4
+EXPOSURE_MATCH = 0.05
 # v3 confidence (over the threshold is kept). Static modes keep what v2's 200 kept; dynamic modes,
 # whose single frames are not averaged, are more lenient, as v2's 230 was.
 CONFIDENCE = {"static": 55, "dynamic": 25}

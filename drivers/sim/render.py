@@ -230,7 +230,8 @@ class Renderer:
         exposure_us, gain = float(mode.gray_exposure_us), mode.gray_gain
         if sensor is not None:  # a driver's exposure: time collects light, ISO amplifies it
             exposure_us = float(sensor[0])
-            gain = mode.gray_gain * sensor[1] / oak_settings.gray_iso(mode)
+            iso = oak_settings.gray_iso(mode)
+            gain = mode.gray_gain if sensor[1] == iso else mode.gray_gain * sensor[1] / iso
         return _expose(radiance, exposure_us, gain, rng, im.noise, im.gamma)
 
     def _speckle_term(self, hits: Hits, origin: np.ndarray) -> np.ndarray:

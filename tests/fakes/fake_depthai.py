@@ -24,8 +24,9 @@ from what we meant shows up here as it would on the device:
 - **exposure**: the gray level the flood gives goes with exposure time x ISO (LIT_DN at
   LIT_EXPOSURE), so a short exposure at a low ISO is dark; a CameraControl sent on a camera's
   ``inputControl`` queue takes effect ``control_delay_s`` late (a few frames, as the sensor's
-  register update does), only on a queue made before the pipeline started, and each frame says
-  the exposure and ISO it had.
+  register update does), only on a queue made before the pipeline started; the sensor applies
+  gain in steps of 1/16 (ISO 533 becomes 531.25), and each frame says the exposure and the ISO it
+  had, unless ``exposure_metadata`` is off (then both read 0).
 
 Frames are made when read (the newest the queue would hold, at ``fps``), not by a thread. Gray
 pixel (0, 2) of the output grid (PROJECTOR_PX) is 255 when the projector lit the exposure and
@@ -56,6 +57,7 @@ PROJECTOR_PX = (0, 2)  # where, on the 1280x800 output grid, the gray image show
 FLOOD_PX = (0, 12)
 LIT_DN = 120  # what the full flood adds to the fake scene's gray level ...
 LIT_EXPOSURE = 8000 * 400  # ... at this exposure time (us) x ISO
+GAIN_STEPS = 16  # the sensor's analogue gain steps per unit of gain (ISO 100)
 
 
 def _closed() -> Exception:
@@ -72,6 +74,7 @@ class FakeOak:
         speed: str = "SUPER",
         light_delay_s: float = 0.02,
         control_delay_s: float = 0.1,
+        exposure_metadata: bool = True,
         reconnect_idle_s: float = 10.0,
         autocal_s: float = 2.5,
         temperature_c: float = 46.5,
@@ -81,6 +84,7 @@ class FakeOak:
         self.speed = speed
         self.light_delay_s = light_delay_s
         self.control_delay_s = control_delay_s
+        self.exposure_metadata = exposure_metadata
         self.reconnect_idle_s = reconnect_idle_s
         self.autocal_s = autocal_s
         self.generation = 0  # an unplug ends every device handle opened before it
@@ -427,8 +431,10 @@ class FakeQueue:
         control = pipeline.cameras[0].control_at(end - period)
         exposure = control.getExposureTime()
         projector, flood = pipeline.device.light_at(end - exposure.total_seconds())
-        exposure_iso = exposure.total_seconds() * 1e6 * control.getSensitivity()
-        data = self.stereo.image(self.stream, projector, flood, exposure_iso)
+        iso = round(control.getSensitivity() * GAIN_STEPS / 100) * 100 / GAIN_STEPS
+        data = self.stereo.image(
+            self.stream, projector, flood, exposure.total_seconds() * 1e6 * iso
+        )
         frame = dai.ImgFrame()
         frame.setType(dai.ImgFrame.Type.GRAY8 if self.stream == "gray" else dai.ImgFrame.Type.RAW16)
         frame.setWidth(data.shape[1])
@@ -436,8 +442,9 @@ class FakeQueue:
         frame.setFrame(data)
         frame.setSequenceNum(k)
         settings = frame.cam
-        settings.exposureTimeUs = int(exposure.total_seconds() * 1e6)
-        settings.sensitivityIso = control.getSensitivity()
+        said = pipeline.device.oak.exposure_metadata
+        settings.exposureTimeUs = int(exposure.total_seconds() * 1e6) if said else 0
+        settings.sensitivityIso = round(iso) if said else 0
         frame.cam = settings
         frame.setTimestamp(datetime.timedelta(seconds=end))
         frame.setTimestampDevice(datetime.timedelta(seconds=end - pipeline.t0 + 100.0))
