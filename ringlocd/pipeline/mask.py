@@ -150,13 +150,15 @@ def analyse_blob(gray: np.ndarray, det: Detection, speckle: bool = False) -> Blo
     white = float(np.percentile(inner, 90))
     if white - centre_level < 20:
         return _no_contrast(gray, det.box)
-    candidates: list[Blob] = []
+    candidates: list[tuple[Blob, float]] = []
     with_hole: Blob | None = None
     first: Blob | None = None
     for frac in LEVELS:
         blob = _blob_at(patch, roi, det, centre_level + frac * (white - centre_level))
         if blob is not None and plausible(blob, det.box):
-            candidates.append(blob)
+            candidates.append((blob, outline_rms_px(blob)))
+            if candidates[0][1] <= GRID_PX:  # no later outline can beat it by more than that
+                return candidates[0][0]
         if blob is not None and blob.hole is not None:
             with_hole = with_hole or blob
         first = first or blob
@@ -164,9 +166,8 @@ def analyse_blob(gray: np.ndarray, det: Detection, speckle: bool = False) -> Blo
         # Outlines within the pixel grid's half pixel of the truest are equally good; of those
         # the earliest level wins (the middle one first: it cuts a blurred step nearest its
         # edge, while the lower ones grow the outline into the blur and shrink the hole).
-        fits = [outline_rms_px(b) for b in candidates]
-        best = min(fits)
-        return next(b for b, f in zip(candidates, fits, strict=True) if f <= best + GRID_PX)
+        best = min(f for _, f in candidates)
+        return next(b for b, f in candidates if f <= best + GRID_PX)
     return with_hole or first or "blob analysis found no ring contour at any level"
 
 
