@@ -20,6 +20,10 @@ The bounds are operating guidance, each with its reason next to it:
 - **clock**: the offset of the device clock to the host-synced time must not drift by more than
   1 ms per second over the run (beyond 2 ms of host scheduling jitter), or stamps stop meaning the
   time of exposure;
+- **exposure control**: a gray image asked for at half the exposure must say so
+  (``GrayFrame.exposure``) and be darker: its mean at most EXPOSURE_DARKER of the full one's (the
+  flood's half, plus the room's ambient light that does not change with it), or the daemon's
+  exposure control (ringlocd/exposure.py) steers nothing;
 - **intrinsics**: a horizontal field of view of 60-95 deg (OAK-D Pro mono: about 72-80) and a
   principal point within 10% of the image centre; anything else is not this camera's.
 """
@@ -49,6 +53,7 @@ DRIFT_MS_PER_S = 1.0
 JITTER_MS = 2.0  # host scheduling moves a stamp by this much; only drift beyond it counts
 HFOV_DEG = (60.0, 95.0)
 CENTRE_SHARE = 0.10
+EXPOSURE_DARKER = 0.8  # the mean of a half-exposure gray image, as a share of the full one's
 STATUSES = ("pass", "n/a", "warn", "fail")
 
 
@@ -205,14 +210,42 @@ def _switch_item(camera: Camera, mode: QualityMode, discarded: int | None) -> It
     )
 
 
+def _exposure_item(camera: Camera, mode: QualityMode) -> Item:
+    """Half the exposure, asked for: do the frames say so, and is the image darker?"""
+    full = camera.capture_gray(mode)
+    camera.set_exposure(0.5)
+    try:
+        half = camera.capture_gray(mode)
+    finally:
+        camera.set_exposure(1.0)
+    value = {"asked": 0.5, "had": round(half.exposure, 3)}
+    if camera.scheme == "replay":
+        return Item(mode.name, "exposure", "n/a", value, "a take keeps its recorded exposure")
+    ratio = float(np.mean(half.image)) / max(float(np.mean(full.image)), 1e-9)
+    value["mean_ratio"] = round(ratio, 3)
+    if abs(half.exposure - 0.5) > 0.05:
+        return Item(
+            mode.name, "exposure", "fail", value, f"asked x0.5, frames say x{half.exposure:.2f}"
+        )
+    ok = ratio <= EXPOSURE_DARKER
+    return Item(
+        mode.name,
+        "exposure",
+        "pass" if ok else "fail",
+        value,
+        f"at x0.5 the gray mean is {ratio:.0%} of x1's (pass up to {EXPOSURE_DARKER:.0%})",
+    )
+
+
 def check_mode(camera: Camera, mode: QualityMode, frames: int) -> list[Item]:
     """Every line for one mode (the camera is open)."""
     try:
         pairs = _capture(camera, mode, frames)
+        exposure = _exposure_item(camera, mode)
     except (BadFrame, CameraError) as exc:
         return [Item(mode.name, "capture", "fail", None, str(exc)[:300])]
     items = _device_items(camera, mode) + _intrinsics_items(camera, mode.name)
-    return items + _frame_items(mode, pairs)
+    return [*items, *_frame_items(mode, pairs), exposure]
 
 
 def check_camera(

@@ -13,10 +13,10 @@ from ringlocd.drivers.oak.camera import OakCamera
 from ringlocd.modes import MODES
 
 from .conftest import SIM_URL
-from .fakes.fake_depthai import FakeOak
+from .fakes.fake_depthai import FakeControlQueue, FakeOak
 
 LINES = {"usb", "calibration", "temperature", "light switch", "intrinsics", "depth size",
-         "depth fill", "rate", "clock drift"}  # fmt: skip
+         "depth fill", "rate", "clock drift", "exposure"}  # fmt: skip
 
 
 def _run(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, dict]:  # type: ignore[type-arg]
@@ -35,6 +35,7 @@ def test_check_passes_on_the_simulator_and_says_what_it_cannot_know(
     assert lines["intrinsics"]["value"]["source"] == "simulator"
     assert lines["depth fill"]["status"] == "pass" and lines["depth fill"]["value"] >= 0.8
     assert lines["rate"]["status"] == "pass"  # virtual time keeps to the mode table
+    assert lines["exposure"]["status"] == "pass" and lines["exposure"]["value"]["had"] == 0.5
 
 
 def test_check_on_a_take_reads_what_was_recorded(
@@ -44,6 +45,7 @@ def test_check_on_a_take_reads_what_was_recorded(
     lines = {i["name"]: i for i in doc["items"]}
     assert lines["intrinsics"]["value"]["source"] == "simulator"  # camera.json keeps it
     assert lines["light switch"]["status"] == "n/a"
+    assert lines["exposure"]["status"] == "n/a"  # a take keeps what it recorded
     assert rc == (0 if doc["passed"] else 1)
 
 
@@ -65,6 +67,22 @@ def test_check_of_every_mode_on_the_oak_driver() -> None:
     assert {i.mode for i in items} == set(MODES)
     switch = [i for i in items if i.name == "light switch" and i.status == "pass"]
     assert len(switch) == len(MODES) - 1  # every two-step mode measured it; oneshot has none
+
+
+def test_check_fails_a_camera_whose_exposure_does_not_change(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A device that drops exposure controls and whose frames carry no exposure metadata: the
+    driver can only label the frames as asked, and the check sees the image did not darken."""
+    monkeypatch.setattr(FakeControlQueue, "send", lambda self, ctrl: None)
+    oak = FakeOak(exposure_metadata=False)
+    items = check_camera(
+        OakCamera("oak://", backend=oak.backend()), [MODES["static_fast"]], 2, progress=False
+    )
+    exposure = next(i for i in items if i.name == "exposure")
+    assert exposure.status == "fail" and exposure.value["had"] == 0.5
+    assert "the gray mean is 100% of x1's" in exposure.reason
+    assert not passed(items)
 
 
 def test_check_names_a_slow_link_a_hot_chip_and_a_late_light() -> None:
