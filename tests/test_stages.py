@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import cv2
 import numpy as np
 import pytest
@@ -99,22 +101,34 @@ def test_nms_keeps_the_ring_inside_a_halo() -> None:
     assert [d.box for d in kept] == [(100, 100, 50, 50), (300, 100, 50, 50)]
 
 
-def test_the_blob_is_the_ring_not_the_bright_skin_beside_it() -> None:
-    """A lit patch of skin nearly as bright as the ceramic touches the ring: at the middle level
-    ring and patch are one blob twice the box; the mask takes the level that parts them."""
+RING_DET = Detection((76, 76, 49, 49), 0.9, "original")
+
+
+def _ring_beside(
+    patch_mask: Callable[[np.ndarray, np.ndarray], np.ndarray], level: int
+) -> tuple[np.ndarray, mask.Blob | None]:
+    """A ring (outer radius 24 px, hole 10 px) at (100, 100) on skin, with a lit patch of skin
+    where ``patch_mask(xx, yy)`` holds; the blurred image and its blob at the middle level."""
     img = np.full((200, 200), 70, np.uint8)
-    img[60:140, 100:200] = 190  # the patch (a tape edge under the flood), touching the ring
     yy, xx = np.mgrid[0:200, 0:200]
+    img[patch_mask(xx, yy)] = level
     rr = np.hypot(xx - 100.0, yy - 100.0)
-    img[(rr <= 24) & (rr >= 10)] = 235  # the ring: outer radius 24 px, hole 10 px
+    img[(rr <= 24) & (rr >= 10)] = 235
     img = cv2.GaussianBlur(img, (0, 0), 1.0)
-    det = Detection((76, 76, 49, 49), 0.9, "original")
-    roi = mask.grow_box(det.box, img.shape)
+    roi = mask.grow_box(RING_DET.box, img.shape)
     x, y, w, h = roi
     patch = cv2.GaussianBlur(cv2.equalizeHist(img[y : y + h, x : x + w]), (5, 5), 0)
     centre = float(patch[h // 2, w // 2])
     white = float(np.percentile(patch[24:73, 24:73], 90))
-    merged = mask._blob_at(patch, roi, det, centre + 0.5 * (white - centre))
+    return img, mask._blob_at(patch, roi, RING_DET, centre + 0.5 * (white - centre))
+
+
+def test_the_blob_is_the_ring_not_the_bright_skin_beside_it() -> None:
+    """A lit patch of skin nearly as bright as the ceramic touches the ring: at the middle level
+    ring and patch are one blob twice the box; the mask takes the level that parts them."""
+    # The patch: a tape edge under the flood, touching the ring.
+    img, merged = _ring_beside(lambda xx, yy: (yy >= 60) & (yy < 140) & (xx >= 100), 190)
+    det = RING_DET
     assert merged is not None and not mask.plausible(merged, det.box)  # the trap is real
     blob = mask.analyse_blob(img, det)
     assert isinstance(blob, mask.Blob) and blob.hole is not None and mask.plausible(blob, det.box)
@@ -127,19 +141,9 @@ def test_a_merged_blob_that_still_fits_the_box_loses_to_a_true_ellipse() -> None
     """A smaller lit patch merges with the ring at the middle level, and the merged blob still
     fits the detector's box; its bulged outline strays from its ellipse by pixels, so the level
     whose outline is a true ellipse wins."""
-    img = np.full((200, 200), 70, np.uint8)
-    yy, xx = np.mgrid[0:200, 0:200]
-    img[np.hypot(xx - 131.0, yy - 100.0) <= 9] = 225  # the patch, touching the rim at 3 o'clock
-    rr = np.hypot(xx - 100.0, yy - 100.0)
-    img[(rr <= 24) & (rr >= 10)] = 235
-    img = cv2.GaussianBlur(img, (0, 0), 1.0)
-    det = Detection((76, 76, 49, 49), 0.9, "original")
-    roi = mask.grow_box(det.box, img.shape)
-    x, y, w, h = roi
-    patch = cv2.GaussianBlur(cv2.equalizeHist(img[y : y + h, x : x + w]), (5, 5), 0)
-    centre = float(patch[h // 2, w // 2])
-    white = float(np.percentile(patch[24:73, 24:73], 90))
-    merged = mask._blob_at(patch, roi, det, centre + 0.5 * (white - centre))
+    # The patch: a disc touching the rim at 3 o'clock.
+    img, merged = _ring_beside(lambda xx, yy: np.hypot(xx - 131.0, yy - 100.0) <= 9, 225)
+    det = RING_DET
     assert merged is not None and mask.plausible(merged, det.box)  # the trap: it fits the box
     assert mask.outline_rms_px(merged) > 1.0 + mask.GRID_PX
     blob = mask.analyse_blob(img, det)
