@@ -10,10 +10,12 @@ over it would leave the ceramic clipped.
 
 The rule, per frame:
 
-- **Level**: the median, over the detector's proposals, of each box's LEVEL_PERCENTILE-th
+- **Level**: the median, over the detector's boxes, of each box's LEVEL_PERCENTILE-th
   percentile. The annulus covers 65 % of its box at any tilt (an ellipse fills pi/4 of its box,
   the hole takes (5/12)^2 of it), so that percentile lies in the ceramic, below the glaze's small
-  highlight. The median ignores a lone white sticker or a lit patch of skin.
+  highlight. The boxes are those of the published rings where there are any, so stickers and
+  lit skin cannot steer it; else every proposal (clipped rings publish nothing), where the
+  median ignores a lone white sticker.
 - **Clipped** (the level at CLIPPED_DN): the next exposure is half this one. The level no longer
   says how far over it is, so the step is fixed; a few frames bring it down from x4.
 - **Outside LOW_DN..HIGH_DN**: scale by TARGET_DN / level. TARGET_DN is 70 % of full scale, so a
@@ -35,7 +37,7 @@ import numpy as np
 
 from ringlocd.frames import GrayFrame
 from ringlocd.pipeline.mask import CLIPPED_DN
-from ringlocd.pipeline.types import FrameResult
+from ringlocd.pipeline.types import Box, FrameResult
 
 LEVEL_PERCENTILE = 80.0
 TARGET_DN = 180.0
@@ -44,12 +46,26 @@ LOW_DN = 90.0
 CLIPPED_STEP = 0.5
 
 
+def _ring_boxes(result: FrameResult) -> list[Box]:
+    """The proposals' boxes of the published rings (a box whose centre lies in a pose's ROI), or
+    every proposal's box where none is published."""
+    boxes = [det.box for det in result.proposals]
+    published = [
+        b
+        for b in boxes
+        if any(
+            r[0] <= b[0] + b[2] / 2 < r[0] + r[2] and r[1] <= b[1] + b[3] / 2 < r[1] + r[3]
+            for r in (m.roi for m in result.markers)
+        )
+    ]
+    return published or boxes
+
+
 def ring_level(image: np.ndarray, result: FrameResult) -> float | None:
-    """The rings' level (DN) in ``image``: the median of the proposals' box percentiles; None
-    without a proposal."""
+    """The rings' level (DN) in ``image``: the median of their boxes' percentiles; None without
+    a proposal."""
     levels = []
-    for det in result.proposals:
-        x, y, w, h = det.box
+    for x, y, w, h in _ring_boxes(result):
         box = image[max(y, 0) : y + h, max(x, 0) : x + w]
         if box.size:
             levels.append(float(np.percentile(box, LEVEL_PERCENTILE)))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,7 @@ from ringlocd.drivers.base import EXPOSURE_RANGE
 from ringlocd.errors import BadRecording, ConfigError
 from ringlocd.exposure import CLIPPED_STEP, HIGH_DN, LOW_DN, TARGET_DN, next_exposure, ring_level
 from ringlocd.frames import GrayFrame
-from ringlocd.pipeline.types import Detection, FrameResult
+from ringlocd.pipeline.types import Detection, FrameResult, RingPose
 from ringlocd.recording import Take, TakeWriter
 
 from .conftest import SIM_URL
@@ -53,6 +54,19 @@ def test_inside_the_band_and_without_a_ring_the_exposure_holds() -> None:
 def test_the_median_ring_decides_not_a_lone_bright_sticker() -> None:
     gray, result = _frame([255, 170, 175])
     assert ring_level(gray.image, result) == 175.0 and next_exposure(gray, result) == 1.0
+
+
+def test_published_rings_decide_not_the_stickers_around_them() -> None:
+    """Two clipped stickers and one ring at 170 DN: with the ring published, its box alone is
+    measured and the exposure holds; with nothing published the proposals' median (clipped)
+    halves it."""
+    gray, result = _frame([255, 170, 255])
+    assert next_exposure(gray, result) == pytest.approx(CLIPPED_STEP)
+    ring = result.proposals[1]
+    x, y, w, h = ring.box
+    pose = RingPose((0.0, 0.0, 400.0), None, None, {}, (x - 10, y - 10, w + 20, h + 20))
+    published = replace(result, markers=(pose,))
+    assert ring_level(gray.image, published) == 170.0 and next_exposure(gray, published) == 1.0
 
 
 def test_the_sim_exposes_as_asked_and_says_so_in_each_frame() -> None:
