@@ -16,6 +16,7 @@ MODE_COLUMNS = (
     "depth_s",
     "cycle_s",
     "gray_exposure_us",
+    "gray_gain",
     "flood",
     "projector",
     "depth_frames",
@@ -49,7 +50,12 @@ def schema(args: argparse.Namespace) -> int:
 def modes(args: argparse.Namespace) -> int:
     """Print the quality-mode table."""
     rows = [
-        asdict(m) | {"depth_s": round(m.depth_s, 3), "cycle_s": round(m.cycle_s, 3)}
+        asdict(m)
+        | {
+            "depth_s": round(m.depth_s, 3),
+            "cycle_s": round(m.cycle_s, 3),
+            "gray_gain": round(m.gray_gain, 3),  # x the reference ISO: every mode as bright
+        }
         for m in MODES.values()
     ]
     if args.json:
