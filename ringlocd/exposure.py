@@ -33,6 +33,8 @@ depends on timing: the daemon captures the next pair while it processes this one
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ringlocd.frames import GrayFrame
@@ -73,12 +75,14 @@ def ring_level(image: np.ndarray, result: FrameResult) -> float | None:
 
 
 def next_exposure(gray: GrayFrame, result: FrameResult) -> float:
-    """The exposure (a multiple of the mode's) to ask for next, after ``gray`` gave ``result``."""
+    """The exposure (a multiple of the mode's) to ask for next, after ``gray`` gave ``result``.
+    A frame whose exposure is not a positive number (a source's bad metadata) restarts at 1."""
+    present = gray.exposure if math.isfinite(gray.exposure) and gray.exposure > 0 else 1.0
     level = ring_level(gray.image, result)
     if level is None:
-        return gray.exposure
+        return present
     if level >= CLIPPED_DN:
-        return gray.exposure * CLIPPED_STEP
+        return present * CLIPPED_STEP
     if level > HIGH_DN or level < LOW_DN:
-        return gray.exposure * TARGET_DN / max(level, 1.0)
-    return gray.exposure
+        return present * TARGET_DN / max(level, 1.0)
+    return present

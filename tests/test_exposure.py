@@ -49,6 +49,9 @@ def test_inside_the_band_and_without_a_ring_the_exposure_holds() -> None:
     assert ring_level(gray.image, result) is None and next_exposure(gray, result) == 1.3
     gray, result = _frame([0, 0, 0])  # black boxes: no division by zero, the most it can ask
     assert np.isfinite(next_exposure(gray, result))
+    for bad in (0.0, float("nan")):  # a source's bad metadata: start again from the mode's own
+        gray, result = _frame([150], exposure=bad)
+        assert next_exposure(gray, result) == 1.0
 
 
 def test_the_median_ring_decides_not_a_lone_bright_sticker() -> None:

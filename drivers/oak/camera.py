@@ -226,7 +226,7 @@ class OakCamera(Camera):
         without metadata, by being exposed CONTROL_SETTLE_FRAMES after the last change."""
         if exposure is None:
             return True
-        if not frame.iso:
+        if not _says_exposure(frame):
             if not self._no_metadata_logged:
                 log.warning("%s: frames carry no exposure metadata; settling by time", self.url)
                 self._no_metadata_logged = True
@@ -306,7 +306,7 @@ class OakCamera(Camera):
         self, frame: RawFrame, mode: QualityMode, seq: int, exposure: tuple[int, int]
     ) -> GrayFrame:
         stamp, dev = self._stamp(frame)
-        had = (frame.exposure_s * 1e6, frame.iso) if frame.iso else exposure
+        had = (frame.exposure_s * 1e6, frame.iso) if _says_exposure(frame) else exposure
         return GrayFrame(
             np.ascontiguousarray(frame.data, np.uint8),
             seq,
@@ -374,6 +374,12 @@ class OakCamera(Camera):
 
     def _capture_oneshot(self, mode: QualityMode) -> tuple[GrayFrame, DepthFrame]:
         return self._guard(lambda: self._oneshot(mode))
+
+
+def _says_exposure(frame: RawFrame) -> bool:
+    """The frame's metadata states its exposure: both the time and the gain (a half-filled one,
+    say ISO without time, counts as none)."""
+    return frame.iso > 0 and frame.exposure_s > 0
 
 
 def realtime_minus_monotonic_ns() -> int:
