@@ -212,6 +212,8 @@ def _switch_item(camera: Camera, mode: QualityMode, discarded: int | None) -> It
 
 def _exposure_item(camera: Camera, mode: QualityMode) -> Item:
     """Half the exposure, asked for: do the frames say so, and is the image darker?"""
+    if camera.scheme == "replay":
+        return Item(mode.name, "exposure", "n/a", None, "a take keeps its recorded exposure")
     full = camera.capture_gray(mode)
     camera.set_exposure(0.5)
     try:
@@ -219,8 +221,6 @@ def _exposure_item(camera: Camera, mode: QualityMode) -> Item:
     finally:
         camera.set_exposure(1.0)
     value = {"asked": 0.5, "had": round(half.exposure, 3)}
-    if camera.scheme == "replay":
-        return Item(mode.name, "exposure", "n/a", value, "a take keeps its recorded exposure")
     ratio = float(np.mean(half.image)) / max(float(np.mean(full.image)), 1e-9)
     value["mean_ratio"] = round(ratio, 3)
     if abs(half.exposure - 0.5) > 0.05:

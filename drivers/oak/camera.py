@@ -226,13 +226,13 @@ class OakCamera(Camera):
         without metadata, by being exposed CONTROL_SETTLE_FRAMES after the last change."""
         if exposure is None:
             return True
-        if not _says_exposure(frame):
+        had = _stated_exposure(frame)
+        if had is None:
             if not self._no_metadata_logged:
                 log.warning("%s: frames carry no exposure metadata; settling by time", self.url)
                 self._no_metadata_logged = True
             return frame.host_s >= self._control_after
-        had = frame.exposure_s * 1e6 * frame.iso
-        return abs(had / (exposure[0] * exposure[1]) - 1.0) <= EXPOSURE_MATCH
+        return abs(had[0] * had[1] / (exposure[0] * exposure[1]) - 1.0) <= EXPOSURE_MATCH
 
     def _stamp(self, frame: RawFrame) -> tuple[int, int]:
         """CLOCK_REALTIME and device ns of the end of the frame's exposure (the contract's)."""
@@ -306,7 +306,7 @@ class OakCamera(Camera):
         self, frame: RawFrame, mode: QualityMode, seq: int, exposure: tuple[int, int]
     ) -> GrayFrame:
         stamp, dev = self._stamp(frame)
-        had = (frame.exposure_s * 1e6, frame.iso) if _says_exposure(frame) else exposure
+        had = _stated_exposure(frame) or exposure
         return GrayFrame(
             np.ascontiguousarray(frame.data, np.uint8),
             seq,
@@ -376,10 +376,12 @@ class OakCamera(Camera):
         return self._guard(lambda: self._oneshot(mode))
 
 
-def _says_exposure(frame: RawFrame) -> bool:
-    """The frame's metadata states its exposure: both the time and the gain (a half-filled one,
-    say ISO without time, counts as none)."""
-    return frame.iso > 0 and frame.exposure_s > 0
+def _stated_exposure(frame: RawFrame) -> tuple[float, int] | None:
+    """(exposure us, ISO) as the frame's own metadata states them; None unless it states both
+    (a half-filled one, say ISO without time, counts as none)."""
+    if frame.iso > 0 and frame.exposure_s > 0:
+        return frame.exposure_s * 1e6, frame.iso
+    return None
 
 
 def realtime_minus_monotonic_ns() -> int:

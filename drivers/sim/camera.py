@@ -106,12 +106,17 @@ class SimCamera(Camera):
         offset += moved_mm
         renderer, scene, origin = self._render(offset)
         seq = self._next_seq()
-        sensor = oak_settings.exposure_for(mode, self._exposure)
+        sensor, exposure = self._sensor(mode)
         image = renderer.gray(
             renderer.hits(origin), origin, mode, self.params.lux, self._rng(seq, 1), sensor
         )
-        exposure = oak_settings.exposure_scale(mode, *sensor)
         return GrayFrame(image, seq, stamp, mode.name, dev, scene.truth(offset), exposure)
+
+    def _sensor(self, mode: QualityMode) -> tuple[tuple[int, int], float]:
+        """The (exposure us, ISO) the OAK driver would set for the asked exposure, and what
+        that is as a multiple of the mode's (GrayFrame.exposure)."""
+        sensor = oak_settings.exposure_for(mode, self._exposure)
+        return sensor, oak_settings.exposure_scale(mode, *sensor)
 
     def _depth(self, mode: QualityMode, step_s: float) -> DepthFrame:
         offset, stamp, dev = self._expose(step_s)
@@ -141,11 +146,10 @@ class SimCamera(Camera):
         renderer, scene, origin = self._render(offset)
         hits = renderer.hits(origin)
         seq = self._next_seq()
-        sensor = oak_settings.exposure_for(mode, self._exposure)
+        sensor, exposure = self._sensor(mode)
         image = renderer.gray(hits, origin, mode, self.params.lux, self._rng(seq, 1), sensor)
         depth = renderer.depth(hits, origin, mode, self._rng(seq, 2))
         truth = scene.truth(offset)
-        exposure = oak_settings.exposure_scale(mode, *sensor)
         return (
             GrayFrame(image, seq, stamp, mode.name, dev, truth, exposure),
             DepthFrame(depth, seq, stamp, mode.name, dev, truth),

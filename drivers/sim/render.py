@@ -227,12 +227,11 @@ class Renderer:
         if mode.oneshot:
             radiance = radiance + mode.projector * self._speckle_term(hits, origin)
         radiance = self._blur(radiance * im.exposure, hits.z)
-        exposure_us, gain = float(mode.gray_exposure_us), mode.gray_gain
-        if sensor is not None:  # a driver's exposure: time collects light, ISO amplifies it
-            exposure_us = float(sensor[0])
-            iso = oak_settings.gray_iso(mode)
-            gain = mode.gray_gain if sensor[1] == iso else mode.gray_gain * sensor[1] / iso
-        return _expose(radiance, exposure_us, gain, rng, im.noise, im.gamma)
+        exposure_us, iso = sensor or (mode.gray_exposure_us, oak_settings.gray_iso(mode))
+        # Time collects light, ISO amplifies it. The ratio is exactly 1 at the mode's own ISO,
+        # so the mode's exposure renders the same bits as before there was a sensor argument.
+        gain = mode.gray_gain * (iso / oak_settings.gray_iso(mode))
+        return _expose(radiance, float(exposure_us), gain, rng, im.noise, im.gamma)
 
     def _speckle_term(self, hits: Hits, origin: np.ndarray) -> np.ndarray:
         p = hits.points - (origin + np.array([PROJECTOR_X_MM, 0.0, 0.0]))
