@@ -21,9 +21,10 @@ The bounds are operating guidance, each with its reason next to it:
   1 ms per second over the run (beyond 2 ms of host scheduling jitter), or stamps stop meaning the
   time of exposure;
 - **exposure control**: a gray image asked for at half the exposure must say so
-  (``GrayFrame.exposure``) and be darker: its mean at most EXPOSURE_DARKER of the full one's (the
-  flood's half, plus the room's ambient light that does not change with it), or the daemon's
-  exposure control (ringlocd/exposure.py) steers nothing;
+  (``GrayFrame.exposure``) and be darker: its mean at most EXPOSURE_DARKER of the full one's (half
+  the light collected, flood and room alike; the sensor's tone curve, gamma up to 1.4, gives
+  0.5^(1/1.4) = 0.61, and its black level a little more), or the daemon's exposure control
+  (ringlocd/exposure.py) steers nothing. A scene clipped at full exposure says less;
 - **intrinsics**: a horizontal field of view of 60-95 deg (OAK-D Pro mono: about 72-80) and a
   principal point within 10% of the image centre; anything else is not this camera's.
 """

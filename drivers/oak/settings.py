@@ -40,9 +40,13 @@ ISO_RANGE = (100, 1600)  # what the OV9282 mono sensors accept (depthai's Camera
 # which the mode table's gray_s and depth_s include.
 SETTLE_FRAMES = 2
 # A runtime exposure change reaches the sensor some frames after it is sent. Frames that say what
-# exposure they had are judged by that, within EXPOSURE_MATCH of the product exposure x ISO (the
-# sensor applies gain in steps and reports what it applied, so 533 may come back as 531); frames
-# that say nothing are discarded for CONTROL_SETTLE_FRAMES frame periods after a change.
+# exposure they had are judged by that, within EXPOSURE_MATCH of the product exposure x ISO: the
+# sensor applies time and gain in steps and reports what it applied (533 may come back as 531),
+# and the smallest change the controller ever asks for is 22 % (ringlocd/exposure.py: from the
+# band's edge, 230 DN, to 180), so 5 % tolerates the steps and still tells old from new. Frames
+# that say nothing are discarded for CONTROL_SETTLE_FRAMES frame periods after a change: twice a
+# light switch's wait, an assumption until a device is measured (`ringlocd check`'s exposure line
+# fails when the control does not land).
 CONTROL_SETTLE_FRAMES = 4
 EXPOSURE_MATCH = 0.05
 # v3 confidence (over the threshold is kept). Static modes keep what v2's 200 kept; dynamic modes,
