@@ -25,10 +25,12 @@ The rule, per frame:
   does not make it hunt.
 - **No proposal**: hold. Nothing to measure is no evidence of a wrong exposure.
 
-The frame's own ``GrayFrame.exposure`` is the present value: a camera that could not give what
+A step starts from the frame's own ``GrayFrame.exposure``: a camera that could not give what
 was asked (a take, or the OAK's gain limit) reports what it gave, so the controller never winds
-up. The decision is a pure function of the frame and its result. Which acquisition it reaches
-depends on timing: the daemon captures the next pair while it processes this one.
+up. A hold keeps what was asked: a sensor that applies gain in steps reports 0.996 for 1.0, and
+holding the reported value would creep down by that much every frame. The decision is a pure
+function of the frame, its result and what was asked. Which acquisition it reaches depends on
+timing: the daemon captures the next pair while it processes this one.
 """
 
 from __future__ import annotations
@@ -74,15 +76,15 @@ def ring_level(image: np.ndarray, result: FrameResult) -> float | None:
     return float(np.median(levels)) if levels else None
 
 
-def next_exposure(gray: GrayFrame, result: FrameResult) -> float:
-    """The exposure (a multiple of the mode's) to ask for next, after ``gray`` gave ``result``.
-    A frame whose exposure is not a positive number (a source's bad metadata) restarts at 1."""
-    present = gray.exposure if math.isfinite(gray.exposure) and gray.exposure > 0 else 1.0
+def next_exposure(gray: GrayFrame, result: FrameResult, asked: float | None = None) -> float:
+    """The exposure (a multiple of the mode's) to ask for next, after ``gray`` gave ``result``;
+    ``asked`` is what was asked for it (None: what it had), which a hold keeps. A frame whose
+    exposure is not a positive number (a source's bad metadata) restarts at 1."""
+    valid = math.isfinite(gray.exposure) and gray.exposure > 0
+    present = gray.exposure if valid else 1.0
     level = ring_level(gray.image, result)
-    if level is None:
-        return present
-    if level >= CLIPPED_DN:
+    if level is not None and level >= CLIPPED_DN:
         return present * CLIPPED_STEP
-    if level > HIGH_DN or level < LOW_DN:
+    if level is not None and (level > HIGH_DN or level < LOW_DN):
         return present * TARGET_DN / max(level, 1.0)
-    return present
+    return asked if asked is not None and valid else present

@@ -99,6 +99,7 @@ class Pair:
     depth: DepthFrame
     ready_ns: int  # CLOCK_REALTIME when the pair reached the daemon
     intrinsics: Intrinsics
+    exposure: float = 1.0  # what the acquisition asked for (Camera.set_exposure), not what it had
 
 
 @dataclass(frozen=True)
@@ -337,9 +338,10 @@ class Daemon:
                 self._report_camera(camera)
                 backoff = self._reopen(camera, backoff)
                 continue
+            asked = 1.0
             try:
                 if self.cfg.auto_exposure:
-                    camera.set_exposure(self._exposure_next)
+                    asked = camera.set_exposure(self._exposure_next)
                 gray, depth = camera.acquire(self.mode)
             except EndOfStream as exc:
                 ended = True
@@ -365,7 +367,7 @@ class Daemon:
             if self._stop.is_set():
                 break  # the frame in flight is dropped: we are stopping
             self._health.count(captured=1)
-            if self._slot.put(Pair(gray, depth, time.time_ns(), camera.intrinsics)):
+            if self._slot.put(Pair(gray, depth, time.time_ns(), camera.intrinsics, asked)):
                 self._health.count(dropped=1)
             if not camera.realtime:
                 self._slot.wait_empty(1.0)  # as fast as processing, without dropping
@@ -384,7 +386,7 @@ class Daemon:
                 # Decided here, inside the guard: the next acquisition's exposure, from this
                 # frame's rings (the acquiring thread reads it; a float assignment is atomic).
                 if self.cfg.auto_exposure:
-                    self._exposure_next = next_exposure(pair.gray, result)
+                    self._exposure_next = next_exposure(pair.gray, result, pair.exposure)
             except (BadFrame, CameraError) as exc:
                 self._health.error("bad frame", exc)
                 self._health.settle()

@@ -54,6 +54,15 @@ def test_inside_the_band_and_without_a_ring_the_exposure_holds() -> None:
         assert next_exposure(gray, result) == 1.0
 
 
+def test_a_hold_keeps_what_was_asked_not_what_a_stepped_gain_reported() -> None:
+    """A sensor that applies gain in steps reports x0.996 for x1: holding the reported value
+    would creep down by that much every frame; a step still starts from what the frame had."""
+    gray, result = _frame([150], exposure=0.996)
+    assert next_exposure(gray, result, asked=1.0) == 1.0
+    gray, result = _frame([50], exposure=0.996)
+    assert next_exposure(gray, result, asked=1.0) == pytest.approx(0.996 * TARGET_DN / 50)
+
+
 def test_the_median_ring_decides_not_a_lone_bright_sticker() -> None:
     gray, result = _frame([255, 170, 175])
     assert ring_level(gray.image, result) == 175.0 and next_exposure(gray, result) == 1.0

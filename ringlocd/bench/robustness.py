@@ -104,6 +104,7 @@ def run_scene(task: tuple[Cell, int, int, bool]) -> dict[str, Any]:
     tracks: dict[int, list[tuple[float, float, float]]] = {}
     reasons: dict[str, int] = {}
     exposures: list[float] = []
+    asked = 1.0
     with camera_for_url(url, clock=VirtualClock()) as cam:
         for _ in range(frames):
             gray, depth = cam.acquire(mode)
@@ -112,7 +113,7 @@ def run_scene(task: tuple[Cell, int, int, bool]) -> dict[str, Any]:
             res = locate_pair(gray, depth, cam.intrinsics)
             exposures.append(gray.exposure)
             if auto_exposure:
-                cam.set_exposure(next_exposure(gray, res))
+                asked = cam.set_exposure(next_exposure(gray, res, asked))
             m = match(res.markers, truth)
             truth_n += len(truth)
             fps += len(m.false_positives)
