@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from ringlocd.frames import Intrinsics
-from ringlocd.pipeline import mask
+from ringlocd.pipeline import edges, mask
 from ringlocd.pipeline.cloud import pixel_rays
 from ringlocd.pipeline.detect import Detection, nms
 from ringlocd.pipeline.enhance import enhance
@@ -163,3 +163,41 @@ def test_a_clipped_ring_is_refused_with_the_exposure_named() -> None:
     assert isinstance(why, str) and "clipped" in why and "exposure too high" in why
     why = mask.analyse_blob(np.full((200, 200), 90, np.uint8), det)  # a flat box: no contrast
     assert isinstance(why, str) and "under 20 levels" in why
+
+
+def _dotted_ring(dots: bool) -> np.ndarray:
+    """A blurred ring (rim 24 px, hole 10 px) at (100.3, 99.8), 200 DN on 40 DN skin, with a dense
+    field of projector dots (one per 16 px^2, about 2 px across, clipped on the ceramic)."""
+    yy, xx = np.mgrid[0:200, 0:200].astype(np.float64)
+    rr = np.hypot(xx - 100.3, yy - 99.8)
+    img = cv2.GaussianBlur(np.where((rr <= 24) & (rr >= 10), 200.0, 40.0), (0, 0), 1.2)
+    if dots:
+        impulses = np.zeros((200, 200))
+        rng = np.random.default_rng(3)
+        impulses[rng.integers(0, 200, 2500), rng.integers(0, 200, 2500)] = 1.0
+        field = cv2.GaussianBlur(impulses, (0, 0), 0.7)
+        img = img + 90.0 * field / field.max()
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def test_despeckle_takes_the_dots_off_and_leaves_the_edges() -> None:
+    """Oneshot's gray image carries the projector's dots; the opening removes them from skin
+    and ceramic alike and leaves the ring's edges where the undotted image has them."""
+    yy, xx = np.mgrid[0:200, 0:200]
+    rr = np.hypot(xx - 100.3, yy - 99.8)
+    clean, dotted = _dotted_ring(False), _dotted_ring(True)
+    lift = dotted.astype(float) - clean
+    assert lift[(rr > 30) & (rr < 60)].mean() > 8.0  # the trap is real: dots brighten the skin
+    left = mask.despeckle(dotted).astype(float) - clean
+    for band in ((rr > 30) & (rr < 60), (rr > 13) & (rr < 21), rr < 6):  # skin, ceramic, hole
+        assert abs(left[band].mean()) < 1.5
+
+    def radius(img: np.ndarray, r: float, polarity: int) -> float:
+        patch = edges.prepare(img, (40, 40, 120, 120), speckle=img is dotted)
+        pts, _, _ = edges.edge_points(
+            patch, (40, 40), mask.Ellipse(100.3, 99.8, r, r, 0), polarity, 4
+        )
+        return float(np.mean(np.hypot(pts[:, 0] - 100.3, pts[:, 1] - 99.8)))
+
+    assert abs(radius(dotted, 24, -1) - radius(clean, 24, -1)) < 0.15
+    assert abs(radius(dotted, 10, +1) - radius(clean, 10, +1)) < 0.25

@@ -14,7 +14,7 @@ from functools import lru_cache
 import cv2
 import numpy as np
 
-from ringlocd.pipeline.mask import Ellipse
+from ringlocd.pipeline.mask import Ellipse, despeckle
 
 SAMPLES = 192  # points per ellipse
 STEP_PX = 0.25
@@ -22,11 +22,11 @@ PRE_BLUR_PX = 1.0  # sigma: stabilises the derivative without moving a straight 
 
 
 def prepare(gray: np.ndarray, window: tuple[int, int, int, int], speckle: bool) -> np.ndarray:
-    """Float copy of the window, median-filtered first in oneshot (speckle dots), then blurred."""
+    """Float copy of the window, the projector's dots taken off first in oneshot, then blurred."""
     x, y, w, h = window
     patch = gray[y : y + h, x : x + w]
     if speckle:
-        patch = cv2.medianBlur(patch, 5)
+        patch = despeckle(patch)
     return cv2.GaussianBlur(patch.astype(np.float32), (0, 0), PRE_BLUR_PX)
 
 

@@ -72,6 +72,22 @@ def grow_box(box: Box, shape: tuple[int, int], grow: float = ROI_GROW) -> Box:
     return (x0, y0, x1 - x0, y1 - y0)
 
 
+# The projector's dots in a oneshot gray image are bright specks 1-3 px across that add to the
+# flood-lit scene. A grey opening (erode, then dilate) with a disc wider than a dot takes them off
+# and leaves every bright region wider than the disc where it was: the ring's annulus is 7 mm,
+# over 9 px even at 700 mm, so its edges do not move. A median filter, used before, took the
+# middle of dot and flood light where the dots are dense, so it lifted the dark side of an edge
+# more than the bright side and moved the edge (oneshot poses 0.09 mm too near the camera on the
+# simulator, 22 % of them outside their own r95).
+DESPECKLE_PX = 5
+
+
+def despeckle(window: np.ndarray) -> np.ndarray:
+    """``window`` without the projector's dots (a grey opening; see DESPECKLE_PX)."""
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (DESPECKLE_PX, DESPECKLE_PX))
+    return np.asarray(cv2.morphologyEx(window, cv2.MORPH_OPEN, disc))
+
+
 def touches_border(box: Box, shape: tuple[int, int], margin: int = 2) -> bool:
     """True if ``box`` comes within ``margin`` px of the image edge."""
     x, y, w, h = box
@@ -128,7 +144,7 @@ def analyse_blob(gray: np.ndarray, det: Detection, speckle: bool = False) -> Blo
     the first plausible level instead took, on dim or hot-spotted skin, a blob merged with the
     skin that still fitted the box, and the edge search then missed the hole.
 
-    ``speckle``: the gray image carries the projector's dots (oneshot), which a median filter
+    ``speckle``: the gray image carries the projector's dots (oneshot), which ``despeckle``
     removes first, as the edge stage does.
     """
     roi = grow_box(det.box, gray.shape)
@@ -137,7 +153,7 @@ def analyse_blob(gray: np.ndarray, det: Detection, speckle: bool = False) -> Blo
         return f"blob analysis found no ring contour: the ROI is {w}x{h} px"
     window = gray[y : y + h, x : x + w]
     if speckle:
-        window = cv2.medianBlur(window, 5)
+        window = despeckle(window)
     patch = cv2.GaussianBlur(cv2.equalizeHist(window), (5, 5), 0)
     # Binarise between the white ring and what its centre shows (the skin through the hole, or
     # an electrode's snap): a global Otsu split would often fall between the black surround and
