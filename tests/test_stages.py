@@ -11,6 +11,7 @@ import pytest
 from ringlocd.frames import Intrinsics
 from ringlocd.pipeline import edges, mask
 from ringlocd.pipeline.cloud import pixel_rays
+from ringlocd.pipeline.cone import fit_cone
 from ringlocd.pipeline.detect import Detection, nms
 from ringlocd.pipeline.enhance import enhance
 from ringlocd.pipeline.fit import fit_concentric, fit_plane, plane_basis, robust_mean
@@ -201,3 +202,58 @@ def test_despeckle_takes_the_dots_off_and_leaves_the_edges() -> None:
 
     assert abs(radius(dotted, 24, -1) - radius(clean, 24, -1)) < 0.15
     assert abs(radius(dotted, 10, +1) - radius(clean, 10, +1)) < 0.25
+
+
+def _ring_rays(
+    centre: np.ndarray, normal: np.ndarray, fx: float, noise_px: float, seed: int
+) -> list[np.ndarray]:
+    """The camera rays (z = 1) of a ring's rim and hole (12 and 5 mm) on the plane through
+    ``centre`` with ``normal``, seen with ``noise_px`` of edge noise at focal length ``fx``."""
+    rng = np.random.default_rng(seed)
+    e1, e2 = plane_basis(normal)
+    phi = np.linspace(0.0, 2 * np.pi, 160, endpoint=False)
+    out = []
+    for radius in (12.0, 5.0):
+        pts = centre + radius * (np.outer(np.cos(phi), e1) + np.outer(np.sin(phi), e2))
+        rays = pts / pts[:, 2:3]
+        out.append(rays + np.column_stack([rng.normal(0, noise_px / fx, (len(phi), 2)), 0 * phi]))
+    return out
+
+
+def _turned(normal: np.ndarray, deg: float) -> np.ndarray:
+    e1, _ = plane_basis(normal)
+    n = np.cos(np.radians(deg)) * normal + np.sin(np.radians(deg)) * e1
+    return np.asarray(n / np.linalg.norm(n))
+
+
+def test_the_outline_corrects_a_tilted_depth_plane() -> None:
+    """A ring at 40 deg whose depth plane is 3 deg off: the circles' fit on the cone of its
+    edge rays finds the true tilt, and the top centre the tilt error had moved."""
+    centre = np.array([20.0, -10.0, 450.0])
+    toward = -centre / np.linalg.norm(centre)
+    normal = _turned(toward, 40.0)
+    depth_normal = _turned(normal, 3.0)
+    prior = np.radians(3.0) ** 2 * np.eye(2)
+    cone = fit_cone(
+        _ring_rays(centre, normal, 800.0, 0.1, 1), [np.zeros(160)] * 2, centre, depth_normal, prior
+    )
+    assert cone is not None
+    err_deg = np.degrees(np.arccos(np.clip(cone.normal @ normal, -1, 1)))
+    assert err_deg < 0.5  # from 3 deg
+    # The entry point lies 3 mm below the top: the tilt error had moved it 0.16 mm sideways.
+    entry_err = (cone.centre - 3 * cone.normal) - (centre - 3 * normal)
+    assert np.linalg.norm(entry_err) < 0.05
+
+
+def test_a_straight_on_outline_leaves_the_tilt_to_the_depth() -> None:
+    """Seen straight on, a small tilt hardly changes the outline (its flattening grows with the
+    tilt's square), so the depth's tilt, as the prior, decides: the fit does not chase noise."""
+    centre = np.array([0.0, 0.0, 400.0])
+    normal = -centre / np.linalg.norm(centre)
+    prior = np.radians(1.0) ** 2 * np.eye(2)
+    cone = fit_cone(
+        _ring_rays(centre, normal, 800.0, 0.3, 2), [np.zeros(160)] * 2, centre, normal, prior
+    )
+    assert cone is not None
+    assert np.degrees(np.arccos(np.clip(cone.normal @ normal, -1, 1))) < 1.0
+    assert np.linalg.norm(cone.centre - centre) < 0.05

@@ -181,6 +181,15 @@ def _covariance(sets: list[np.ndarray], c: np.ndarray, radii: list[float]) -> np
     return np.asarray(np.linalg.inv(info))
 
 
+def near_circles(sets: list[np.ndarray], c: np.ndarray, radii: list[float]) -> list[np.ndarray]:
+    """Per set, the points within 3 robust sigmas (at least 0.05 mm) of their circle's median
+    residual: what the second pass of ``fit_concentric`` keeps."""
+    out = []
+    for r in _residuals(sets, c, radii):
+        out.append(np.abs(r - np.median(r)) <= max(3.0 * _mad_scale(r), 0.05))
+    return out
+
+
 def fit_concentric(sets: list[np.ndarray], min_points: int = 12) -> Circles:
     """Fit concentric circles to point sets (each (N_k, 2)); two robust passes.
 
@@ -191,10 +200,7 @@ def fit_concentric(sets: list[np.ndarray], min_points: int = 12) -> Circles:
         if len(pts) < min_points:
             raise ValueError(f"edge set {k} has {len(pts)} points, need {min_points}")
     c, radii = _geometric(sets, *_algebraic(sets))
-    kept = []
-    for pts, r in zip(sets, _residuals(sets, c, radii), strict=True):
-        limit = max(3.0 * _mad_scale(r), 0.05)
-        kept.append(pts[np.abs(r - np.median(r)) <= limit])
+    kept = [pts[m] for pts, m in zip(sets, near_circles(sets, c, radii), strict=True)]
     if all(len(p) >= min_points for p in kept):
         sets = kept
         c, radii = _geometric(sets, c, radii)

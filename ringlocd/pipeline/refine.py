@@ -32,6 +32,7 @@ from ringlocd.frames import Intrinsics
 from ringlocd.geometry import RING
 from ringlocd.pipeline import edges, fillet
 from ringlocd.pipeline.cloud import back_project, pixel_rays
+from ringlocd.pipeline.cone import Cone, fit_cone
 from ringlocd.pipeline.coregister import Shift, estimate_shift
 from ringlocd.pipeline.fit import (
     Circles,
@@ -154,19 +155,46 @@ def _hidden_wall(
 
 def _circles_on(
     plane: Plane, found: _Edges, centre_hint: np.ndarray, intr: Intrinsics, limits: GateLimits
-) -> tuple[np.ndarray, Circles]:
-    """Back-project the edges onto ``plane`` and fit the concentric circles; return the centre."""
-    rim = plane.intersect(pixel_rays(found.rim[:, 0], found.rim[:, 1], intr))
-    hole = plane.intersect(pixel_rays(found.hole[:, 0], found.hole[:, 1], intr))
+) -> tuple[np.ndarray, Circles, list[np.ndarray]]:
+    """Back-project the edges onto ``plane`` and fit the concentric circles; return the centre,
+    the circles, and the rays of the points used (rim, hole: where the boundary seen is the top
+    face's own edge, ``_hidden_wall``)."""
+    rays = [pixel_rays(e[:, 0], e[:, 1], intr) for e in (found.rim, found.hole)]
+    rim, hole = plane.intersect(rays[0]), plane.intersect(rays[1])
     hint = plane.intersect(centre_hint[None, :] / centre_hint[2])[0]
-    rim = rim[_hidden_wall(rim, hint, plane.normal, RING.outer_radius_mm, rim=True)]
-    hole = hole[_hidden_wall(hole, hint, plane.normal, RING.hole_radius_mm, rim=False)]
-    if min(len(rim), len(hole)) < limits.min_edge_points:
-        raise _Reject(f"too few usable gray edge points (rim {len(rim)}, hole {len(hole)})")
+    keep_rim = _hidden_wall(rim, hint, plane.normal, RING.outer_radius_mm, rim=True)
+    keep_hole = _hidden_wall(hole, hint, plane.normal, RING.hole_radius_mm, rim=False)
+    if min(keep_rim.sum(), keep_hole.sum()) < limits.min_edge_points:
+        raise _Reject(
+            f"too few usable gray edge points (rim {keep_rim.sum()}, hole {keep_hole.sum()})"
+        )
     e1, e2 = plane_basis(plane.normal)
-    sets = [np.column_stack([(p - hint) @ e1, (p - hint) @ e2]) for p in (rim, hole)]
+    sets = [
+        np.column_stack([(p - hint) @ e1, (p - hint) @ e2])
+        for p in (rim[keep_rim], hole[keep_hole])
+    ]
     circles = _fillet_corrected(sets, hint, plane.normal, e1, e2, found)
-    return hint + circles.centre[0] * e1 + circles.centre[1] * e2, circles
+    centre = hint + circles.centre[0] * e1 + circles.centre[1] * e2
+    return centre, circles, [rays[0][keep_rim], rays[1][keep_hole]]
+
+
+def _fillet_shifts(
+    sets: list[np.ndarray],
+    hint: np.ndarray,
+    normal: np.ndarray,
+    e1: np.ndarray,
+    e2: np.ndarray,
+    found: _Edges,
+) -> list[np.ndarray]:
+    """Per edge point (plane coordinates around ``hint``, rim then hole), the rounded edge's
+    radial shift of the step seen, mm per mm of fillet (fillet.point_shifts)."""
+    cos_t, sin_t, in_plane = _view(hint, normal)
+    tau = np.array([in_plane @ e1, in_plane @ e2]) / max(sin_t, 1e-9)
+    tan_t = sin_t / max(cos_t, 1e-6)
+    return [
+        fillet.point_shifts(pts, tau, tan_t, dark, rim)
+        for pts, dark, rim in ((sets[0], found.rim_dark, True), (sets[1], found.hole_dark, False))
+    ]
 
 
 def _fillet_corrected(
@@ -180,13 +208,7 @@ def _fillet_corrected(
     """The concentric circles through the edge points (plane coordinates around ``hint``, rim
     then hole) with the rounded edges' shift undone for the middle of the ring's fillet range;
     the covariance carries the range's spread and the model's error (fillet.py)."""
-    cos_t, sin_t, in_plane = _view(hint, normal)
-    tau = np.array([in_plane @ e1, in_plane @ e2]) / max(sin_t, 1e-9)
-    tan_t = sin_t / max(cos_t, 1e-6)
-    shifts = [
-        fillet.point_shifts(pts, tau, tan_t, dark, rim)
-        for pts, dark, rim in ((sets[0], found.rim_dark, True), (sets[1], found.hole_dark, False))
-    ]
+    shifts = _fillet_shifts(sets, hint, normal, e1, e2, found)
     mid, sigma = fillet.correction_mm()
     undone = [
         pts - mid * g[:, None] * pts / np.maximum(np.linalg.norm(pts, axis=1, keepdims=True), 1e-9)
@@ -198,6 +220,26 @@ def _fillet_corrected(
         raise _Reject(f"circle fit failed: {exc}") from None
     response = radial_response(undone, circles, shifts)
     return replace(circles, cov=circles.cov + sigma**2 * np.outer(response, response))
+
+
+def _cone(
+    outline: list[np.ndarray],
+    found: _Edges,
+    pivot: np.ndarray,
+    normal: np.ndarray,
+    tilt_cov: np.ndarray,
+) -> Cone | None:
+    """The outline's own plane (cone.py) about ``pivot``, the depth's ``normal`` and its tilt
+    covariance the prior; the fillet corrected as ``_fillet_corrected`` does."""
+    e1, e2 = plane_basis(normal)
+    plane = Plane(normal, -float(normal @ pivot), 0.0, 0)
+    sets = []
+    for rays in outline:
+        p = plane.intersect(rays) - pivot
+        sets.append(np.column_stack([p @ e1, p @ e2]))
+    shifts = _fillet_shifts(sets, pivot, normal, e1, e2, found)
+    mid, _ = fillet.correction_mm()
+    return fit_cone(outline, [-mid * g for g in shifts], pivot, normal, tilt_cov)
 
 
 def _radial(pts: np.ndarray, plane: Plane, centre: np.ndarray) -> np.ndarray:
@@ -301,24 +343,33 @@ def _refine(
     found = _find_edges(gray, blob, speckle)
     # Half-way through the bracket: where the ring was, on average, while depth was taken.
     found = replace(found, rim=found.rim + motion / 2, hole=found.hole + motion / 2)
-    centre, _ = _circles_on(first, found, hint, intr, limits)
+    centre, _, _ = _circles_on(first, found, hint, intr, limits)
     u, v, pts, shift = _coregistered(u, v, z, pts, first, centre, intr)
     plane, floor, top_mask = _reselect(pts, first, centre, limits)
     top_points = int(top_mask.sum())
     height, height_from, floor_points = _checked_top(plane, floor, pts, centre, limits)
-    top_fit, circles = _circles_on(plane, found, centre, intr, limits)
+    top_fit, circles, outline = _circles_on(plane, found, centre, intr, limits)
     lap("fit")
     e1, _ = plane_basis(plane.normal)
     reg = register(pts, pose_matrix(top_fit - RING.height_mm * plane.normal, plane.normal, e1))
-    normal = reg.pose[:3, 2]
-    top_icp = reg.pose[:3, 3] + RING.height_mm * normal
-    # The lateral centre comes from the gray edges; ICP contributes the plane it lies on.
+    depth_normal = reg.pose[:3, 2]
+    top_icp = reg.pose[:3, 3] + RING.height_mm * depth_normal
+    # The lateral centre comes from the gray edges; ICP contributes the plane it lies on, and
+    # the outline refines that plane's tilt (cone.py).
     ray = top_fit / np.linalg.norm(top_fit)
-    top = ray * float((normal @ top_icp) / (normal @ ray))
-    entry = top - RING.height_mm * normal
+    pivot = ray * float((depth_normal @ top_icp) / (depth_normal @ ray))
+    offset_var, tilt_cov = _plane_cov(pts, u, v, top_mask, plane)
     lap("register")
-    cov = _entry_cov(pts, u, v, top_mask, plane, circles, top, normal, intr, shift.cov)
+    cone = _cone(outline, found, pivot, depth_normal, tilt_cov)
+    # The outline refines where the top face is and how it is tilted. The covariance stays the
+    # one of the circles on the depth's plane and of the depth's tilt: measured on the bench,
+    # that one holds the cone's estimate (see cone.py for why the cone's own does not).
+    top, normal = (pivot, depth_normal) if cone is None else (cone.centre, cone.normal)
+    entry = top - RING.height_mm * normal
+    basis = plane_basis(plane.normal)
+    cov = _entry_cov(top, normal, basis, circles.cov[:2, :2], offset_var, tilt_cov, intr, shift.cov)
     cov = cov + motion_covariance(top, normal, motion, intr)
+    lap("fit")  # the cone is stage 5 too (the paper's cone and circle fitting)
     radii = _unblurred_radii(circles, found.blur_px, float(top[2]), intr)
     quality = Quality(
         method="refined",
@@ -336,7 +387,7 @@ def _refine(
         icp_fitness=reg.fitness,
         icp_rmse_mm=reg.rmse_mm,
         # ICP may slide along the annulus (reported), but must agree on the height.
-        icp_shift_mm=float(abs(normal @ (top_icp - top_fit))),
+        icp_shift_mm=float(abs(depth_normal @ (top_icp - top_fit))),
         icp_slide_mm=float(np.linalg.norm(top_icp - top_fit)),
         motion_px=float(np.hypot(*motion)),
     )
@@ -406,39 +457,37 @@ def _coregistered(
     return u, v, back_project(u, v, z, intr), shift
 
 
+def _plane_cov(
+    pts: np.ndarray, u: np.ndarray, v: np.ndarray, top_mask: np.ndarray, plane: Plane
+) -> tuple[float, np.ndarray]:
+    """The top plane's offset variance (mm^2) and tilt covariance (rad^2, about its
+    plane_basis) from this ROI's own residuals (uncertainty.py)."""
+    e1, e2 = plane_basis(plane.normal)
+    res = plane.signed_distance(pts[top_mask])
+    inl = np.abs(res) < 3.0 * max(plane.rms_mm, 0.3)  # the plane fit's Tukey weights drop the rest
+    return plane_covariance(
+        pts[top_mask][inl], u[top_mask][inl], v[top_mask][inl], res[inl], e1, e2
+    )
+
+
 def _entry_cov(
-    pts: np.ndarray,
-    u: np.ndarray,
-    v: np.ndarray,
-    top_mask: np.ndarray,
-    plane: Plane,
-    circles: Circles,
     top: np.ndarray,
     normal: np.ndarray,
+    basis: tuple[np.ndarray, np.ndarray],
+    lateral_cov: np.ndarray,
+    offset_var: float,
+    tilt_cov: np.ndarray,
     intr: Intrinsics,
     shift_cov: np.ndarray,
 ) -> np.ndarray:
-    """The entry point's covariance from this ROI's own residuals (uncertainty.py)."""
+    """The entry point's covariance (uncertainty.py) from its in-plane part, the plane's offset
+    and tilt, and the depth's registration."""
     # Only the registration error along the image direction in which the plane's depth changes
     # moves the plane along the line of sight.
     tilt_dir = normal[:2] / max(float(np.linalg.norm(normal[:2])), 1e-9)
     reg_px = float(np.sqrt(max(tilt_dir @ shift_cov @ tilt_dir, 0.0)))
-    e1, e2 = plane_basis(plane.normal)  # the basis the circles were fitted in
-    res = plane.signed_distance(pts[top_mask])
-    inl = np.abs(res) < 3.0 * max(plane.rms_mm, 0.3)  # the plane fit's Tukey weights drop the rest
-    offset_var, tilt_cov = plane_covariance(
-        pts[top_mask][inl], u[top_mask][inl], v[top_mask][inl], res[inl], e1, e2
-    )
     return entry_covariance(
-        top,
-        normal,
-        e1,
-        e2,
-        circles.cov[:2, :2],
-        offset_var,
-        tilt_cov,
-        intr.fx,
-        reg_px,
+        top, normal, basis[0], basis[1], lateral_cov, offset_var, tilt_cov, intr.fx, reg_px
     )
 
 
