@@ -13,7 +13,9 @@ Order of work, and why:
    the outline seen (tilted rings), that stretch of the edge is left out.
 4. Depth reselected in 3D around that centre (radial bands stay clear of the walls at any tilt),
    the plane refitted, the edges back-projected again, the height measured again.
-5. ICP against the template, started from the fit; it refines the plane, not the lateral centre.
+5. ICP against the template, started from the fit; it gives the plane's distance and a first
+   normal, which the outline then refines (the cone fit, cone.py); the lateral centre is the
+   cone's.
 6. The gates.
 
 Where the acquisition brought a gray image after the depth step, the gray edges are first moved
