@@ -226,23 +226,61 @@ def _turned(normal: np.ndarray, deg: float) -> np.ndarray:
     return np.asarray(n / np.linalg.norm(n))
 
 
+def _cone_at(tilt_deg: float, off_deg: float, prior_deg: float, noise_px: float, seed: int):  # type: ignore[no-untyped-def]
+    """A ring at ``tilt_deg`` whose depth plane is ``off_deg`` off, with a prior sd of
+    ``prior_deg``: the truth's centre and normal, the depth's normal, and the cone's fit."""
+    centre = np.array([20.0, -10.0, 450.0])
+    normal = _turned(-centre / np.linalg.norm(centre), tilt_deg)
+    depth_normal = _turned(normal, off_deg)
+    prior = np.radians(prior_deg) ** 2 * np.eye(2)
+    rays = _ring_rays(centre, normal, 800.0, noise_px, seed)
+    cone = fit_cone(
+        rays, [np.zeros(160)] * 2, centre, depth_normal, prior, plane_basis(depth_normal)
+    )
+    return centre, normal, depth_normal, cone
+
+
+def _deg(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.degrees(np.arccos(np.clip(a @ b, -1.0, 1.0))))
+
+
 def test_the_outline_corrects_a_tilted_depth_plane() -> None:
     """A ring at 40 deg whose depth plane is 3 deg off: the circles' fit on the cone of its
     edge rays finds the true tilt, and the top centre the tilt error had moved."""
-    centre = np.array([20.0, -10.0, 450.0])
-    toward = -centre / np.linalg.norm(centre)
-    normal = _turned(toward, 40.0)
-    depth_normal = _turned(normal, 3.0)
-    prior = np.radians(3.0) ** 2 * np.eye(2)
-    cone = fit_cone(
-        _ring_rays(centre, normal, 800.0, 0.1, 1), [np.zeros(160)] * 2, centre, depth_normal, prior
-    )
+    centre, normal, _, cone = _cone_at(40.0, 3.0, 3.0, 0.1, 1)
     assert cone is not None
-    err_deg = np.degrees(np.arccos(np.clip(cone.normal @ normal, -1, 1)))
-    assert err_deg < 0.5  # from 3 deg
+    assert _deg(cone.normal, normal) < 0.5  # from 3 deg
     # The entry point lies 3 mm below the top: the tilt error had moved it 0.16 mm sideways.
     entry_err = (cone.centre - 3 * cone.normal) - (centre - 3 * normal)
     assert np.linalg.norm(entry_err) < 0.05
+
+
+def test_a_firm_prior_holds_the_tilt_and_a_contradicted_one_is_refused() -> None:
+    """The depth's tilt weighs by its stated precision: a prior fifty times firmer than its
+    error keeps the fit near it. A depth plane 3 sigma off is corrected; one 5 sigma off
+    contradicts the outline beyond chance, and no fit comes back, so the depth's plane and
+    the covariance that describes it stand."""
+    _, normal, depth_normal, cone = _cone_at(40.0, 1.0, 0.02, 0.3, 3)
+    assert cone is not None and _deg(cone.normal, depth_normal) < _deg(cone.normal, normal)
+    _, normal, _, cone = _cone_at(40.0, 3.0, 1.0, 0.1, 4)
+    assert cone is not None and _deg(cone.normal, normal) < 0.5
+    assert _cone_at(40.0, 5.0, 1.0, 0.1, 4)[3] is None
+
+
+def test_the_prior_counts_in_whatever_basis_it_is_stated() -> None:
+    """The depth's plane fit states its tilt covariance about its own basis, which plane_basis
+    may turn by 90 deg from the cone's (it switches its reference axis): the same prior in
+    either basis gives the same fit."""
+    centre = np.array([20.0, -10.0, 450.0])
+    normal = _turned(-centre / np.linalg.norm(centre), 35.0)
+    depth_normal = _turned(normal, 2.0)
+    rays = _ring_rays(centre, normal, 800.0, 0.2, 5)
+    e1, e2 = plane_basis(depth_normal)
+    cov = np.radians(np.array([[2.0, 0.0], [0.0, 0.5]])) ** 2  # firm across, loose along e1
+    a = fit_cone(rays, [np.zeros(160)] * 2, centre, depth_normal, cov, (e1, e2))
+    turned = fit_cone(rays, [np.zeros(160)] * 2, centre, depth_normal, cov[::-1, ::-1], (e2, -e1))
+    assert a is not None and turned is not None
+    assert _deg(a.normal, turned.normal) < 1e-3
 
 
 def test_a_straight_on_outline_leaves_the_tilt_to_the_depth() -> None:
@@ -251,9 +289,8 @@ def test_a_straight_on_outline_leaves_the_tilt_to_the_depth() -> None:
     centre = np.array([0.0, 0.0, 400.0])
     normal = -centre / np.linalg.norm(centre)
     prior = np.radians(1.0) ** 2 * np.eye(2)
-    cone = fit_cone(
-        _ring_rays(centre, normal, 800.0, 0.3, 2), [np.zeros(160)] * 2, centre, normal, prior
-    )
+    rays = _ring_rays(centre, normal, 800.0, 0.3, 2)
+    cone = fit_cone(rays, [np.zeros(160)] * 2, centre, normal, prior, plane_basis(normal))
     assert cone is not None
-    assert np.degrees(np.arccos(np.clip(cone.normal @ normal, -1, 1))) < 1.0
+    assert _deg(cone.normal, normal) < 1.0
     assert np.linalg.norm(cone.centre - centre) < 0.05

@@ -29,13 +29,23 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ringlocd.pipeline.fit import correlation_inflation, fit_concentric, near_circles, plane_basis
+from ringlocd.pipeline.fit import (
+    Circles,
+    correlation_inflation,
+    fit_concentric,
+    near_circles,
+    plane_basis,
+)
 
 _STEP_RAD = 1e-4  # finite difference for the edge coordinates' response to the tilt
 _ITERATIONS = 8
 _CONVERGED = 1e-5  # mm and rad: far below anything the pose states
 _REWEIGHTED = 3  # the first iterations re-weigh the sets from their residuals as the tilt settles
 _MAX_TILT_RAD = 0.35  # a pull this far from the depth's plane is not a small correction
+# The outline and the depth disagree on the tilt beyond chance (chi-square, 2 dof, 99.9 %): one
+# of them is wrong, and the depth's plane is the one the published covariance describes.
+_MAX_PULL = 13.8
+_MIN_POINTS = 12  # per edge set, as fit.fit_concentric needs
 
 
 @dataclass(frozen=True)
@@ -119,13 +129,17 @@ def fit_cone(
     pivot: np.ndarray,
     normal: np.ndarray,
     prior_cov: np.ndarray,
+    prior_basis: tuple[np.ndarray, np.ndarray],
 ) -> Cone | None:
     """Fit concentric circles and the plane's tilt to the edge rays (rim, hole), from the plane
     through ``pivot`` with ``normal``, whose tilt covariance from the depth (``prior_cov``,
-    rad^2, about plane_basis(normal)) is the prior. ``offsets`` move each point radially (mm:
-    the rounded edge's correction). Points far off the circles on the depth's plane are left
-    out first, as fit.fit_concentric leaves them out. None where too few points are left or
-    the fit leaves the small-angle range (the caller keeps the depth's plane)."""
+    rad^2, about the unit vectors ``prior_basis``) is the prior. ``offsets`` move each point
+    radially (mm: the rounded edge's correction). Points far off the circles on the depth's
+    plane are left out first, as fit.fit_concentric leaves them out.
+
+    None (the caller keeps the depth's plane) where too few points are left, the equations are
+    singular, the fit does not settle, or the outline pulls the tilt further from the depth's
+    than the two can both be right (beyond the prior's 99.9 % ellipse)."""
     start = _Problem(rays, offsets, pivot, normal)
     flat = start.points(np.zeros((1, 2)))[0]
     first = [flat[start.set_of == k] for k in range(len(rays))]
@@ -134,7 +148,7 @@ def fit_cone(
     except ValueError:
         return None
     keep = near_circles(first, circles.centre, list(circles.radii))
-    if min(int(m.sum()) for m in keep) < 12:
+    if min(int(m.sum()) for m in keep) < _MIN_POINTS:
         return None
     prob = _Problem(
         [r[m] for r, m in zip(rays, keep, strict=True)],
@@ -142,22 +156,43 @@ def fit_cone(
         pivot,
         normal,
     )
-    k_sets = len(rays)
-    prior_info = np.linalg.inv(prior_cov)
+    try:
+        p = _solve(prob, circles, _prior_info(prior_cov, prior_basis, prob))
+    except np.linalg.LinAlgError:
+        return None
+    if p is None:
+        return None
+    n, f1, f2 = _tilted(normal, prob.e1, prob.e2, p[None, 2 + prob.n_sets :])
+    return Cone(normal=n[0], centre=pivot + p[0] * f1[0] + p[1] * f2[0])
+
+
+def _prior_info(
+    prior_cov: np.ndarray, prior_basis: tuple[np.ndarray, np.ndarray], prob: _Problem
+) -> np.ndarray:
+    """The prior's information matrix about the problem's own tilt basis (the depth's plane
+    fit and ICP's normal differ slightly, and plane_basis switches its reference axis)."""
+    rot = np.array([[prob.e1 @ b for b in prior_basis], [prob.e2 @ b for b in prior_basis]])
+    return np.asarray(np.linalg.inv(rot @ prior_cov @ rot.T))
+
+
+def _solve(prob: _Problem, circles: Circles, prior_info: np.ndarray) -> np.ndarray | None:
+    """Gauss-Newton from ``circles`` at zero tilt: the parameters, or None where the fit leaves
+    the small-angle range, does not settle, or pulls beyond the prior's 99.9 % ellipse."""
+    k = prob.n_sets
     p = np.concatenate([circles.centre, circles.radii, np.zeros(2)])
     w = np.zeros(0)
     for it in range(_ITERATIONS):
         res, jac = prob.linearised(p)
         if it < _REWEIGHTED:
-            w = _weights(res, prob.set_of, k_sets)
-        step = -np.linalg.solve(*_normal_equations(res, jac, w, prior_info, p[2 + k_sets :]))
+            w = _weights(res, prob.set_of, k)
+        step = -np.linalg.solve(*_normal_equations(res, jac, w, prior_info, p[2 + k :]))
         p = p + step
-        if not np.all(np.isfinite(p)) or np.linalg.norm(p[2 + k_sets :]) > _MAX_TILT_RAD:
+        if not np.all(np.isfinite(p)) or np.linalg.norm(p[2 + k :]) > _MAX_TILT_RAD:
             return None
         if np.abs(step).max() < _CONVERGED:
-            break
-    n, f1, f2 = _tilted(normal, prob.e1, prob.e2, p[None, 2 + k_sets :])
-    return Cone(normal=n[0], centre=pivot + p[0] * f1[0] + p[1] * f2[0])
+            t = p[2 + k :]
+            return p if float(t @ prior_info @ t) <= _MAX_PULL else None
+    return None
 
 
 def _weights(res: np.ndarray, set_of: np.ndarray, n_sets: int) -> np.ndarray:

@@ -230,9 +230,11 @@ def _cone(
     pivot: np.ndarray,
     normal: np.ndarray,
     tilt_cov: np.ndarray,
+    tilt_basis: tuple[np.ndarray, np.ndarray],
 ) -> Cone | None:
     """The outline's own plane (cone.py) about ``pivot``, the depth's ``normal`` and its tilt
-    covariance the prior; the fillet corrected as ``_fillet_corrected`` does."""
+    covariance (about ``tilt_basis``) the prior; the fillet corrected as ``_fillet_corrected``
+    does."""
     e1, e2 = plane_basis(normal)
     plane = Plane(normal, -float(normal @ pivot), 0.0, 0)
     sets = []
@@ -241,7 +243,7 @@ def _cone(
         sets.append(np.column_stack([p @ e1, p @ e2]))
     shifts = _fillet_shifts(sets, pivot, normal, e1, e2, found)
     mid, _ = fillet.correction_mm()
-    return fit_cone(outline, [-mid * g for g in shifts], pivot, normal, tilt_cov)
+    return fit_cone(outline, [-mid * g for g in shifts], pivot, normal, tilt_cov, tilt_basis)
 
 
 def _radial(pts: np.ndarray, plane: Plane, centre: np.ndarray) -> np.ndarray:
@@ -360,9 +362,10 @@ def _refine(
     # the outline refines that plane's tilt (cone.py).
     ray = top_fit / np.linalg.norm(top_fit)
     pivot = ray * float((depth_normal @ top_icp) / (depth_normal @ ray))
-    offset_var, tilt_cov = _plane_cov(pts, u, v, top_mask, plane)
     lap("register")
-    cone = _cone(outline, found, pivot, depth_normal, tilt_cov)
+    offset_var, tilt_cov = _plane_cov(pts, u, v, top_mask, plane)
+    cone = _cone(outline, found, pivot, depth_normal, tilt_cov, plane_basis(plane.normal))
+    lap("fit")  # the cone is stage 5 too (the paper's cone and circle fitting)
     # The outline refines where the top face is and how it is tilted. The covariance stays the
     # one of the circles on the depth's plane and of the depth's tilt: measured on the bench,
     # that one holds the cone's estimate (see cone.py for why the cone's own does not).
@@ -371,7 +374,6 @@ def _refine(
     basis = plane_basis(plane.normal)
     cov = _entry_cov(top, normal, basis, circles.cov[:2, :2], offset_var, tilt_cov, intr, shift.cov)
     cov = cov + motion_covariance(top, normal, motion, intr)
-    lap("fit")  # the cone is stage 5 too (the paper's cone and circle fitting)
     radii = _unblurred_radii(circles, found.blur_px, float(top[2]), intr)
     quality = Quality(
         method="refined",
