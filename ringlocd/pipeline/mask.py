@@ -74,10 +74,15 @@ def grow_box(box: Box, shape: tuple[int, int], grow: float = ROI_GROW) -> Box:
 
 # The projector's dots in a oneshot gray image are bright specks 1-3 px across that add to the
 # flood-lit scene. A grey opening (erode, then dilate) with a disc wider than a dot takes them off
-# and leaves every bright region wider than the disc where it was: the ring's annulus is 7 mm,
-# over 9 px even at 700 mm, so its edges do not move. A median filter, used before, took the
-# middle of dot and flood light where the dots are dense, so it lifted the dark side of an edge
-# more than the bright side and moved the edge (oneshot poses 0.09 mm too near the camera on the
+# and leaves every bright region wider than the disc where it was. The ring's annulus is 7 of its
+# 24 mm, foreshortened across the tilt: 15 px wide at 400 mm straight on, but 7 px at 600 mm and
+# 45 degrees, where the blurred plateau is no wider than the disc and the opening trims its
+# shoulders, moving the rim out and the hole in across the tilt (+0.10 / -0.07 mm there without
+# dots or noise, +0.24 / -0.15 mm at 700 mm). A disc shrunk to half the annulus (3 px there) left
+# dots behind and was worse on the oneshot scenes (12 x 2 frames: error p95 0.35 -> 0.39 mm,
+# coverage 0.96 -> 0.93), so the disc stays 5 px. A median filter, used before, took the middle
+# of dot and flood light where the dots are dense, so it lifted the dark side of an edge more
+# than the bright side and moved the edge (oneshot poses 0.09 mm too near the camera on the
 # simulator, 22 % of them outside their own r95).
 DESPECKLE_PX = 5
 
