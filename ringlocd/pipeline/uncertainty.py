@@ -21,6 +21,11 @@ The entry point is built from three measured things, and its covariance adds the
    bracket's far end, half the shift away. So the shift's half is the sigma along it, and the 95 %
    radius covers either end.
 
+The pose's centre and normal themselves come from the cone fit (cone.py), which joins the
+outline's tilt to the depth's. Its own covariance is too small on hard images, so the pose states
+this one, built from the circles on the depth's plane and the depth's tilt, which holds the
+cone's estimate on the bench (cone.py says how it was measured).
+
 ``r95`` is the radius of the sphere around the estimate that holds the true point with 95 %
 probability under that Gaussian, computed from the covariance's eigenvalues on a fixed set of
 normal samples, so it is deterministic.
