@@ -358,17 +358,17 @@ def _refine(
     reg = register(pts, pose_matrix(top_fit - RING.height_mm * plane.normal, plane.normal, e1))
     depth_normal = reg.pose[:3, 2]
     top_icp = reg.pose[:3, 3] + RING.height_mm * depth_normal
-    # The lateral centre comes from the gray edges; ICP contributes the plane it lies on, and
-    # the outline refines that plane's tilt (cone.py).
+    # The lateral centre comes from the gray edges and ICP contributes the plane it lies on;
+    # the cone fit then refines where on that plane the centre is and how the plane is tilted.
     ray = top_fit / np.linalg.norm(top_fit)
     pivot = ray * float((depth_normal @ top_icp) / (depth_normal @ ray))
     lap("register")
     offset_var, tilt_cov = _plane_cov(pts, u, v, top_mask, plane)
     cone = _cone(outline, found, pivot, depth_normal, tilt_cov, plane_basis(plane.normal))
     lap("fit")  # the cone is stage 5 too (the paper's cone and circle fitting)
-    # The outline refines where the top face is and how it is tilted. The covariance stays the
-    # one of the circles on the depth's plane and of the depth's tilt: measured on the bench,
-    # that one holds the cone's estimate (see cone.py for why the cone's own does not).
+    # The covariance stays the one of the circles on the depth's plane and of the depth's tilt:
+    # measured on the bench, it holds the cone's estimate (cone.py says why the cone's own
+    # covariance does not).
     top, normal = (pivot, depth_normal) if cone is None else (cone.centre, cone.normal)
     entry = top - RING.height_mm * normal
     basis = plane_basis(plane.normal)
