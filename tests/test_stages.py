@@ -9,12 +9,13 @@ import numpy as np
 import pytest
 
 from ringlocd.frames import Intrinsics
-from ringlocd.pipeline import edges, mask
+from ringlocd.pipeline import edges, mask, refine
 from ringlocd.pipeline.cloud import pixel_rays
 from ringlocd.pipeline.cone import fit_cone
 from ringlocd.pipeline.detect import Detection, nms
 from ringlocd.pipeline.enhance import enhance
 from ringlocd.pipeline.fit import fit_concentric, fit_plane, plane_basis, robust_mean
+from ringlocd.pipeline.gate import GateLimits
 
 INTR = Intrinsics(1280, 800, 880.0, 880.0, 639.5, 399.5)
 
@@ -294,3 +295,21 @@ def test_a_straight_on_outline_leaves_the_tilt_to_the_depth() -> None:
     assert cone is not None
     assert _deg(cone.normal, normal) < 1.0
     assert np.linalg.norm(cone.centre - centre) < 0.05
+
+
+def test_the_top_face_window_does_not_truncate_noisy_depth() -> None:
+    """400P depth on a ring's top face has a noise sigma near 1 mm. Kept only within 1.5 mm
+    of the first plane, the points' residuals understated that noise (so did the plane's
+    stated tilt) and the refit stayed near the first plane's error; the window follows the
+    band's own spread instead."""
+    rng = np.random.default_rng(7)
+    r = rng.uniform(6.2, 10.8, 4000)
+    phi = rng.uniform(0, 2 * np.pi, 4000)
+    noise = 1.2
+    pts = np.column_stack([r * np.cos(phi), r * np.sin(phi), 466.0 + rng.normal(0, noise, 4000)])
+    tilted = _turned(np.array([0.0, 0.0, -1.0]), 3.0)
+    first = refine.Plane(tilted, -float(tilted @ [0.0, 0.0, 466.0]), 0.0, 0)
+    plane, _, top = refine._reselect(pts, first, np.array([0.0, 0.0, 466.0]), GateLimits())
+    assert top.mean() > 0.95  # the first plane's tilt and the noise keep almost every point
+    assert abs(plane.rms_mm - noise) < 0.1 * noise
+    assert _deg(plane.normal, np.array([0.0, 0.0, -1.0])) < 0.3

@@ -289,13 +289,31 @@ def _first_plane(
     return plane
 
 
+# Depth points of the top-face band count when within this far of the first plane: at least
+# TOP_WINDOW_MM, wider where the depth is noisier. A window narrower than the noise truncates it,
+# so the plane's residuals understate the noise and the refit stays tied to the first plane's
+# error: at 400P with its noise at x1, a ring's normal scattered 2.3-2.9 degrees over frames
+# against 1.3 stated, with a fixed 1.5 mm window.
+TOP_WINDOW_MM = 1.5
+TOP_WINDOW_SIGMAS = 3.0
+
+
+def _top_window_mm(h: np.ndarray) -> float:
+    """How far from the first plane a top-face point may lie (mm), from the band's own spread."""
+    if len(h) == 0:
+        return TOP_WINDOW_MM
+    sigma = 1.4826 * float(np.median(np.abs(h - np.median(h))))
+    return max(TOP_WINDOW_MM, TOP_WINDOW_SIGMAS * sigma)
+
+
 def _reselect(
     pts: np.ndarray, plane: Plane, centre: np.ndarray, limits: GateLimits
 ) -> tuple[Plane, np.ndarray, np.ndarray]:
     """Refit the plane on the top-face band around ``centre``; return it, the floor, the top."""
     h = plane.signed_distance(pts)
     radial = _radial(pts, plane, centre)
-    top = (radial > TOP_BAND_MM[0]) & (radial < TOP_BAND_MM[1]) & (np.abs(h) < 1.5)
+    band = (radial > TOP_BAND_MM[0]) & (radial < TOP_BAND_MM[1])
+    top = band & (np.abs(h) < _top_window_mm(h[band]))
     if top.sum() < limits.min_top_points:
         raise _Reject(
             f"too few depth points on the top face ({int(top.sum())} < {limits.min_top_points})"
