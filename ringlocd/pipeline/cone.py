@@ -31,10 +31,10 @@ import numpy as np
 
 from ringlocd.pipeline.fit import (
     Circles,
-    correlation_inflation,
     fit_concentric,
     near_circles,
     plane_basis,
+    residual_variance,
 )
 
 _STEP_RAD = 1e-4  # finite difference for the edge coordinates' response to the tilt
@@ -200,9 +200,7 @@ def _weights(res: np.ndarray, set_of: np.ndarray, n_sets: int) -> np.ndarray:
     outline)."""
     w = np.zeros(n_sets)
     for k in range(n_sets):
-        r = res[set_of == k]
-        var = float(r @ r) / max(len(r) - 3, 1) * correlation_inflation(r)
-        w[k] = 1.0 / max(var, 1e-12)
+        w[k] = 1.0 / max(residual_variance(res[set_of == k]), 1e-12)
     return np.asarray(w[set_of])
 
 

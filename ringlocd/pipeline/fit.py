@@ -37,7 +37,8 @@ class Plane:
         return rays * t[:, None]
 
 
-def _mad_scale(r: np.ndarray) -> float:
+def mad_scale(r: np.ndarray) -> float:
+    """The robust sigma of ``r``: 1.4826 times its median absolute deviation."""
     return float(1.4826 * np.median(np.abs(r - np.median(r))))
 
 
@@ -63,7 +64,7 @@ def fit_plane(points: np.ndarray, iterations: int = 4, floor_mm: float = 0.5) ->
         normal = evecs[:, 0]
         r = q @ normal
         if it == 0:
-            cutoff = TUKEY_C * max(_mad_scale(r), floor_mm)
+            cutoff = TUKEY_C * max(mad_scale(r), floor_mm)
         u = r / cutoff
         w = np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)
         if w.sum() < 3:
@@ -123,6 +124,12 @@ def correlation_inflation(residuals: np.ndarray, max_lag: int = 24) -> float:
     return tau
 
 
+def residual_variance(res: np.ndarray) -> float:
+    """One edge set's residual variance (3 parameters fitted per set), times its correlation
+    along the contour: the variance a fit should weigh that set's points by."""
+    return float(res @ res) / max(len(res) - 3, 1) * correlation_inflation(res)
+
+
 def _algebraic(sets: list[np.ndarray]) -> tuple[np.ndarray, list[float]]:
     rows, rhs = [], []
     for k, pts in enumerate(sets):
@@ -175,9 +182,7 @@ def _covariance(sets: list[np.ndarray], c: np.ndarray, radii: list[float]) -> np
     info = np.zeros((2 + len(sets), 2 + len(sets)))
     for k, (pts, res) in enumerate(zip(sets, _residuals(sets, c, radii), strict=True)):
         jac, _ = _jacobian(pts, c, k, len(sets))
-        dof = max(len(pts) - 3, 1)
-        var = float(res @ res) / dof * correlation_inflation(res)
-        info += jac.T @ jac / max(var, 1e-12)
+        info += jac.T @ jac / max(residual_variance(res), 1e-12)
     return np.asarray(np.linalg.inv(info))
 
 
@@ -186,7 +191,7 @@ def near_circles(sets: list[np.ndarray], c: np.ndarray, radii: list[float]) -> l
     residual: what the second pass of ``fit_concentric`` keeps."""
     out = []
     for r in _residuals(sets, c, radii):
-        out.append(np.abs(r - np.median(r)) <= max(3.0 * _mad_scale(r), 0.05))
+        out.append(np.abs(r - np.median(r)) <= max(3.0 * mad_scale(r), 0.05))
     return out
 
 
@@ -237,7 +242,7 @@ def robust_mean(values: np.ndarray, iterations: int = 4, floor: float = 0.5) -> 
     if len(values) == 0:
         raise ValueError("no values")
     m = float(np.median(values))
-    cutoff = TUKEY_C * max(_mad_scale(values), floor)
+    cutoff = TUKEY_C * max(mad_scale(values), floor)
     for _ in range(iterations):
         u = (values - m) / cutoff
         w = np.where(np.abs(u) < 1, (1 - u * u) ** 2, 0.0)

@@ -41,6 +41,7 @@ from ringlocd.pipeline.fit import (
     Plane,
     fit_concentric,
     fit_plane,
+    mad_scale,
     plane_basis,
     radial_response,
     robust_mean,
@@ -175,7 +176,7 @@ def _circles_on(
         np.column_stack([(p - hint) @ e1, (p - hint) @ e2])
         for p in (rim[keep_rim], hole[keep_hole])
     ]
-    circles = _fillet_corrected(sets, hint, plane.normal, e1, e2, found)
+    circles = _fillet_corrected(sets, _fillet_shifts(sets, hint, plane.normal, e1, e2, found))
     centre = hint + circles.centre[0] * e1 + circles.centre[1] * e2
     return centre, circles, [rays[0][keep_rim], rays[1][keep_hole]]
 
@@ -199,18 +200,11 @@ def _fillet_shifts(
     ]
 
 
-def _fillet_corrected(
-    sets: list[np.ndarray],
-    hint: np.ndarray,
-    normal: np.ndarray,
-    e1: np.ndarray,
-    e2: np.ndarray,
-    found: _Edges,
-) -> Circles:
-    """The concentric circles through the edge points (plane coordinates around ``hint``, rim
-    then hole) with the rounded edges' shift undone for the middle of the ring's fillet range;
-    the covariance carries the range's spread and the model's error (fillet.py)."""
-    shifts = _fillet_shifts(sets, hint, normal, e1, e2, found)
+def _fillet_corrected(sets: list[np.ndarray], shifts: list[np.ndarray]) -> Circles:
+    """The concentric circles through the edge points (plane coordinates around the centre's
+    hint, rim then hole) with the rounded edges' shift (``_fillet_shifts``) undone for the
+    middle of the ring's fillet range; the covariance carries the range's spread and the
+    model's error (fillet.py)."""
     mid, sigma = fillet.correction_mm()
     undone = [
         pts - mid * g[:, None] * pts / np.maximum(np.linalg.norm(pts, axis=1, keepdims=True), 1e-9)
@@ -233,8 +227,7 @@ def _cone(
     tilt_basis: tuple[np.ndarray, np.ndarray],
 ) -> Cone | None:
     """The outline's own plane (cone.py) about ``pivot``, the depth's ``normal`` and its tilt
-    covariance (about ``tilt_basis``) the prior; the fillet corrected as ``_fillet_corrected``
-    does."""
+    covariance (about ``tilt_basis``) the prior; the fillet corrected as in ``_circles_on``."""
     e1, e2 = plane_basis(normal)
     plane = Plane(normal, -float(normal @ pivot), 0.0, 0)
     sets = []
@@ -302,8 +295,7 @@ def _top_window_mm(h: np.ndarray) -> float:
     """How far from the first plane a top-face point may lie (mm), from the band's own spread."""
     if len(h) == 0:
         return TOP_WINDOW_MM
-    sigma = 1.4826 * float(np.median(np.abs(h - np.median(h))))
-    return max(TOP_WINDOW_MM, TOP_WINDOW_SIGMAS * sigma)
+    return max(TOP_WINDOW_MM, TOP_WINDOW_SIGMAS * mad_scale(h))
 
 
 def _reselect(
