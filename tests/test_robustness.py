@@ -306,8 +306,28 @@ def test_robustness_matrix_covers_every_axis_and_one_cell_runs(tmp_path: Path) -
     cell = report["cells"]["nominal=-"]
     assert cell["truth"] == 6 and cell["recall"] is not None and cell["recall"] >= 0.5
     assert cell["false_positives"] == 0
-    assert (tmp_path / "robustness.json").exists()
+    # The along-ray split of the error: a mean within the error's own size, a z-score against
+    # the stated covariance (the scenes behind it hold every pose's component).
+    assert abs(cell["along_bias_mm"]) <= cell["err_p95_mm"]
+    assert cell["along_z_rms"] > 0
+    scenes = json.loads((tmp_path / "robustness.json").read_text())["scenes"]["nominal=-"]
+    assert sum(len(s["along_mm"]) for s in scenes) == round(cell["recall"] * cell["truth"])
     assert "nominal=-" in robustness.text(report)
+
+
+def test_the_along_ray_error_is_signed_away_from_the_camera_and_scored_on_the_ray() -> None:
+    truth = (30.0, -40.0, 400.0)
+    ray = np.array(truth) / np.linalg.norm(truth)
+    # 0.2 mm beyond the truth on its line of sight, plus 0.5 mm across it (which must not count);
+    # the covariance has sigma 0.1 mm along the ray and 1 mm across.
+    across = np.cross(ray, [1.0, 0.0, 0.0])
+    across /= np.linalg.norm(across)
+    pose = tuple(np.array(truth) + 0.2 * ray + 0.5 * across)
+    cov = 0.01 * np.outer(ray, ray) + (np.eye(3) - np.outer(ray, ray))
+    a, z = robustness._along_ray(pose, truth, tuple(map(tuple, cov)))
+    assert a == pytest.approx(0.2) and z == pytest.approx(2.0)
+    a, z = robustness._along_ray(tuple(np.array(truth) - 0.3 * ray), truth, None)
+    assert a == pytest.approx(-0.3) and z is None
 
 
 def test_coverage_is_judged_by_its_exact_interval() -> None:

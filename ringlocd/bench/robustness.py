@@ -7,6 +7,12 @@ rings and a look-alike (sticker or electrode), each captured ``frames`` times. P
 false poses, entry error p95, MDM (the paper's mean deviation from the mean, split at 450 mm),
 and the coverage of the stated ``r95_mm`` (the share of true errors inside it).
 
+Coverage says whether the stated uncertainty holds, not where it fails. So each cell also gives
+the entry error's component along the line of sight: its mean (a bias toward the camera is
+negative) and the rms of its z-score against the stated covariance's sigma on that line (1 where
+that sigma is right, above 1 where it is understated). The depth sets that component; the gray
+edges set the other two.
+
 The captures of a scene follow one another as in the daemon: with auto exposure (its default),
 each asks for the exposure the previous one's rings called for (ringlocd/exposure.py), from 1.0 at
 the first, so a scene too bright or too dim for the mode loses its first capture or two, as a
@@ -100,6 +106,8 @@ def run_scene(task: tuple[Cell, int, int, bool]) -> dict[str, Any]:
     url, mode, distance = scene_url(cell, k)
     truth_n = detected = fps = 0
     errors: list[float] = []
+    along: list[float] = []
+    along_z: list[float] = []
     inside = 0
     tracks: dict[int, list[tuple[float, float, float]]] = {}
     reasons: dict[str, int] = {}
@@ -130,6 +138,10 @@ def run_scene(task: tuple[Cell, int, int, bool]) -> dict[str, Any]:
                 )
                 errors.append(err)
                 inside += int(pose.r95_mm is not None and err <= pose.r95_mm)
+                a, z = _along_ray(pose.entry_point_mm, truth[j].entry_point_mm, pose.cov_mm2)
+                along.append(a)
+                if z is not None:
+                    along_z.append(z)
                 tracks.setdefault(j, []).append(pose.entry_point_mm)
     mdms = [repeatability(np.array(t))[1] for t in tracks.values() if len(t) >= 2]
     return {
@@ -141,6 +153,8 @@ def run_scene(task: tuple[Cell, int, int, bool]) -> dict[str, Any]:
         "detected": detected,
         "false_positives": fps,
         "errors_mm": errors,
+        "along_mm": along,
+        "along_z": along_z,
         "inside_r95": inside,
         "mdm_mm": mdms,
         "rejections": reasons,
@@ -148,11 +162,29 @@ def run_scene(task: tuple[Cell, int, int, bool]) -> dict[str, Any]:
     }
 
 
+def _along_ray(
+    pose: tuple[float, float, float],
+    truth: tuple[float, float, float],
+    cov: tuple[tuple[float, float, float], ...] | None,
+) -> tuple[float, float | None]:
+    """The error's component along the line of sight to the true point (mm, negative toward the
+    camera), and its z-score against the stated covariance's sigma on that line (None without
+    one)."""
+    ray = np.asarray(truth, dtype=float) / np.linalg.norm(truth)
+    a = float(np.subtract(pose, truth) @ ray)
+    if cov is None:
+        return a, None
+    sd = float(np.sqrt(max(ray @ np.asarray(cov, dtype=float) @ ray, 1e-12)))
+    return a, a / sd
+
+
 def _summary(scenes: list[dict[str, Any]]) -> dict[str, Any]:
     truth = sum(s["truth"] for s in scenes)
     det = sum(s["detected"] for s in scenes)
     inside = sum(s["inside_r95"] for s in scenes)
     errs = [e for s in scenes for e in s["errors_mm"]]
+    along = [a for s in scenes for a in s.get("along_mm", [])]
+    along_z = np.array([z for s in scenes for z in s.get("along_z", [])])
     near = [m for s in scenes if s["distance_mm"] <= NEAR_MM for m in s["mdm_mm"]]
     far = [m for s in scenes if s["distance_mm"] > NEAR_MM for m in s["mdm_mm"]]
     reasons: dict[str, int] = {}
@@ -168,6 +200,8 @@ def _summary(scenes: list[dict[str, Any]]) -> dict[str, Any]:
         "mdm_far_mm": float(np.mean(far)) if far else None,
         "coverage": inside / det if det else None,
         "coverage_ci": share_interval(inside, det) if det else None,
+        "along_bias_mm": float(np.mean(along)) if along else None,
+        "along_z_rms": float(np.sqrt(np.mean(along_z**2))) if len(along_z) else None,
         "rejections": dict(sorted(reasons.items(), key=lambda kv: -kv[1])),
     }
     out["pass"] = _passes(out)
@@ -262,7 +296,7 @@ def text(report: dict[str, Any]) -> str:
     """A readable matrix: a row per cell, a mark on every figure short of its target."""
     head = (
         f"{'cell':<24} {'rings':>5} {'recall':>7} {'FP':>3} {'p95 mm':>7} {'MDM<=450':>8} "
-        f"{'MDM>450':>8} {'cover':>6} {'95% CI':>12}  main rejection"
+        f"{'MDM>450':>8} {'cover':>6} {'95% CI':>12} {'along':>6} {'z':>5}  main rejection"
     )
     lines = [
         f"bench robustness: {report['scenes_per_cell']} scenes x {report['frames_per_scene']} "
@@ -288,7 +322,8 @@ def text(report: dict[str, Any]) -> str:
             f"{_fmt(c['err_p95_mm'], '.3f'):>6}{mark('err_p95_mm')} "
             f"{_fmt(c['mdm_near_mm'], '.3f'):>7}{mark('mdm_near_mm')} "
             f"{_fmt(c['mdm_far_mm'], '.3f'):>7}{mark('mdm_far_mm')} "
-            f"{_fmt(c['coverage'], '.3f'):>5}{mark('coverage')} {_interval(c['coverage_ci']):>12}  "
+            f"{_fmt(c['coverage'], '.3f'):>5}{mark('coverage')} {_interval(c['coverage_ci']):>12} "
+            f"{_fmt(c.get('along_bias_mm'), '+.3f'):>6} {_fmt(c.get('along_z_rms'), '.2f'):>5}  "
             f"{'' if top is None else f'{top[0]} ({top[1]})'}"
         )
     t = report["targets"]
@@ -296,7 +331,9 @@ def text(report: dict[str, Any]) -> str:
         f"targets: recall >= {t['recall']}, FP 0, p95 <= {t['err_p95_mm']} mm, MDM <= "
         f"{t['mdm_near_mm']} / {t['mdm_far_mm']} mm, coverage {t['coverage'][0]}-"
         f"{t['coverage'][1]} (short where its 95 % interval misses that band); ! = short, "
-        "? = coverage outside the band but within its interval. "
+        "? = coverage outside the band but within its interval. along = the error's mean along "
+        "the line of sight (mm, - toward the camera), z = its rms z-score against the stated "
+        "sigma there (1 is honest). "
         f"{len(report['short'])} of {len(report['cells'])} cells short."
     )
     for f in report.get("plots", []):
