@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from ringlocd.frames import Intrinsics
+from ringlocd.geometry import RING
 from ringlocd.pipeline import edges, mask, refine
 from ringlocd.pipeline.cloud import pixel_rays
 from ringlocd.pipeline.cone import fit_cone
@@ -16,6 +17,7 @@ from ringlocd.pipeline.detect import Detection, nms
 from ringlocd.pipeline.enhance import enhance
 from ringlocd.pipeline.fit import fit_concentric, fit_plane, plane_basis, robust_mean
 from ringlocd.pipeline.gate import GateLimits
+from ringlocd.pipeline.register import pose_matrix, register
 
 INTR = Intrinsics(1280, 800, 880.0, 880.0, 639.5, 399.5)
 
@@ -313,3 +315,37 @@ def test_the_top_face_window_does_not_truncate_noisy_depth() -> None:
     assert top.mean() > 0.95  # the first plane's tilt and the noise keep almost every point
     assert abs(plane.rms_mm - noise) < 0.1 * noise
     assert _deg(plane.normal, np.array([0.0, 0.0, -1.0])) < 0.3
+
+
+def _noisy_ring_cloud(
+    sigma_mm: float, tilt_deg: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """A ring on flat skin seen from 450 mm (a 0.9 mm grid out to 16 mm from its axis), its depth
+    noisy along each pixel's ray with ``sigma_mm``; and its true ring-to-camera pose."""
+    g = np.arange(-16.0, 16.0, 0.9)
+    x, y = (a.ravel() for a in np.meshgrid(g, g))
+    r = np.hypot(x, y)
+    on_ring = (r >= RING.hole_radius_mm) & (r <= RING.outer_radius_mm)
+    local = np.column_stack([x, y, np.where(on_ring, RING.height_mm, 0.0)])[r < 16.0]
+    t = np.radians(tilt_deg)
+    turn = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(t), -np.sin(t)], [0.0, np.sin(t), np.cos(t)]])
+    axes = turn @ np.diag([1.0, -1.0, -1.0])  # the ring's z toward the camera
+    pts = local @ axes.T + np.array([0.0, 0.0, 450.0])
+    rays = pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    pts = pts + rays * rng.normal(0.0, sigma_mm, len(pts))[:, None]
+    return pts, pose_matrix(np.array([0.0, 0.0, 450.0]), axes[:, 2], axes[:, 0])
+
+
+@pytest.mark.parametrize("tilt_deg", [0.0, 35.0])
+def test_icp_height_does_not_drift_toward_the_camera_in_noisy_depth(tilt_deg: float) -> None:
+    # Without the walls continued above the top face (register.py), this 1.5 mm noise pulled the
+    # height 0.21 mm (0.15 mm at 35 deg) toward the camera on these rings (checked); now the mean
+    # is -0.06 (-0.04) mm.
+    rng = np.random.default_rng(7)
+    heights = []
+    for _ in range(24):
+        pts, truth = _noisy_ring_cloud(1.5, tilt_deg, rng)
+        pose = register(pts, truth).pose
+        top = pose[:3, 3] + RING.height_mm * pose[:3, 2]
+        heights.append(float(truth[:3, 2] @ (top - truth[:3, 3])) - RING.height_mm)
+    assert abs(np.mean(heights)) < 0.1, heights

@@ -11,6 +11,20 @@ the neighbouring levels (0.70 at 1 mm), or ICP snaps the plane onto one level an
 Gross outliers (mixed pixels at occluding edges, skin beyond the template, the black surround)
 are further off than that and get zero weight.
 
+Why the walls go on above the top face: ICP matches each point to its nearest template point. A
+top-face point near an edge whose noise puts it below the face is nearer the wall, whose normal is
+horizontal, so it says nothing about the height; one whose noise puts it above had only the face
+to go to. So the noise pulled the fit toward the camera, the more the noisier the depth: on a
+synthetic ring with independent noise along the rays, +0.10 mm at sigma 1 mm and +0.31 mm at
+sigma 2 mm (+0.06 and +0.23 at 35 deg), and on the simulator's 400P rings the entry points were
+0.095 mm too near on average. Each wall goes on above the face as far as a correspondence can
+reach, so a point above an edge has the same way out as one below. Nothing is there: a point on
+the face itself is nearer the face. With it the same synthetic rings give -0.04 and -0.10 mm
+(-0.04 and -0.08 at 35 deg), a third of the pull and the other way. Adding the skin around the
+ring to the template cancels the pull as well, but only where the skin lies at the ring's base:
+0.5 mm higher (a padded surround) or 0.3 mm lower (a curved body) moved the height by +0.14 and
+-0.09 mm, so the template does not assume where the skin is.
+
 Point-to-plane on a flat annulus is free to slide sideways, so the lateral centre is not taken from
 ICP: the caller keeps the gray-edge centre and uses ICP for the plane (normal and height) and for
 its residuals, which the gates check.
@@ -31,6 +45,7 @@ from ringlocd.geometry import RING
 TEMPLATE_STEP_MM = 0.7
 TUKEY_K_MM = 2.5
 MAX_CORRESPONDENCE_MM = 3.0
+WALL_ABOVE_MM = MAX_CORRESPONDENCE_MM  # the walls go on this far above the top face (docstring)
 MAX_ITERATIONS = 5  # it starts from the fit, so the normal settles within a few steps
 # The source is thinned to one point per voxel: neighbouring depth pixels carry correlated noise,
 # so they add time more than information.
@@ -62,7 +77,8 @@ def _wall(
 
 @lru_cache(maxsize=1)
 def ring_template() -> o3d.geometry.PointCloud:
-    """The CAD ring plus the skin through its hole, in the ring frame (mm).
+    """The CAD ring plus the skin through its hole, in the ring frame (mm), its walls continued
+    WALL_ABOVE_MM above the top face (module docstring).
 
     Ring frame: origin at the entry point, z along the ring axis toward the camera, so the top face
     is at z = RING.height_mm. Built once per process.
@@ -70,8 +86,8 @@ def ring_template() -> o3d.geometry.PointCloud:
     h, ro, ri, s = RING.height_mm, RING.outer_radius_mm, RING.hole_radius_mm, TEMPLATE_STEP_MM
     parts = [
         _disc(ri, ro, h, s),
-        _wall(ro, 0.0, h, s, 1.0),
-        _wall(ri, 0.0, h, s, -1.0),
+        _wall(ro, 0.0, h + WALL_ABOVE_MM, s, 1.0),
+        _wall(ri, 0.0, h + WALL_ABOVE_MM, s, -1.0),
         _disc(0.0, ri, 0.0, s),
     ]
     pcd = o3d.geometry.PointCloud()
