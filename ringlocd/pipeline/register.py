@@ -46,6 +46,10 @@ TEMPLATE_STEP_MM = 0.7
 TUKEY_K_MM = 2.5
 MAX_CORRESPONDENCE_MM = 3.0
 WALL_ABOVE_MM = MAX_CORRESPONDENCE_MM  # the walls go on this far above the top face (docstring)
+# A wall's normals are horizontal, so it only has to be there for a point to be matched to it:
+# at 1 mm the walls, three times as tall, cost what they did at TEMPLATE_STEP_MM, and the height
+# on the synthetic rings of the docstring moved by less than 0.01 mm.
+WALL_STEP_MM = 1.0
 MAX_ITERATIONS = 5  # it starts from the fit, so the normal settles within a few steps
 # The source is thinned to one point per voxel: neighbouring depth pixels carry correlated noise,
 # so they add time more than information.
@@ -86,8 +90,8 @@ def ring_template() -> o3d.geometry.PointCloud:
     h, ro, ri, s = RING.height_mm, RING.outer_radius_mm, RING.hole_radius_mm, TEMPLATE_STEP_MM
     parts = [
         _disc(ri, ro, h, s),
-        _wall(ro, 0.0, h + WALL_ABOVE_MM, s, 1.0),
-        _wall(ri, 0.0, h + WALL_ABOVE_MM, s, -1.0),
+        _wall(ro, 0.0, h + WALL_ABOVE_MM, WALL_STEP_MM, 1.0),
+        _wall(ri, 0.0, h + WALL_ABOVE_MM, WALL_STEP_MM, -1.0),
         _disc(0.0, ri, 0.0, s),
     ]
     pcd = o3d.geometry.PointCloud()
