@@ -20,7 +20,7 @@ sigma 2 mm (+0.06 and +0.23 at 35 deg), and on the simulator's 400P rings the en
 0.095 mm too near on average. Each wall goes on above the face as far as a correspondence can
 reach, so a point above an edge has the same way out as one below. Nothing is there: a point on
 the face itself is nearer the face. With it the same synthetic rings give -0.04 and -0.10 mm
-(-0.04 and -0.08 at 35 deg), a third of the pull and the other way. Adding the skin around the
+(-0.04 and -0.07 at 35 deg), a third of the pull and the other way. Adding the skin around the
 ring to the template cancels the pull as well, but only where the skin lies at the ring's base:
 0.5 mm higher (a padded surround) or 0.3 mm lower (a curved body) moved the height by +0.14 and
 -0.09 mm, so the template does not assume where the skin is.
