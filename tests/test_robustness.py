@@ -306,12 +306,14 @@ def test_robustness_matrix_covers_every_axis_and_one_cell_runs(tmp_path: Path) -
     cell = report["cells"]["nominal=-"]
     assert cell["truth"] == 6 and cell["recall"] is not None and cell["recall"] >= 0.5
     assert cell["false_positives"] == 0
-    # The along-ray split of the error: a mean within the error's own size, a z-score against
-    # the stated covariance (the scenes behind it hold every pose's component).
-    assert abs(cell["along_bias_mm"]) <= cell["err_p95_mm"]
-    assert cell["along_z_rms"] > 0
+    # The along-ray split of the error: every found pose gives its component and z-score, and
+    # the cell's figures are their mean and rms.
     scenes = json.loads((tmp_path / "robustness.json").read_text())["scenes"]["nominal=-"]
-    assert sum(len(s["along_mm"]) for s in scenes) == round(cell["recall"] * cell["truth"])
+    along = [a for s in scenes for a in s["along_mm"]]
+    z = np.array([v for s in scenes for v in s["along_z"]])
+    assert len(along) == len(z) == round(cell["recall"] * cell["truth"])
+    assert cell["along_bias_mm"] == pytest.approx(np.mean(along))
+    assert cell["along_z_rms"] == pytest.approx(np.sqrt(np.mean(z**2)))
     assert "nominal=-" in robustness.text(report)
 
 

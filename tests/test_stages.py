@@ -339,8 +339,9 @@ def _noisy_ring_cloud(
 @pytest.mark.parametrize("tilt_deg", [0.0, 35.0])
 def test_icp_height_does_not_drift_toward_the_camera_in_noisy_depth(tilt_deg: float) -> None:
     # Without the walls continued above the top face (register.py), this 1.5 mm noise pulled the
-    # height 0.21 mm (0.15 mm at 35 deg) toward the camera on these rings (checked); now the mean
-    # is -0.06 (-0.04) mm.
+    # height 0.21 mm (0.15 mm at 35 deg) toward the camera on these rings, and at least 0.107 mm
+    # for other seeds (checked); now the mean is -0.04 to -0.11 mm, a residue the other way
+    # (standard error 0.02 mm), so the check is one-sided with a loose floor.
     rng = np.random.default_rng(7)
     heights = []
     for _ in range(24):
@@ -348,4 +349,4 @@ def test_icp_height_does_not_drift_toward_the_camera_in_noisy_depth(tilt_deg: fl
         pose = register(pts, truth).pose
         top = pose[:3, 3] + RING.height_mm * pose[:3, 2]
         heights.append(float(truth[:3, 2] @ (top - truth[:3, 3])) - RING.height_mm)
-    assert abs(np.mean(heights)) < 0.1, heights
+    assert -0.2 < np.mean(heights) < 0.05, heights

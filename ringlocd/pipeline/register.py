@@ -18,12 +18,13 @@ to go to. So the noise pulled the fit toward the camera, the more the noisier th
 synthetic ring with independent noise along the rays, +0.10 mm at sigma 1 mm and +0.31 mm at
 sigma 2 mm (+0.06 and +0.23 at 35 deg), and on the simulator's 400P rings the entry points were
 0.095 mm too near on average. Each wall goes on above the face as far as a correspondence can
-reach, so a point above an edge has the same way out as one below. Nothing is there: a point on
-the face itself is nearer the face. With it the same synthetic rings give -0.04 and -0.10 mm
-(-0.04 and -0.07 at 35 deg), a third of the pull and the other way. Adding the skin around the
-ring to the template cancels the pull as well, but only where the skin lies at the ring's base:
-0.5 mm higher (a padded surround) or 0.3 mm lower (a curved body) moved the height by +0.14 and
--0.09 mm, so the template does not assume where the skin is.
+reach, so a point above an edge has the same way out as one below. Nothing is there, and a
+point on the face itself stays matched as before (WALL_STEP_MM says how). With it the same
+synthetic rings give -0.04 and -0.10 mm (-0.04 and -0.07 at 35 deg), a third of the pull and
+the other way. Adding the skin around the ring to the template cancels the pull as well, but
+only where the skin lies at the ring's base: 0.5 mm higher (a padded surround) or 0.3 mm lower
+(a curved body) moved the height by +0.14 and -0.09 mm, so the template does not assume where
+the skin is.
 
 Point-to-plane on a flat annulus is free to slide sideways, so the lateral centre is not taken from
 ICP: the caller keeps the gray-edge centre and uses ICP for the plane (normal and height) and for
@@ -47,8 +48,12 @@ TUKEY_K_MM = 2.5
 MAX_CORRESPONDENCE_MM = 3.0
 WALL_ABOVE_MM = MAX_CORRESPONDENCE_MM  # the walls go on this far above the top face (docstring)
 # A wall's normals are horizontal, so it only has to be there for a point to be matched to it:
-# at 1 mm the walls, three times as tall, cost what they did at TEMPLATE_STEP_MM, and the height
-# on the synthetic rings of the docstring moved by less than 0.01 mm.
+# at 1 mm the walls, twice as tall, cost what they did at TEMPLATE_STEP_MM, and the height on the
+# synthetic rings of the docstring moved by less than 0.01 mm. The step divides RING.height_mm,
+# so the wall's samples lie evenly about the face's height (2.5 and 3.5 mm): the face's points
+# beyond its outermost samples (0.7 mm inside the rim), which go to the wall in either template,
+# are then matched below and above the face alike. A 0.7 mm step put a sample at 3.15 mm and took
+# 6.6 % of the face's points instead of 2.8 %.
 WALL_STEP_MM = 1.0
 MAX_ITERATIONS = 5  # it starts from the fit, so the normal settles within a few steps
 # The source is thinned to one point per voxel: neighbouring depth pixels carry correlated noise,
