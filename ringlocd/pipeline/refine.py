@@ -364,8 +364,11 @@ def _refine(
     height, height_from, floor_points = _checked_top(plane, floor, pts, centre, limits)
     top_fit, circles, outline = _circles_on(plane, found, centre, intr, limits)
     lap("fit")
-    e1, _ = plane_basis(plane.normal)
-    reg = register(pts, pose_matrix(top_fit - RING.height_mm * plane.normal, plane.normal, e1))
+    # One basis for the plane's circles, its tilt covariance, the cone's prior and the pose.
+    basis = plane_basis(plane.normal)
+    reg = register(
+        pts, pose_matrix(top_fit - RING.height_mm * plane.normal, plane.normal, basis[0])
+    )
     depth_normal = reg.pose[:3, 2]
     top_icp = reg.pose[:3, 3] + RING.height_mm * depth_normal
     # The lateral centre comes from the gray edges and ICP contributes the plane it lies on;
@@ -373,15 +376,14 @@ def _refine(
     ray = top_fit / np.linalg.norm(top_fit)
     pivot = ray * float((depth_normal @ top_icp) / (depth_normal @ ray))
     lap("register")
-    offset_var, tilt_cov = _plane_cov(pts, u, v, top_mask, plane)
-    cone = _cone(outline, found, pivot, depth_normal, tilt_cov, plane_basis(plane.normal))
+    offset_var, tilt_cov = _plane_cov(pts, u, v, top_mask, plane, basis)
+    cone = _cone(outline, found, pivot, depth_normal, tilt_cov, basis)
     lap("fit")  # the cone is stage 5 too (the paper's cone and circle fitting)
     # The covariance stays the one of the circles on the depth's plane and of the depth's tilt:
     # measured on the bench, it holds the cone's estimate (cone.py says why the cone's own
     # covariance does not).
     top, normal = (pivot, depth_normal) if cone is None else (cone.centre, cone.normal)
     entry = top - RING.height_mm * normal
-    basis = plane_basis(plane.normal)
     cov = _entry_cov(top, normal, basis, circles.cov[:2, :2], offset_var, tilt_cov, intr, shift.cov)
     cov = cov + motion_covariance(top, normal, motion, intr)
     radii = _unblurred_radii(circles, found.blur_px, float(top[2]), intr)
@@ -472,11 +474,16 @@ def _coregistered(
 
 
 def _plane_cov(
-    pts: np.ndarray, u: np.ndarray, v: np.ndarray, top_mask: np.ndarray, plane: Plane
+    pts: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    top_mask: np.ndarray,
+    plane: Plane,
+    basis: tuple[np.ndarray, np.ndarray],
 ) -> tuple[float, np.ndarray]:
-    """The top plane's offset variance (mm^2) and tilt covariance (rad^2, about its
+    """The top plane's offset variance (mm^2) and tilt covariance (rad^2, about ``basis``, its
     plane_basis) from this ROI's own residuals (uncertainty.py)."""
-    e1, e2 = plane_basis(plane.normal)
+    e1, e2 = basis
     res = plane.signed_distance(pts[top_mask])
     inl = np.abs(res) < 3.0 * max(plane.rms_mm, 0.3)  # the plane fit's Tukey weights drop the rest
     return plane_covariance(
