@@ -59,7 +59,7 @@ def test_open_and_close_are_idempotent(camera: Camera) -> None:
 def test_intrinsics_describe_the_frames(camera: Camera) -> None:
     with camera:
         intr = camera.intrinsics
-        assert intr.fx > 0 and intr.fy > 0 and intr.depth_scale == 1000.0
+        assert intr.fx > 0 and intr.fy > 0 and intr.depth_scale > 0
         assert 0 < intr.cx < intr.width and 0 < intr.cy < intr.height
         gray = camera.capture_gray("static_fast")
         depth = camera.capture_depth("static_fast")
@@ -67,6 +67,8 @@ def test_intrinsics_describe_the_frames(camera: Camera) -> None:
     assert depth.depth.dtype == np.uint16 and depth.depth.shape == intr.shape
     valid = depth.depth > 0
     assert 0.3 < valid.mean() < 1.0  # a real scene: mostly valid, some holes
+    # depth_scale says the unit: the scene (about 400 mm away) must come out in millimetres.
+    assert 200 < np.median(depth.depth[valid]) * intr.mm_per_unit() < 1000
     assert gray.image.std() > 5  # not blank
 
 

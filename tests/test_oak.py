@@ -20,7 +20,7 @@ from ringlocd.drivers.oak import depthai_backend
 from ringlocd.drivers.oak import settings as oak_settings
 from ringlocd.drivers.oak.camera import OakCamera, average_depth
 from ringlocd.drivers.oak.depthai_backend import prepare_pipeline
-from ringlocd.drivers.oak.settings import gray_iso, stream_settings
+from ringlocd.drivers.oak.settings import DEPTH_UNITS_PER_M, gray_iso, stream_settings
 from ringlocd.drivers.oak.usb import list_cameras, port_path, reset
 from ringlocd.errors import BadFrame, CameraUnavailable, CaptureTimeout, ConfigError
 from ringlocd.modes import MODES, REFERENCE_EXPOSURE_US, REFERENCE_ISO
@@ -42,7 +42,8 @@ def test_gray_and_depth_get_only_frames_exposed_under_their_own_light() -> None:
             depth = cam.capture_depth(mode)
             assert depth.depth.shape == (800, 1280)
             assert (depth.depth[100:] > 0).mean() > 0.95  # projector-lit frames only
-            assert np.all(np.abs(depth.depth[100:].astype(int) - SCENE_MM) <= 3)
+            mm = depth.depth[100:] * cam.intrinsics.mm_per_unit()
+            assert np.all(np.abs(mm - SCENE_MM) <= 3)
         one_gray, one_depth = cam.capture_oneshot("oneshot")
         assert one_gray.image[PROJECTOR_PX] == 255  # oneshot: the dots are on the gray image
         assert one_gray.seq == one_depth.seq and one_gray.stamp_ns == one_depth.stamp_ns
@@ -270,7 +271,17 @@ def test_depth_averaging_needs_a_majority_of_valid_samples() -> None:
         np.array([[404, 500, 302]], np.uint16),
         np.array([[0, 0, 0]], np.uint16),
     ]
-    assert average_depth(frames).tolist() == [[402, 0, 301]]
+    assert (average_depth(frames) / 8.0).tolist() == [[402, 0, 301]]  # in 1/8 mm
+
+
+def test_averaged_depth_keeps_the_means_fraction_of_a_millimetre() -> None:
+    # Eight whole-millimetre frames of a flat target 400.375 mm away: rounding their mean back to
+    # millimetres would give 400 on every pixel (a 0.375 mm bias no noise model can show).
+    frames = [np.full((1, 4), 400, np.uint16)] * 5 + [np.full((1, 4), 401, np.uint16)] * 3
+    units = average_depth(frames)
+    assert (units * (1000.0 / DEPTH_UNITS_PER_M)).tolist() == [[400.375] * 4]
+    # Farther than the unit's uint16 range holds: invalid, never clipped to a false depth.
+    assert average_depth([np.array([[8191, 8192, 9000]], np.uint16)]).tolist() == [[65528, 0, 0]]
 
 
 def test_a_device_stuck_on_usb_gets_a_usb_reset() -> None:

@@ -157,8 +157,8 @@ def test_traditional_baseline_maps_the_circle_centre_through_depth(
     assert None not in m.of_truth
     for pose in result.markers:
         assert pose.normal is None and pose.quality["method"] == "traditional"
-        z = pose.entry_point_mm[2]
-        assert z == round(z)  # one depth pixel, in whole millimetres: no sub-mm refinement
+        units = pose.entry_point_mm[2] / intr.mm_per_unit()
+        assert units == round(units)  # one depth pixel, in the depth's own units: no refinement
     # With no depth at the centre pixels, the baseline fails as in the paper's Table 1.
     holes = depth.depth.copy()
     for pose in result.markers:

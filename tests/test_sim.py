@@ -33,8 +33,8 @@ def test_same_seed_same_bits_other_seed_other_scene() -> None:
 
 
 def _patch_residual_std(depth: np.ndarray, v0: int, u0: int, half: int = 20) -> float:
-    """Std of valid depth about a quadratic surface fitted over a (2*half)^2 skin patch."""
-    patch = depth[v0 - half : v0 + half, u0 - half : u0 + half].astype(float)
+    """Std (mm) of valid depth about a quadratic surface fitted over a (2*half)^2 skin patch."""
+    patch = depth[v0 - half : v0 + half, u0 - half : u0 + half] * INTRINSICS.mm_per_unit()
     vv, uu = np.mgrid[-half:half, -half:half].astype(float)
     ok = patch > 0
     a = np.column_stack(
@@ -102,12 +102,36 @@ def test_noisy_depth_agrees_with_truth_on_average() -> None:
     _, depth, truth = _pair("sim://?seed=2&rings=3&tilt_deg=30&clock=virtual")
     i = INTRINSICS
     v, u = np.nonzero(depth)
-    z = depth[v, u].astype(float)
+    z = depth[v, u] * i.mm_per_unit()
     pts = np.column_stack([(u - i.cx) / i.fx * z, (v - i.cy) / i.fy * z, z])
     for m in truth.markers:
         h, radial = _ring_heights(pts, np.array(m.entry_point_mm), np.array(m.normal))
         top = (radial > 6.5) & (radial < 10.5) & (np.abs(h) < 10)
         assert abs(np.mean(h[top]) - g.RING.height_mm) < 0.3
+
+
+@pytest.mark.parametrize("distance", [315.0, 315.4, 315.8])
+def test_averaged_depth_of_a_face_on_top_face_is_not_rounded_to_whole_millimetres(
+    distance: float,
+) -> None:
+    # A ring face-on at 315 mm: its top face lies at one depth, and 8 averaged frames leave
+    # about 0.1 mm of noise. The mean of those frames rounded back to whole millimetres put the
+    # whole face 0.18-0.22 mm off at these three distances (the sawtooth of the rounding); in
+    # 1/8 mm only each frame's own rounding is left, which its 0.27 mm of noise spreads out
+    # (the mean is then off by up to (1/pi) exp(-2 pi^2 0.27^2) = 0.075 mm).
+    url = f"sim://?seed=2&rings=1&tilt_deg=0&distance_mm={distance}&clock=virtual"
+    with camera_for_url(url) as cam:
+        _, depth = cam.acquire("static_quality")
+    i = INTRINSICS
+    v, u = np.nonzero(depth.depth)
+    z = depth.depth[v, u] * i.mm_per_unit()
+    pts = np.column_stack([(u - i.cx) / i.fx * z, (v - i.cy) / i.fy * z, z])
+    assert depth.truth is not None
+    m = depth.truth.markers[0]
+    h, radial = _ring_heights(pts, np.array(m.entry_point_mm), np.array(m.normal))
+    top = (radial > 6.5) & (radial < 10.5) & (np.abs(h) < 10)
+    assert top.sum() > 1000
+    assert abs(float(np.mean(h[top])) - g.RING.height_mm) < 0.12
 
 
 def test_each_mode_takes_its_time_on_the_clock() -> None:

@@ -7,7 +7,8 @@ were exposed under the old light, so after each switch the driver discards every
 host-synced timestamp is earlier than SETTLE_FRAMES frame periods after the switch (chosen over
 strobing per frame with a Script node: simpler, and the cost, two frame periods per switch, is in
 the mode table's times). Depth of a mode that averages N frames is the per-pixel mean of N clean
-frames, over the frames where the pixel is valid; a pixel valid in fewer than half stays 0.
+frames, over the frames where the pixel is valid; a pixel valid in fewer than half stays 0. It is
+handed on in 1/8 mm (settings.DEPTH_UNITS_PER_M), not rounded back to the device's millimetres.
 
 Faults (DeviceLost from the backend) close the link and raise CameraUnavailable; the next open()
 rediscovers the device and rebuilds the pipeline. Construction never touches the device.
@@ -27,6 +28,7 @@ from ringlocd.drivers.oak import usb
 from ringlocd.drivers.oak.backend import DeviceLost, DeviceRecord, OakBackend, OakLink, RawFrame
 from ringlocd.drivers.oak.settings import (
     CONTROL_SETTLE_FRAMES,
+    DEPTH_UNITS_PER_M,
     EXPOSURE_MATCH,
     SETTLE_FRAMES,
     exposure_for,
@@ -145,7 +147,9 @@ class OakCamera(Camera):
         self._sent = (link.settings.exposure_us, link.settings.iso)  # the initial control
         k = link.intrinsics()
         s = link.settings
-        self._intr = Intrinsics(s.width, s.height, k.fx, k.fy, k.cx, k.cy, 1000.0, source=k.source)
+        self._intr = Intrinsics(
+            s.width, s.height, k.fx, k.fy, k.cx, k.cy, DEPTH_UNITS_PER_M, source=k.source
+        )
         if link.usb_speed() not in ("super", "super_plus"):
             log.warning(
                 "%s: running at USB %s speed; use a USB3 port and cable", self.url, link.usb_speed()
@@ -347,7 +351,11 @@ class OakCamera(Camera):
         return (
             gray_frame,
             DepthFrame(
-                self._to_grid(depth.data), seq, gray_frame.stamp_ns, mode.name, gray_frame.device_ns
+                self._to_grid(average_depth([depth.data])),
+                seq,
+                gray_frame.stamp_ns,
+                mode.name,
+                gray_frame.device_ns,
             ),
         )
 
@@ -407,10 +415,13 @@ def settle_frames(levels: list[float], tolerance: float = 0.05) -> int:
 
 
 def average_depth(frames: list[np.ndarray]) -> np.ndarray:
-    """Per-pixel mean of valid (non-zero) samples; pixels valid in under half the frames are 0."""
+    """Per-pixel mean of the valid (non-zero) samples of the device's frames (mm), in the driver's
+    depth unit (DEPTH_UNITS_PER_M, settings.py says why). Pixels valid in under half the frames,
+    and depth beyond the unit's uint16 range, are 0."""
     stack = np.stack([f.astype(np.float64) for f in frames])
     valid = stack > 0
     n = valid.sum(axis=0)
     mean = np.where(n > 0, stack.sum(axis=0) / np.maximum(n, 1), 0.0)
-    mean[n * 2 < len(frames)] = 0.0
-    return np.clip(np.rint(mean), 0, 65535).astype(np.uint16)
+    units = np.rint(mean * (DEPTH_UNITS_PER_M / 1000.0))
+    units[(n * 2 < len(frames)) | (units > np.iinfo(np.uint16).max)] = 0.0
+    return units.astype(np.uint16)

@@ -53,6 +53,13 @@ EXPOSURE_MATCH = 0.05
 # whose single frames are not averaged, are more lenient, as v2's 230 was.
 CONFIDENCE = {"static": 55, "dynamic": 25}
 DECIMATION = 1
+# The driver's depth unit (Intrinsics.depth_scale: units per metre), 1/8 mm. The device sends whole
+# millimetres per frame; a mode's mean of 2-8 frames has finer steps, and rounding it back to whole
+# millimetres put a sawtooth bias of up to 0.25 mm on a ring seen face-on near the camera (the
+# averaged noise, 0.1-0.2 mm there, no longer spreads the samples of its flat top over two
+# millimetres, so they all round the same way). 1/8 mm holds the mean of 1, 2, 4 or 8 frames
+# exactly. Its uint16 range ends at 8.19 m; depth beyond that is marked invalid (0).
+DEPTH_UNITS_PER_M = 8000.0
 MAX_RECONNECTION_ATTEMPTS = 0
 
 

@@ -1,4 +1,4 @@
-"""Ray-cast rendering of the simulated OAK-D Pro: an 8-bit gray image and a uint16 mm depth map.
+"""Ray-cast rendering of the simulated OAK-D Pro: an 8-bit gray image and a uint16 depth map.
 
 Physics, in the order it is applied (issue 2, section 6):
 
@@ -14,7 +14,9 @@ Gray
 Depth
     Stereo depth noise sigma_z = z^2 / (f * B) * sigma_d (disparity noise sigma_d in pixels of the
     matching grid), so it grows as z^2 and doubles at 400P. It is spatially correlated over about a
-    pixel, divided by sqrt(frames averaged), and the result is rounded to 1 mm. Pixels are invalid
+    pixel. As on the device, each of the mode's frames is rounded to whole millimetres, and the
+    driver's mean of them is handed on in its 1/8 mm unit (oak/settings.DEPTH_UNITS_PER_M). Pixels
+    are invalid
     where the right camera or the projector cannot see the point (stereo shadow), at occluding
     edges, at grazing incidence, on most black matte material, and at random (1 %).
 """
@@ -36,7 +38,14 @@ from ringlocd.modes import REFERENCE_EXPOSURE_US, QualityMode
 
 # --- the simulated device (one place for its physical constants) ------------------------------
 INTRINSICS = Intrinsics(
-    width=1280, height=800, fx=880.0, fy=880.0, cx=639.5, cy=399.5, source="simulator"
+    width=1280,
+    height=800,
+    fx=880.0,
+    fy=880.0,
+    cx=639.5,
+    cy=399.5,
+    depth_scale=oak_settings.DEPTH_UNITS_PER_M,
+    source="simulator",
 )
 BASELINE_MM = 75.0  # OAK-D Pro stereo baseline; the right camera sits at +x
 PROJECTOR_X_MM = 37.5  # the dot projector sits between the two mono cameras
@@ -61,12 +70,12 @@ _SUPERSAMPLE = 4
 def depth_sigma_mm(
     z_mm: np.ndarray | float, mode: QualityMode, albedo: np.ndarray | float = 0.5
 ) -> np.ndarray:
-    """The model's per-pixel depth noise sigma (before 1 mm rounding) for one mode."""
+    """The model's per-pixel depth noise sigma (mm, before rounding) of one of the mode's frames."""
     f_match = INTRINSICS.fx / mode.depth_scale_px
     a = np.asarray(albedo, dtype=float)
     dark = np.where(a < 0.3, np.sqrt(0.3 / np.maximum(a, 0.05)), 1.0)  # fewer photons, worse match
     z = np.asarray(z_mm, dtype=float)
-    return z * z / (f_match * BASELINE_MM) * DISPARITY_SIGMA_PX * dark / np.sqrt(mode.depth_frames)
+    return z * z / (f_match * BASELINE_MM) * DISPARITY_SIGMA_PX * dark
 
 
 def blur_sigma_px(z_mm: np.ndarray) -> np.ndarray:
@@ -272,7 +281,8 @@ class Renderer:
     def depth(
         self, hits: Hits, origin: np.ndarray, mode: QualityMode, rng: np.random.Generator
     ) -> np.ndarray:
-        """The uint16 depth map in mm (0 = invalid) for ``mode``, registered to the gray grid."""
+        """The uint16 depth map (INTRINSICS.depth_scale units, 0 = invalid) for ``mode``,
+        registered to the gray grid: the mean of the mode's frames, each rounded to 1 mm."""
         im = self.imaging
         z = hits.z
         valid = np.isfinite(z) & (hits.cos_i >= GRAZING_COS)
@@ -290,9 +300,11 @@ class Renderer:
             z, valid = _bin(z, valid, s)
         albedo = hits.albedo[::s, ::s]
         sigma = depth_sigma_mm(np.where(valid, z, 0.0), mode, albedo) * im.depth_noise
-        noisy = np.where(valid, z, 0.0) + sigma * _correlated_noise(z.shape, rng)
-        mm = np.where(valid, np.rint(noisy), 0.0)
-        out = np.clip(mm, 0, 65535).astype(np.uint16)
+        z0 = np.where(valid, z, 0.0)
+        frames = mode.depth_frames
+        mm = sum(np.rint(z0 + sigma * _correlated_noise(z.shape, rng)) for _ in range(frames))
+        units = np.rint(np.asarray(mm) / frames * (INTRINSICS.depth_scale / 1000.0))
+        out = np.where(valid, np.clip(units, 0, 65535), 0.0).astype(np.uint16)
         if s > 1:
             out = np.repeat(np.repeat(out, s, axis=0), s, axis=1)
         return out
