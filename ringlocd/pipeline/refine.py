@@ -55,6 +55,7 @@ from ringlocd.pipeline.uncertainty import (
     motion_covariance,
     plane_covariance,
     r95,
+    rounding_sd_mm,
 )
 
 WALL_TOLERANCE_MM = 0.05  # edge points whose outline a wall moves more than this are left out
@@ -376,7 +377,7 @@ def _refine(
     ray = top_fit / np.linalg.norm(top_fit)
     pivot = ray * float((depth_normal @ top_icp) / (depth_normal @ ray))
     lap("register")
-    offset_var, tilt_cov = _plane_cov(pts, u, v, top_mask, plane, basis)
+    offset_var, tilt_cov, rounding = _plane_cov(pts, u, v, top_mask, plane, basis, intr)
     cone = _cone(outline, found, pivot, depth_normal, tilt_cov, basis)
     lap("fit")  # the cone is stage 5 too (the paper's cone and circle fitting)
     # The covariance stays the one of the circles on the depth's plane and of the depth's tilt:
@@ -406,6 +407,7 @@ def _refine(
         icp_shift_mm=float(abs(depth_normal @ (top_icp - top_fit))),
         icp_slide_mm=float(np.linalg.norm(top_icp - top_fit)),
         motion_px=float(np.hypot(*motion)),
+        depth_rounding_mm=rounding,
     )
     radius_sd = float(np.sqrt(max(circles.cov[2, 2], circles.cov[3, 3])))
     reason = _gate(quality, normal, top, radius_sd, intr, limits)
@@ -480,15 +482,23 @@ def _plane_cov(
     top_mask: np.ndarray,
     plane: Plane,
     basis: tuple[np.ndarray, np.ndarray],
-) -> tuple[float, np.ndarray]:
-    """The top plane's offset variance (mm^2) and tilt covariance (rad^2, about ``basis``, its
-    plane_basis) from this ROI's own residuals (uncertainty.py)."""
+    intr: Intrinsics,
+) -> tuple[float, np.ndarray, float]:
+    """The top plane's offset variance (mm^2, with the depth's rounding) and tilt covariance
+    (rad^2, about ``basis``, its plane_basis) from this ROI's own residuals, and the rounding's
+    own sigma along the normal (mm; uncertainty.py)."""
     e1, e2 = basis
     res = plane.signed_distance(pts[top_mask])
     inl = np.abs(res) < 3.0 * max(plane.rms_mm, 0.3)  # the plane fit's Tukey weights drop the rest
-    return plane_covariance(
-        pts[top_mask][inl], u[top_mask][inl], v[top_mask][inl], res[inl], e1, e2
+    top = pts[top_mask][inl]
+    offset_var, tilt_cov = plane_covariance(
+        top, u[top_mask][inl], v[top_mask][inl], res[inl], e1, e2
     )
+    # The depth is rounded along z; a shift of every depth by b moves the plane by b * n_z.
+    on_plane = plane.intersect(top / top[:, 2:3])
+    z_rms = float(np.sqrt(np.mean((top[:, 2] - on_plane[:, 2]) ** 2)))
+    rounding = rounding_sd_mm(on_plane[:, 2], intr.mm_per_unit(), z_rms) * abs(plane.normal[2])
+    return offset_var + rounding**2, tilt_cov, float(rounding)
 
 
 def _entry_cov(
@@ -532,9 +542,15 @@ def _gate(
 ) -> str | None:
     if q.r95_mm > limits.max_r95_mm:
         moved = f", moved {q.motion_px:.1f} px during the depth step" if q.motion_px >= 0.1 else ""
+        step = intr.mm_per_unit()
+        rounded = (
+            f", depth rounded to {step:g} mm: {q.depth_rounding_mm:.2f} mm"
+            if q.depth_rounding_mm >= 0.05
+            else ""
+        )
         return (
             f"uncertain: r95 {q.r95_mm:.2f} mm > {limits.max_r95_mm:.2f} "
-            f"(edges rms {q.edge_rms_mm:.3f} mm, top rms {q.fit_rms_mm:.2f} mm{moved})"
+            f"(edges rms {q.edge_rms_mm:.3f} mm, top rms {q.fit_rms_mm:.2f} mm{moved}{rounded})"
         )
     reason = check_radii(
         q.outer_radius_mm, q.hole_radius_mm, radius_sd_mm, float(top[2]) / intr.fx, limits

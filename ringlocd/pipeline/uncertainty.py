@@ -14,7 +14,10 @@ The entry point is built from three measured things, and its covariance adds the
    pixels).
 3. **What the residuals cannot show**: the registration of depth to gray (a lateral depth error
    of ``Intrinsics.registration_px``, a calibration fact of the camera, moves a tilted plane along
-   the line of sight), and the ceramic's height tolerance along the axis.
+   the line of sight), the ceramic's height tolerance along the axis, and the rounding of the
+   depth to its unit (``rounding_sd_mm``): a face seen straight on lies at one depth, and when
+   the noise is small against the unit its samples all round the same way, so their mean is off
+   by up to half a unit and no residual shows it.
 4. **Motion during the depth step** (motion.py): the ring's shift between the gray images before
    and after it, carried onto the top plane. The pose takes the middle of that bracket. When
    within it the body moved is unknown: a jump just before the depth step leaves the truth at the
@@ -47,6 +50,9 @@ HEIGHT_SIGMA_MM = 0.05 / np.sqrt(3.0)
 # sequence), and at most this far: farther than any stereo matching window reaches, also on the
 # 400P grid, where one matching pixel spans 2x2 output pixels and a 5-7 px window spans 10-14.
 _MAX_LAG_PX = 12
+# Harmonics of the rounding's sawtooth summed: the noise damps the higher ones, and with none at
+# all 32 of them hold 99.8 % of the sawtooth's variance (1 - 6 / pi^2 * sum_{k>32} 1 / k^2).
+_ROUNDING_HARMONICS = 32
 
 
 def _lag_correlation(img: np.ndarray, axis: int) -> float:
@@ -97,6 +103,35 @@ def plane_covariance(
     q = points - points.mean(axis=0)
     qq = np.column_stack([q @ e1, q @ e2])
     return s2 / n, s2 * np.linalg.inv(qq.T @ qq)
+
+
+def rounding_sd_mm(z_mm: np.ndarray, step_mm: float, rms_mm: float) -> float:
+    """The sigma (mm) of the mean of depths rounded to ``step_mm`` about the mean of the true
+    depths, where the true depths lie as ``z_mm`` (the fitted plane's, at the same pixels) and
+    the rounded samples have ``rms_mm`` about that plane.
+
+    With Gaussian noise of sigma s before rounding, rounding moves a sample at depth z by
+    step * sum_k (-1)^k sin(2 pi k z / step) / (pi k) * exp(-2 (pi k s / step)^2) on average: a
+    sawtooth that the noise smooths away once s is over about a third of the step. A tilted face
+    spreads its depths over several steps and the sawtooth averages out over its pixels; a face
+    seen straight on does not. Where within a step the face lies cannot be told from its rounded
+    samples (with little noise they all have one value), so the sawtooth's phase is taken as
+    unknown, and this is the rms over it (for one depth and no noise, step / sqrt(12)). The
+    sigma before rounding is the rms less the most that rounding a face at one depth can add
+    (step^2 / 4, its samples split evenly over two steps), so it errs low and this errs high.
+    """
+    if step_mm <= 0 or len(z_mm) == 0:
+        return 0.0
+    s2 = max(rms_mm * rms_mm - step_mm * step_mm / 4.0, 0.0)
+    k = np.arange(1, _ROUNDING_HARMONICS + 1)
+    damp = np.exp(-2.0 * (np.pi * k / step_mm) ** 2 * s2)
+    k, damp = k[damp > 1e-9], damp[damp > 1e-9]
+    if len(k) == 0:
+        return 0.0
+    angle = 2.0 * np.pi * np.outer(z_mm / step_mm, k)
+    spread = np.hypot(np.cos(angle).mean(axis=0), np.sin(angle).mean(axis=0))  # 1: one depth
+    amplitude = step_mm / (np.pi * k) * damp * spread
+    return float(np.sqrt(np.sum(amplitude**2) / 2.0))
 
 
 def entry_covariance(
