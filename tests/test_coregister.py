@@ -70,8 +70,8 @@ def test_a_depth_map_a_pixel_off_keeps_every_ring_where_it_was_without_the_shift
     # Each ring measures the shift, to 0.2-0.4 px: on this scene (40 deg, 560 mm) the centre a
     # ring's first estimate starts from (on the plane through the blob's pixels) is off along the
     # tilt, and the walls' predicted heights follow it (README, "Still short"). Over seeds 1-6 and
-    # 11 the worst ring was 0.27-0.46 px off with depth rounded to whole millimetres, and 0.31-0.37
-    # px with the driver's 1/8 mm ...
+    # 11 the worst ring was 0.27-0.46 px off with depth rounded to whole millimetres, and 0.32-0.38
+    # px in the device's 1/8 mm (the three rings' mean 0.24-0.30 px) ...
     assert len(estimates) == 3
     off = sorted(float(np.linalg.norm(d - [0.8, -0.6])) for d in estimates)
     assert off[2] < 0.5 and float(np.mean(off)) < 0.35, estimates

@@ -89,6 +89,10 @@ def test_v3_settings_reach_depthai_as_meant() -> None:
             assert cfg.getConfidenceThreshold() == stream_settings(MODES[name]).confidence <= 55
             assert cfg.postProcessing.decimationFilter.decimationFactor == 1  # over the preset
             assert not cfg.postProcessing.temporalFilter.enable
+            control = cfg.algorithmControl  # 1/8 mm, and nothing beyond the range cap
+            assert control.depthUnit == dai.StereoDepthConfig.AlgorithmControl.DepthUnit.CUSTOM
+            assert control.customDepthUnitMultiplier == DEPTH_UNITS_PER_M
+            assert cfg.postProcessing.thresholdFilter.maxRange == 32000  # 4 m in 1/8 mm
             assert pipeline.stereo.aligned  # RECTIFIED_LEFT, not the CAM_B socket
             assert pipeline.getAutoCalibrationMode() == dai.Pipeline.AutoCalibrationMode.OFF
             assert oak.devices[-1].max_reconnection_attempts == 0
@@ -271,17 +275,27 @@ def test_depth_averaging_needs_a_majority_of_valid_samples() -> None:
         np.array([[404, 500, 302]], np.uint16),
         np.array([[0, 0, 0]], np.uint16),
     ]
-    assert (average_depth(frames) / 8.0).tolist() == [[402, 0, 301]]  # in 1/8 mm
+    assert average_depth(frames).tolist() == [[402, 0, 301]]
 
 
-def test_averaged_depth_keeps_the_means_fraction_of_a_millimetre() -> None:
-    # Eight whole-millimetre frames of a flat target 400.375 mm away: rounding their mean back to
-    # millimetres would give 400 on every pixel (a 0.375 mm bias no noise model can show).
-    frames = [np.full((1, 4), 400, np.uint16)] * 5 + [np.full((1, 4), 401, np.uint16)] * 3
-    units = average_depth(frames)
-    assert (units * (1000.0 / DEPTH_UNITS_PER_M)).tolist() == [[400.375] * 4]
-    # Farther than the unit's uint16 range holds: invalid, never clipped to a false depth.
-    assert average_depth([np.array([[8191, 8192, 9000]], np.uint16)]).tolist() == [[65528, 0, 0]]
+def test_depth_comes_in_eighths_of_a_millimetre() -> None:
+    # The device sends 1/8 mm and the mean of a mode's frames keeps it: in whole millimetres a
+    # face-on ring's flat top rounds one way (settings.DEPTH_UNITS_PER_M).
+    oak = FakeOak()
+    with OakCamera("oak://", backend=oak.backend()) as cam:
+        depth = cam.capture_depth("static_quality")
+        units = depth.depth[100:][depth.depth[100:] > 0]
+        assert cam.intrinsics.depth_scale == DEPTH_UNITS_PER_M == 8000.0
+        assert np.mean(units % 8 != 0) > 0.5  # steps finer than a millimetre
+        assert abs(float(np.mean(units)) * cam.intrinsics.mm_per_unit() - SCENE_MM) < 0.05
+        # With depthai's default unit (whole mm) the same frames would read 8 times too near.
+        stereo = oak.devices[-1].pipeline.stereo  # type: ignore[union-attr]
+        assert stereo is not None
+        stereo.initialConfig.algorithmControl.depthUnit = (
+            dai.StereoDepthConfig.AlgorithmControl.DepthUnit.MILLIMETER
+        )
+        coarse = cam.capture_depth("static_quality").depth[100:]
+        assert np.median(coarse[coarse > 0]) * cam.intrinsics.mm_per_unit() == SCENE_MM / 8
 
 
 def test_a_device_stuck_on_usb_gets_a_usb_reset() -> None:

@@ -22,7 +22,7 @@ from ringlocd.frames import DepthFrame, GrayFrame
 from ringlocd.pipeline import edges, fillet, locate_pair
 from ringlocd.pipeline.fit import correlation_inflation
 from ringlocd.pipeline.mask import Ellipse
-from ringlocd.pipeline.uncertainty import r95, rounding_sd_mm
+from ringlocd.pipeline.uncertainty import r95, rounding_covariance
 from ringlocd.recording import TakeWriter
 
 from .daemon_util import DaemonProcess, client
@@ -153,32 +153,49 @@ def test_correlated_residuals_state_a_larger_uncertainty() -> None:
     assert correlation_inflation(smooth) > 4.0
 
 
+def _annulus_xy() -> np.ndarray:
+    g = np.mgrid[-12:12:0.5, -12:12:0.5].reshape(2, -1).T
+    r = np.hypot(g[:, 0], g[:, 1])
+    return g[(r > 5) & (r < 12)]  # a ring's top face on a 0.5 mm grid, in its own plane
+
+
 def test_rounding_to_the_depth_unit_is_stated_where_it_cannot_average_out() -> None:
+    xy = _annulus_xy()
     # One depth, no noise: where in its step the face lies is unknown, uniformly: step / sqrt 12.
-    assert rounding_sd_mm(np.full(500, 312.3), 1.0, 0.0) == pytest.approx(12**-0.5, rel=0.01)
+    offset_var, _ = rounding_covariance(np.full(len(xy), 312.3), xy, 1.0, 0.0)
+    assert np.sqrt(offset_var) == pytest.approx(12**-0.5, rel=0.001)
     # A face spread over 6 steps averages the sawtooth out, and so does noise over the step.
-    assert rounding_sd_mm(312 + np.linspace(0, 6, 1500), 1.0, 0.3) < 0.002
-    assert rounding_sd_mm(np.full(500, 312.3), 0.125, 0.1) < 1e-4  # the OAK driver's 1/8 mm
-    # Flat faces at random places in their step, rounded to 1 mm after noise of 0-0.5 mm: the
-    # stated sigma is never below the bias the rounding really left in their mean.
+    offset_var, _ = rounding_covariance(312 + 0.2617 * xy[:, 0], xy, 1.0, 0.42)
+    assert np.sqrt(offset_var) < 0.02  # the 6 mm span is no whole number of steps: 0.0096
+    assert rounding_covariance(np.full(len(xy), 312.3), xy, 1.0, 0.8)[0] < 1e-6
+    assert rounding_covariance(np.full(len(xy), 312.3), xy, 0.125, 0.1)[0] < 1e-8  # 1/8 mm
+    # Faces at random places in their step, tilted 0-10 deg, rounded to 1 mm after noise of
+    # 0-0.3 mm: the stated sigmas hold the offset and tilt the rounding really left in the
+    # plane fitted through them (the tilt's to within a quarter, where a 1-2 deg face spans
+    # under a step and its fit may come out level).
     rng = np.random.default_rng(3)
-    for noise in (0.0, 0.1, 0.2, 0.3, 0.5):
-        errors, stated = [], []
-        for z0 in rng.uniform(300.0, 301.0, 100):
-            z = z0 + rng.uniform(-0.02, 0.02, 1500)
-            rounded = np.rint(z + noise * rng.standard_normal(1500))
-            fitted = z - z.mean() + rounded.mean()  # the plane a fit puts through them
-            errors.append(rounded.mean() - z.mean())
-            rms = float(np.sqrt(np.mean((rounded - fitted) ** 2)))
-            stated.append(rounding_sd_mm(fitted, 1.0, rms))
-        assert np.sqrt(np.mean(np.square(errors))) <= np.mean(stated) + 0.02, noise
+    design = np.column_stack([np.ones(len(xy)), xy])
+    for noise in (0.0, 0.1, 0.3):
+        for tilt in (0.0, 1.0, 2.0, 10.0):
+            slope = np.tan(np.radians(tilt))
+            err, stated = [], []
+            for z0 in rng.uniform(300.0, 301.0, 60):
+                rounded = np.rint(z0 + slope * xy[:, 0] + noise * rng.standard_normal(len(xy)))
+                coef, *_ = np.linalg.lstsq(design, rounded, rcond=None)
+                fitted = design @ coef
+                rms = float(np.sqrt(np.mean((rounded - fitted) ** 2)))
+                var, tilt_cov = rounding_covariance(fitted, xy, 1.0, rms)
+                err.append((coef[0] - z0, coef[1] - slope))
+                stated.append((var, tilt_cov[0, 0]))
+            e, v = np.sqrt(np.mean(np.square(err), axis=0)), np.sqrt(np.mean(stated, axis=0))
+            assert e[0] <= v[0] + 0.03 and e[1] <= 1.25 * v[1] + 1e-3, (noise, tilt, e, v)
 
 
 def test_a_face_on_ring_in_whole_millimetre_depth_is_not_published_over_confident() -> None:
     # A take in whole millimetres (an older driver, or another source): the face-on ring's top
     # face at 315 mm rounds one way, 0.17-0.19 mm off along the ray, where its plane's residuals
     # alone stated an r95 of 0.057 mm. Now the rounding is stated, and named where it refuses.
-    for distance in (315.0, 315.8):
+    for distance, refused in ((315.0, True), (315.8, False)):
         url = f"sim://?seed=2&rings=1&tilt_deg=0&distance_mm={distance}&clock=virtual"
         with camera_for_url(url, clock=VirtualClock()) as cam:
             gray, depth = cam.acquire("static_quality")
@@ -187,13 +204,13 @@ def test_a_face_on_ring_in_whole_millimetre_depth_is_not_published_over_confiden
         res = locate_pair(gray, replace(depth, depth=mm), replace(intr, depth_scale=1000.0))
         assert depth.truth is not None
         truth = depth.truth.markers[0]
-        for pose in res.markers:
+        if refused:
+            assert res.markers == ()
+            assert any("depth rounded to 1 mm" in r.reason for r in res.rejected)
+        else:
+            (pose,) = res.markers
             err = float(np.linalg.norm(np.subtract(pose.entry_point_mm, truth.entry_point_mm)))
             assert err <= pose.r95_mm and pose.quality["depth_rounding_mm"] > 0.05
-        for rej in res.rejected:
-            if rej.reason.startswith("uncertain"):
-                assert "depth rounded to 1 mm" in rej.reason
-        assert len(res.markers) + len(res.rejected) >= 1
         # The same frame in the driver's 1/8 mm: nothing to state, and the ring is published.
         fine = locate_pair(gray, depth, intr)
         assert len(fine.markers) == 1 and fine.markers[0].quality["depth_rounding_mm"] < 0.01

@@ -46,15 +46,15 @@ def _patch_residual_std(depth: np.ndarray, v0: int, u0: int, half: int = 20) -> 
 
 @pytest.mark.parametrize("distance", [300.0, 400.0, 600.0])
 def test_depth_noise_matches_the_model(distance: float) -> None:
-    # A skin patch away from the rings, tilted so the true depth spans several mm: then the 1 mm
-    # rounding acts as uniform noise of variance 1/12 and adds to the model's variance.
+    # A skin patch away from the rings, tilted so the true depth spans several steps: then the
+    # rounding to the unit acts as uniform noise of variance step^2 / 12 and adds to the model's.
     mode = MODES["oneshot"]
     url = f"sim://?seed=5&rings=0&distance_mm={distance}&tilt_deg=30&clock=virtual"
     with camera_for_url(url) as cam:
         _, depth = cam.capture_oneshot(mode)
     measured = _patch_residual_std(depth.depth, 400, 640)
     sigma = float(depth_sigma_mm(distance, mode))
-    expected = np.sqrt(sigma**2 + 1.0 / 12.0)
+    expected = np.sqrt(sigma**2 + INTRINSICS.mm_per_unit() ** 2 / 12.0)
     assert measured == pytest.approx(expected, rel=0.2)
     assert sigma >= 0.25 * (distance / 400.0) ** 2  # the floor for one frame
 
@@ -116,9 +116,9 @@ def test_averaged_depth_of_a_face_on_top_face_is_not_rounded_to_whole_millimetre
 ) -> None:
     # A ring face-on at 315 mm: its top face lies at one depth, and 8 averaged frames leave
     # about 0.1 mm of noise. The mean of those frames rounded back to whole millimetres put the
-    # whole face 0.18-0.22 mm off at these three distances (the sawtooth of the rounding); in
-    # 1/8 mm only each frame's own rounding is left, which its 0.27 mm of noise spreads out
-    # (the mean is then off by up to (1/pi) exp(-2 pi^2 0.27^2) = 0.075 mm).
+    # whole face 0.18-0.22 mm off at these three distances (the sawtooth of the rounding), each
+    # frame rounded to whole millimetres 0.05-0.07 mm; in the device's 1/8 mm it is 0.010 mm at
+    # all three.
     url = f"sim://?seed=2&rings=1&tilt_deg=0&distance_mm={distance}&clock=virtual"
     with camera_for_url(url) as cam:
         _, depth = cam.acquire("static_quality")
@@ -131,7 +131,7 @@ def test_averaged_depth_of_a_face_on_top_face_is_not_rounded_to_whole_millimetre
     h, radial = _ring_heights(pts, np.array(m.entry_point_mm), np.array(m.normal))
     top = (radial > 6.5) & (radial < 10.5) & (np.abs(h) < 10)
     assert top.sum() > 1000
-    assert abs(float(np.mean(h[top])) - g.RING.height_mm) < 0.12
+    assert abs(float(np.mean(h[top])) - g.RING.height_mm) < 0.04
 
 
 def test_each_mode_takes_its_time_on_the_clock() -> None:

@@ -7,8 +7,8 @@ were exposed under the old light, so after each switch the driver discards every
 host-synced timestamp is earlier than SETTLE_FRAMES frame periods after the switch (chosen over
 strobing per frame with a Script node: simpler, and the cost, two frame periods per switch, is in
 the mode table's times). Depth of a mode that averages N frames is the per-pixel mean of N clean
-frames, over the frames where the pixel is valid; a pixel valid in fewer than half stays 0. It is
-handed on in 1/8 mm (settings.DEPTH_UNITS_PER_M), not rounded back to the device's millimetres.
+frames, over the frames where the pixel is valid; a pixel valid in fewer than half stays 0. The
+device sends depth in 1/8 mm (settings.DEPTH_UNITS_PER_M), and the mean keeps that unit.
 
 Faults (DeviceLost from the backend) close the link and raise CameraUnavailable; the next open()
 rediscovers the device and rebuilds the pipeline. Construction never touches the device.
@@ -351,7 +351,7 @@ class OakCamera(Camera):
         return (
             gray_frame,
             DepthFrame(
-                self._to_grid(average_depth([depth.data])),
+                self._to_grid(depth.data),
                 seq,
                 gray_frame.stamp_ns,
                 mode.name,
@@ -415,13 +415,12 @@ def settle_frames(levels: list[float], tolerance: float = 0.05) -> int:
 
 
 def average_depth(frames: list[np.ndarray]) -> np.ndarray:
-    """Per-pixel mean of the valid (non-zero) samples of the device's frames (mm), in the driver's
-    depth unit (DEPTH_UNITS_PER_M, settings.py says why). Pixels valid in under half the frames,
-    and depth beyond the unit's uint16 range, are 0."""
+    """Per-pixel mean of the valid (non-zero) samples of the device's frames, in its depth unit
+    (DEPTH_UNITS_PER_M, 1/8 mm: settings.py says why); pixels valid in under half the frames
+    are 0."""
     stack = np.stack([f.astype(np.float64) for f in frames])
     valid = stack > 0
     n = valid.sum(axis=0)
     mean = np.where(n > 0, stack.sum(axis=0) / np.maximum(n, 1), 0.0)
-    units = np.rint(mean * (DEPTH_UNITS_PER_M / 1000.0))
-    units[(n * 2 < len(frames)) | (units > np.iinfo(np.uint16).max)] = 0.0
-    return units.astype(np.uint16)
+    mean[n * 2 < len(frames)] = 0.0
+    return np.rint(mean).astype(np.uint16)

@@ -30,7 +30,12 @@ from ringlocd.drivers.oak.backend import (
     RawFrame,
     StreamSettings,
 )
-from ringlocd.drivers.oak.settings import DECIMATION, MAX_RECONNECTION_ATTEMPTS
+from ringlocd.drivers.oak.settings import (
+    DECIMATION,
+    DEPTH_UNITS_PER_M,
+    MAX_RANGE_MM,
+    MAX_RECONNECTION_ATTEMPTS,
+)
 from ringlocd.errors import BadFrame
 
 log = logging.getLogger(__name__)
@@ -87,10 +92,14 @@ def configure_stereo(cfg: dai.StereoDepthConfig, s: StreamSettings) -> None:
     cfg.setSubpixel(True)
     cfg.setSubpixelFractionalBits(s.subpixel_bits)
     cfg.setMedianFilter(getattr(dai.StereoDepthConfig.MedianFilter, s.median))
+    control = cfg.algorithmControl
+    control.depthUnit = dai.StereoDepthConfig.AlgorithmControl.DepthUnit.CUSTOM
+    control.customDepthUnitMultiplier = DEPTH_UNITS_PER_M
     post = cfg.postProcessing
     post.decimationFilter.decimationFactor = DECIMATION
     post.spatialFilter.enable = s.spatial_filter
     post.temporalFilter.enable = False
+    post.thresholdFilter.maxRange = round(MAX_RANGE_MM * DEPTH_UNITS_PER_M / 1000.0)
 
 
 def scale_intrinsics(

@@ -9,6 +9,8 @@ What depthai v3 would otherwise decide for us, and why we set it (depthai_backen
   the most confident; the default is 55). v2 counted the other way, so v2's 200 is v3's 55.
 - **Decimation 1.** The DEFAULT and HIGH_DETAIL presets decimate by 2; 800P depth would arrive as
   640x400. Depth of any other size than the mode's stereo grid is refused (BadFrame).
+- **Depth in 1/8 mm** (``DEPTH_UNITS_PER_M``), not whole millimetres, and invalid beyond
+  ``MAX_RANGE_MM``.
 - **Temporal filter off.** It carries depth from frames of the previous illumination forward; the
   driver averages the mode's frames itself (camera.py).
 - **Alignment** to the rectified left image, the frame the gray image comes from.
@@ -53,13 +55,19 @@ EXPOSURE_MATCH = 0.05
 # whose single frames are not averaged, are more lenient, as v2's 230 was.
 CONFIDENCE = {"static": 55, "dynamic": 25}
 DECIMATION = 1
-# The driver's depth unit (Intrinsics.depth_scale: units per metre), 1/8 mm. The device sends whole
-# millimetres per frame; a mode's mean of 2-8 frames has finer steps, and rounding it back to whole
-# millimetres put a sawtooth bias of up to 0.25 mm on a ring seen face-on near the camera (the
-# averaged noise, 0.1-0.2 mm there, no longer spreads the samples of its flat top over two
-# millimetres, so they all round the same way). 1/8 mm holds the mean of 1, 2, 4 or 8 frames
-# exactly. Its uint16 range ends at 8.19 m; depth beyond that is marked invalid (0).
+# The depth unit (Intrinsics.depth_scale: units per metre), 1/8 mm, set on the device (depthai's
+# CUSTOM depth unit, customDepthUnitMultiplier) and kept by the driver's mean of a mode's frames.
+# In whole millimetres (depthai's default) a ring seen face-on near the camera rounds one way: its
+# flat top lies at one depth, and once the noise is small against the step (0.1-0.3 mm at
+# 300-400 mm) its samples no longer straddle two steps. Rounding the mean of 8 frames to mm put
+# the top face 0.18-0.22 mm off at 315 mm on the simulator; rounding each frame to mm, 0.05-0.07
+# mm (0.16 mm rms at 0.14 mm of noise per frame). At 1/8 mm the sawtooth is gone wherever the
+# noise is over 0.04 mm.
 DEPTH_UNITS_PER_M = 8000.0
+# Depth beyond this is invalidated on the device (its threshold filter). The camera looks at a
+# patient 0.3-0.7 m away; the cap keeps the unit's uint16 range (8.19 m at 1/8 mm) from ever
+# being reached, since what the firmware sends for depth past that range is not documented.
+MAX_RANGE_MM = 4000.0
 MAX_RECONNECTION_ATTEMPTS = 0
 
 

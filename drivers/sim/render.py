@@ -14,11 +14,11 @@ Gray
 Depth
     Stereo depth noise sigma_z = z^2 / (f * B) * sigma_d (disparity noise sigma_d in pixels of the
     matching grid), so it grows as z^2 and doubles at 400P. It is spatially correlated over about a
-    pixel. As on the device, each of the mode's frames is rounded to whole millimetres, and the
-    driver's mean of them is handed on in its 1/8 mm unit (oak/settings.DEPTH_UNITS_PER_M). Pixels
-    are invalid
+    pixel. As on the device, each of the mode's frames is rounded to its 1/8 mm unit
+    (oak/settings.DEPTH_UNITS_PER_M) and the driver averages them in that unit. Pixels are invalid
     where the right camera or the projector cannot see the point (stereo shadow), at occluding
-    edges, at grazing incidence, on most black matte material, and at random (1 %).
+    edges, at grazing incidence, on most black matte material, at random (1 %), and beyond the
+    device's range cap (oak/settings.MAX_RANGE_MM).
 """
 
 from __future__ import annotations
@@ -282,7 +282,7 @@ class Renderer:
         self, hits: Hits, origin: np.ndarray, mode: QualityMode, rng: np.random.Generator
     ) -> np.ndarray:
         """The uint16 depth map (INTRINSICS.depth_scale units, 0 = invalid) for ``mode``,
-        registered to the gray grid: the mean of the mode's frames, each rounded to 1 mm."""
+        registered to the gray grid: the mean of the mode's frames, each rounded to the unit."""
         im = self.imaging
         z = hits.z
         valid = np.isfinite(z) & (hits.cos_i >= GRAZING_COS)
@@ -300,11 +300,15 @@ class Renderer:
             z, valid = _bin(z, valid, s)
         albedo = hits.albedo[::s, ::s]
         sigma = depth_sigma_mm(np.where(valid, z, 0.0), mode, albedo) * im.depth_noise
+        per_mm = INTRINSICS.depth_scale / 1000.0
+        valid &= z <= oak_settings.MAX_RANGE_MM  # the device's threshold filter
         z0 = np.where(valid, z, 0.0)
         frames = mode.depth_frames
-        mm = sum(np.rint(z0 + sigma * _correlated_noise(z.shape, rng)) for _ in range(frames))
-        units = np.rint(np.asarray(mm) / frames * (INTRINSICS.depth_scale / 1000.0))
-        out = np.where(valid, np.clip(units, 0, 65535), 0.0).astype(np.uint16)
+        # Each frame rounded to the device's unit, then the driver's mean of them (oak/camera.py).
+        total = sum(
+            np.rint((z0 + sigma * _correlated_noise(z.shape, rng)) * per_mm) for _ in range(frames)
+        )
+        out = np.where(valid, np.rint(np.asarray(total) / frames), 0.0).astype(np.uint16)
         if s > 1:
             out = np.repeat(np.repeat(out, s, axis=0), s, axis=1)
         return out

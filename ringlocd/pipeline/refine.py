@@ -55,7 +55,7 @@ from ringlocd.pipeline.uncertainty import (
     motion_covariance,
     plane_covariance,
     r95,
-    rounding_sd_mm,
+    rounding_covariance,
 )
 
 WALL_TOLERANCE_MM = 0.05  # edge points whose outline a wall moves more than this are left out
@@ -494,11 +494,17 @@ def _plane_cov(
     offset_var, tilt_cov = plane_covariance(
         top, u[top_mask][inl], v[top_mask][inl], res[inl], e1, e2
     )
-    # The depth is rounded along z; a shift of every depth by b moves the plane by b * n_z.
-    on_plane = plane.intersect(top / top[:, 2:3])
+    # The depth is rounded along z: a depth error b moves a point along its ray by b / ray_z,
+    # and the plane by that along its normal.
+    rays = top / top[:, 2:3]
+    on_plane = plane.intersect(rays)
     z_rms = float(np.sqrt(np.mean((top[:, 2] - on_plane[:, 2]) ** 2)))
-    rounding = rounding_sd_mm(on_plane[:, 2], intr.mm_per_unit(), z_rms) * abs(plane.normal[2])
-    return offset_var + rounding**2, tilt_cov, float(rounding)
+    q = on_plane - on_plane.mean(axis=0)
+    r_offset, r_tilt = rounding_covariance(
+        on_plane[:, 2], np.column_stack([q @ e1, q @ e2]), intr.mm_per_unit(), z_rms
+    )
+    gain = abs(float(plane.normal @ rays.mean(axis=0)))
+    return offset_var + gain**2 * r_offset, tilt_cov + gain**2 * r_tilt, gain * np.sqrt(r_offset)
 
 
 def _entry_cov(

@@ -15,7 +15,7 @@ The entry point is built from three measured things, and its covariance adds the
 3. **What the residuals cannot show**: the registration of depth to gray (a lateral depth error
    of ``Intrinsics.registration_px``, a calibration fact of the camera, moves a tilted plane along
    the line of sight), the ceramic's height tolerance along the axis, and the rounding of the
-   depth to its unit (``rounding_sd_mm``): a face seen straight on lies at one depth, and when
+   depth to its unit (``rounding_covariance``): a face seen straight on lies at one depth, and when
    the noise is small against the unit its samples all round the same way, so their mean is off
    by up to half a unit and no residual shows it.
 4. **Motion during the depth step** (motion.py): the ring's shift between the gray images before
@@ -50,8 +50,8 @@ HEIGHT_SIGMA_MM = 0.05 / np.sqrt(3.0)
 # sequence), and at most this far: farther than any stereo matching window reaches, also on the
 # 400P grid, where one matching pixel spans 2x2 output pixels and a 5-7 px window spans 10-14.
 _MAX_LAG_PX = 12
-# Harmonics of the rounding's sawtooth summed: the noise damps the higher ones, and with none at
-# all 32 of them hold 99.8 % of the sawtooth's variance (1 - 6 / pi^2 * sum_{k>32} 1 / k^2).
+# Harmonics of the rounding's sawtooth summed one by one (the noise damps the higher ones; the
+# rest, 1.9 % of the sawtooth's variance without noise, is added to the offset as a bound).
 _ROUNDING_HARMONICS = 32
 
 
@@ -105,33 +105,72 @@ def plane_covariance(
     return s2 / n, s2 * np.linalg.inv(qq.T @ qq)
 
 
-def rounding_sd_mm(z_mm: np.ndarray, step_mm: float, rms_mm: float) -> float:
-    """The sigma (mm) of the mean of depths rounded to ``step_mm`` about the mean of the true
-    depths, where the true depths lie as ``z_mm`` (the fitted plane's, at the same pixels) and
-    the rounded samples have ``rms_mm`` about that plane.
+def rounding_covariance(
+    z_mm: np.ndarray, plane_xy: np.ndarray, step_mm: float, rms_mm: float
+) -> tuple[float, np.ndarray]:
+    """What rounding depths to ``step_mm`` does to a plane fitted through them: the variance of
+    its offset (mm^2, along the depth) and the 2x2 covariance of its tilt (rad^2), where the true
+    depths are ``z_mm`` (the fitted plane's, at the same pixels), ``plane_xy`` the pixels'
+    in-plane coordinates (mm, any origin) and ``rms_mm`` the rounded samples' rms about it.
 
     With Gaussian noise of sigma s before rounding, rounding moves a sample at depth z by
     step * sum_k (-1)^k sin(2 pi k z / step) / (pi k) * exp(-2 (pi k s / step)^2) on average: a
     sawtooth that the noise smooths away once s is over about a third of the step. A tilted face
     spreads its depths over several steps and the sawtooth averages out over its pixels; a face
-    seen straight on does not. Where within a step the face lies cannot be told from its rounded
-    samples (with little noise they all have one value), so the sawtooth's phase is taken as
-    unknown, and this is the rms over it (for one depth and no noise, step / sqrt(12)). The
+    seen straight on does not, and one whose depths span under a step becomes a staircase that
+    tilts the fit. Where within a step the face lies cannot be told from its rounded samples
+    (with little noise they all have one value), so the sawtooth's phase is taken as unknown,
+    and these are the plane's moments over it (for one depth and no noise, an offset sigma of
+    step / sqrt(12)), the largest over the slopes the rounded face cannot tell from its fit. The
     sigma before rounding is the rms less the most that rounding a face at one depth can add
-    (step^2 / 4, its samples split evenly over two steps), so it errs low and this errs high.
+    (step^2 / 4, its samples split evenly over two steps), so it errs low and these err high.
     """
-    if step_mm <= 0 or len(z_mm) == 0:
-        return 0.0
+    n = len(z_mm)
+    if step_mm <= 0 or n < 3:
+        return 0.0, np.zeros((2, 2))
     s2 = max(rms_mm * rms_mm - step_mm * step_mm / 4.0, 0.0)
     k = np.arange(1, _ROUNDING_HARMONICS + 1)
-    damp = np.exp(-2.0 * (np.pi * k / step_mm) ** 2 * s2)
-    k, damp = k[damp > 1e-9], damp[damp > 1e-9]
+    amp = step_mm / (np.pi * k) * np.exp(-2.0 * (np.pi * k / step_mm) ** 2 * s2)
+    # The harmonics left out: at most the last one's damping, times the sawtooth's tail, times
+    # how little the face's spread cancels them (the largest |mean e^(i angle)| of the top
+    # quarter of the harmonics kept, whose envelope falls with k where the depths spread).
+    top = k[3 * len(k) // 4 :]
+    angle = 2.0 * np.pi * np.outer(z_mm / step_mm, top)
+    spread = float(np.max(np.hypot(np.cos(angle).mean(axis=0), np.sin(angle).mean(axis=0))))
+    tail = (
+        (step_mm / np.pi) ** 2
+        * (np.pi**2 / 6.0 - np.sum(1.0 / k**2))
+        * (amp[-1] * k[-1] * np.pi / step_mm * spread) ** 2
+    )
+    k, amp = k[amp > 1e-9 * step_mm], amp[amp > 1e-9 * step_mm]
     if len(k) == 0:
-        return 0.0
-    angle = 2.0 * np.pi * np.outer(z_mm / step_mm, k)
-    spread = np.hypot(np.cos(angle).mean(axis=0), np.sin(angle).mean(axis=0))  # 1: one depth
-    amplitude = step_mm / (np.pi * k) * damp * spread
-    return float(np.sqrt(np.sum(amplitude**2) / 2.0))
+        return float(tail / 2.0), np.zeros((2, 2))
+    q = plane_xy - plane_xy.mean(axis=0)
+    solve = np.linalg.solve(q.T @ q, q.T)  # (2, n): a depth error pattern's tilt, least squares
+    # The fit's own slope is as unsure as the rounding: a step over the face's extent is what a
+    # face rounded to one or two values cannot tell apart. The moments are the largest over it.
+    reach = step_mm / np.maximum(np.ptp(q, axis=0), 1e-9)
+    best: tuple[float, np.ndarray] = (0.0, np.zeros((2, 2)))
+    for dx in (-1.0, 0.0, 1.0):
+        for dy in (-1.0, 0.0, 1.0):
+            moments = _rounding_moments(z_mm + q @ (reach * (dx, dy)), solve, k, amp, step_mm)
+            best = (max(best[0], moments[0]), max(best[1], moments[1], key=np.trace))
+    return best[0] + float(tail / 2.0), best[1]
+
+
+def _rounding_moments(
+    z_mm: np.ndarray, solve: np.ndarray, k: np.ndarray, amp: np.ndarray, step_mm: float
+) -> tuple[float, np.ndarray]:
+    """The offset variance and tilt covariance of the sawtooth's harmonics ``k`` (amplitudes
+    ``amp``) at depths ``z_mm``, over their unknown phase (each of sin and cos weighs 1/2)."""
+    offset_var, tilt_cov = 0.0, np.zeros((2, 2))
+    for kk, a in zip(k, amp, strict=True):
+        angle = 2.0 * np.pi * kk * z_mm / step_mm
+        for wave in (np.sin(angle), np.cos(angle)):
+            offset_var += a * a / 2.0 * float(np.mean(wave)) ** 2
+            t = solve @ (a * (wave - wave.mean()))
+            tilt_cov += np.outer(t, t) / 2.0
+    return offset_var, tilt_cov
 
 
 def entry_covariance(

@@ -10,6 +10,8 @@ from what we meant shows up here as it would on the device:
   projector-lit pixels score 60-190, textureless ones 0-60 (and those that pass match wrongly,
   at 300 mm instead of the scene's 400);
 - **presets**: DEFAULT and HIGH_DETAIL decimate depth by 2, as in 3.12;
+- **depth unit**: whole millimetres unless the config asks for a CUSTOM unit, as in 3.12, and
+  nothing outside the threshold filter's range;
 - **temporal filter**: when enabled it blends each depth frame with the previous output, so
   frames of the previous illumination carry forward;
 - **alignment**: depth aligned to anything but RECTIFIED_LEFT lands 6 rows off the gray grid;
@@ -383,7 +385,20 @@ class FakeStereo:
             depth = np.where(both, 0.4 * depth + 0.6 * prev, np.where(depth > 0, depth, prev))
         self._previous = depth
         d = max(1, int(cfg.postProcessing.decimationFilter.decimationFactor))
-        return np.rint(depth[::d, ::d]).astype(np.uint16)
+        return _in_depth_unit(depth[::d, ::d], cfg)
+
+
+def _in_depth_unit(depth_mm: np.ndarray, cfg: dai.StereoDepthConfig) -> np.ndarray:
+    """Depth as the device sends it: in the configured unit (depthai's default, whole mm, unless
+    CUSTOM), 0 outside the threshold filter's range (in that unit). What the firmware does past
+    the uint16 range is not documented; this fake saturates."""
+    control = cfg.algorithmControl
+    custom = dai.StereoDepthConfig.AlgorithmControl.DepthUnit.CUSTOM
+    per_m = control.customDepthUnitMultiplier if control.depthUnit == custom else 1000.0
+    units = np.rint(depth_mm * (per_m / 1000.0))
+    band = cfg.postProcessing.thresholdFilter
+    units[(units < band.minRange) | (units > band.maxRange)] = 0.0
+    return np.clip(units, 0, 65535).astype(np.uint16)
 
 
 class FakeQueue:
