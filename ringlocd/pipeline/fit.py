@@ -237,7 +237,7 @@ def radial_response(
 def robust_mean(values: np.ndarray, iterations: int = 4, floor: float = 0.5) -> float:
     """Tukey-biweight location of ``values``: a mean that ignores gross outliers.
 
-    Unlike the median it is not stuck on the 1 mm steps of quantised depth.
+    Unlike the median it is not stuck on the steps of depth rounded to whole millimetres.
     """
     if len(values) == 0:
         raise ValueError("no values")

@@ -5,9 +5,10 @@ seen through the hole (a disc at the entry point). It is the ICP *target*, so th
 residuals use its exact CAD normals rather than normals estimated from noisy depth. The ROI cloud is
 the source; ICP starts from the fitted pose.
 
-Why k = 2.5 mm for the Tukey loss: depth arrives quantised to 1 mm and, on a ring facing the camera,
-most top-face pixels share two or three levels. Tukey's weight (1 - (r/k)^2)^2 must stay high for
-the neighbouring levels (0.70 at 1 mm), or ICP snaps the plane onto one level and keeps it there.
+Why k = 2.5 mm for the Tukey loss: depth may arrive in whole millimetres (takes of other sources;
+the OAK's is 1/8 mm) and, on a ring facing the camera, most top-face pixels then share two or three
+levels. Tukey's weight (1 - (r/k)^2)^2 must stay high for the neighbouring levels (0.70 at 1 mm),
+or ICP snaps the plane onto one level and keeps it there.
 Gross outliers (mixed pixels at occluding edges, skin beyond the template, the black surround)
 are further off than that and get zero weight.
 
