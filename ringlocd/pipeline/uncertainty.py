@@ -134,14 +134,13 @@ def rounding_covariance(
     # The harmonics left out: at most the last one's damping, times the sawtooth's tail, times
     # how little the face's spread cancels them (the largest |mean e^(i angle)| of the top
     # quarter of the harmonics kept, whose envelope falls with k where the depths spread).
-    top = k[3 * len(k) // 4 :]
-    angle = 2.0 * np.pi * np.outer(z_mm / step_mm, top)
-    spread = float(np.max(np.hypot(np.cos(angle).mean(axis=0), np.sin(angle).mean(axis=0))))
-    tail = (
-        (step_mm / np.pi) ** 2
-        * (np.pi**2 / 6.0 - np.sum(1.0 / k**2))
-        * (amp[-1] * k[-1] * np.pi / step_mm * spread) ** 2
-    )
+    last = float(amp[-1] * k[-1] * np.pi / step_mm)
+    tail = 0.0
+    if last > 1e-9:
+        top = k[3 * len(k) // 4 :]
+        angle = 2.0 * np.pi * np.outer(z_mm / step_mm, top)
+        spread = float(np.max(np.hypot(np.cos(angle).mean(axis=0), np.sin(angle).mean(axis=0))))
+        tail = (step_mm / np.pi) ** 2 * (np.pi**2 / 6.0 - np.sum(1.0 / k**2)) * (last * spread) ** 2
     k, amp = k[amp > 1e-9 * step_mm], amp[amp > 1e-9 * step_mm]
     if len(k) == 0:
         return float(tail / 2.0), np.zeros((2, 2))
@@ -163,14 +162,11 @@ def _rounding_moments(
 ) -> tuple[float, np.ndarray]:
     """The offset variance and tilt covariance of the sawtooth's harmonics ``k`` (amplitudes
     ``amp``) at depths ``z_mm``, over their unknown phase (each of sin and cos weighs 1/2)."""
-    offset_var, tilt_cov = 0.0, np.zeros((2, 2))
-    for kk, a in zip(k, amp, strict=True):
-        angle = 2.0 * np.pi * kk * z_mm / step_mm
-        for wave in (np.sin(angle), np.cos(angle)):
-            offset_var += a * a / 2.0 * float(np.mean(wave)) ** 2
-            t = solve @ (a * (wave - wave.mean()))
-            tilt_cov += np.outer(t, t) / 2.0
-    return offset_var, tilt_cov
+    angle = 2.0 * np.pi * np.outer(z_mm / step_mm, k)
+    waves = np.concatenate([np.sin(angle), np.cos(angle)], axis=1) * np.tile(amp, 2)  # (n, 2K)
+    offset_var = float(np.sum(waves.mean(axis=0) ** 2)) / 2.0
+    tilts = solve @ (waves - waves.mean(axis=0))  # (2, 2K)
+    return offset_var, tilts @ tilts.T / 2.0
 
 
 def entry_covariance(
