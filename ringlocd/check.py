@@ -25,6 +25,10 @@ The bounds are operating guidance, each with its reason next to it:
   the light collected, flood and room alike; the sensor's tone curve, gamma up to 1.4, gives
   0.5^(1/1.4) = 0.61, and its black level a little more), or the daemon's exposure control
   (ringlocd/exposure.py) steers nothing. A scene clipped at full exposure says less;
+- **depth range**: the median valid depth in the central quarter, in mm through the intrinsics'
+  depth unit: nearer than 150 mm no stereo pair of the OAK's 75 mm baseline measures, so the
+  unit is wrong (a device that ignores the 1/8 mm asked of it puts a 400 mm scene at 50 mm);
+  beyond 1500 mm the camera is not looking at the table;
 - **intrinsics**: a horizontal field of view of 60-95 deg (OAK-D Pro mono: about 72-80) and a
   principal point within 10% of the image centre; anything else is not this camera's.
 """
@@ -52,6 +56,7 @@ RATE = (0.8, 0.5)  # pass from, warn from (share of the mode table's rate)
 TEMPERATURE_C = (80.0, 95.0)  # warn from, fail from
 DRIFT_MS_PER_S = 1.0
 JITTER_MS = 2.0  # host scheduling moves a stamp by this much; only drift beyond it counts
+DEPTH_RANGE_MM = (150.0, 1500.0)  # fail nearer (a wrong depth unit), warn farther
 HFOV_DEG = (60.0, 95.0)
 CENTRE_SHARE = 0.10
 EXPOSURE_DARKER = 0.8  # the mean of a half-exposure gray image, as a share of the full one's
@@ -101,7 +106,26 @@ def _intrinsics_items(camera: Camera, mode: str) -> list[Item]:
     return [Item(mode, "intrinsics", status, value, reason)]
 
 
-def _frame_items(mode: QualityMode, pairs: list[tuple[GrayFrame, DepthFrame]]) -> list[Item]:
+def _range_item(mode: str, depth: DepthFrame, mm_per_unit: float) -> Item:
+    h, w = depth.depth.shape
+    centre = depth.depth[h // 4 : 3 * h // 4, w // 4 : 3 * w // 4]
+    if not centre.any():
+        return Item(mode, "depth range", "fail", None, "no valid depth in the central quarter")
+    mm = float(np.median(centre[centre > 0])) * mm_per_unit
+    near, far = DEPTH_RANGE_MM
+    status = "fail" if mm < near else "warn" if mm > far else "pass"
+    why = {
+        "fail": f"nearer than {near:.0f} mm, which the stereo pair cannot measure: the depth unit "
+        f"({mm_per_unit:g} mm) is not what the device sends",
+        "warn": f"beyond {far:.0f} mm: not looking at the table",
+        "pass": f"within {near:.0f}-{far:.0f} mm",
+    }[status]
+    return Item(mode, "depth range", status, round(mm, 1), f"median {mm:.0f} mm, {why}")
+
+
+def _frame_items(
+    mode: QualityMode, pairs: list[tuple[GrayFrame, DepthFrame]], mm_per_unit: float
+) -> list[Item]:
     depth = pairs[-1][1]
     out = [
         Item(
@@ -123,6 +147,7 @@ def _frame_items(mode: QualityMode, pairs: list[tuple[GrayFrame, DepthFrame]]) -
             f"(pass from {FILL[0]:.0%})",
         )
     )
+    out.append(_range_item(mode.name, depth, mm_per_unit))
     stamps = [d.stamp_ns for _, d in pairs]
     if len(stamps) < 2 or stamps[-1] <= stamps[0]:
         out.append(Item(mode.name, "rate", "n/a", None, "needs 2 frames with rising stamps"))
@@ -246,7 +271,7 @@ def check_mode(camera: Camera, mode: QualityMode, frames: int) -> list[Item]:
     except (BadFrame, CameraError) as exc:
         return [Item(mode.name, "capture", "fail", None, str(exc)[:300])]
     items = _device_items(camera, mode) + _intrinsics_items(camera, mode.name)
-    return [*items, *_frame_items(mode, pairs), exposure]
+    return [*items, *_frame_items(mode, pairs, camera.intrinsics.mm_per_unit()), exposure]
 
 
 def check_camera(

@@ -16,7 +16,7 @@ from .conftest import SIM_URL
 from .fakes.fake_depthai import FakeControlQueue, FakeOak
 
 LINES = {"usb", "calibration", "temperature", "light switch", "intrinsics", "depth size",
-         "depth fill", "rate", "clock drift", "exposure"}  # fmt: skip
+         "depth fill", "depth range", "rate", "clock drift", "exposure"}  # fmt: skip
 
 
 def _run(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, dict]:  # type: ignore[type-arg]
@@ -94,3 +94,21 @@ def test_check_names_a_slow_link_a_hot_chip_and_a_late_light() -> None:
     assert status["usb"] == "warn" and status["temperature"] == "warn"
     assert status["light switch"] == "fail"  # 120 ms is more than the 2 frames the driver waits
     assert not passed(items)
+
+
+def test_check_fails_a_device_that_ignores_the_depth_unit_asked_of_it() -> None:
+    # Firmware that sends whole millimetres although the driver asked for 1/8 mm: the scene,
+    # 400 mm away, reads 50 mm, nearer than the stereo pair can measure.
+    items = check_camera(
+        OakCamera("oak://", backend=FakeOak(custom_depth_unit=False).backend()),
+        [MODES["static_fast"]],
+        2,
+        progress=False,
+    )
+    (line,) = [i for i in items if i.name == "depth range"]
+    assert line.status == "fail" and line.value == 50.0 and "depth unit" in line.reason
+    good = check_camera(
+        OakCamera("oak://", backend=FakeOak().backend()), [MODES["static_fast"]], 2, progress=False
+    )
+    (line,) = [i for i in good if i.name == "depth range"]
+    assert line.status == "pass" and abs(line.value - 400.0) < 1.0

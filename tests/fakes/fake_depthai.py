@@ -80,8 +80,10 @@ class FakeOak:
         reconnect_idle_s: float = 10.0,
         autocal_s: float = 2.5,
         temperature_c: float = 46.5,
+        custom_depth_unit: bool = True,
     ) -> None:
         self.present = present
+        self.custom_depth_unit = custom_depth_unit  # False: firmware that sends mm, asked or not
         self.temperature_c = temperature_c
         self.speed = speed
         self.light_delay_s = light_delay_s
@@ -385,16 +387,19 @@ class FakeStereo:
             depth = np.where(both, 0.4 * depth + 0.6 * prev, np.where(depth > 0, depth, prev))
         self._previous = depth
         d = max(1, int(cfg.postProcessing.decimationFilter.decimationFactor))
-        return _in_depth_unit(depth[::d, ::d], cfg)
+        return _in_depth_unit(depth[::d, ::d], cfg, self.pipeline.device.oak.custom_depth_unit)
 
 
-def _in_depth_unit(depth_mm: np.ndarray, cfg: dai.StereoDepthConfig) -> np.ndarray:
+def _in_depth_unit(
+    depth_mm: np.ndarray, cfg: dai.StereoDepthConfig, honours_custom: bool
+) -> np.ndarray:
     """Depth as the device sends it: in the configured unit (depthai's default, whole mm, unless
-    CUSTOM), 0 outside the threshold filter's range (in that unit). What the firmware does past
-    the uint16 range is not documented; this fake saturates."""
+    CUSTOM and the firmware ``honours_custom``), 0 outside the threshold filter's range (in that
+    unit). What the firmware does past the uint16 range is not documented; this fake saturates."""
     control = cfg.algorithmControl
     custom = dai.StereoDepthConfig.AlgorithmControl.DepthUnit.CUSTOM
-    per_m = control.customDepthUnitMultiplier if control.depthUnit == custom else 1000.0
+    asked = control.depthUnit == custom and honours_custom
+    per_m = control.customDepthUnitMultiplier if asked else 1000.0
     units = np.rint(depth_mm * (per_m / 1000.0))
     band = cfg.postProcessing.thresholdFilter
     units[(units < band.minRange) | (units > band.maxRange)] = 0.0
