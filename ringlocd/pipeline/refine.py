@@ -504,7 +504,8 @@ def _plane_cov(
         on_plane[:, 2], np.column_stack([q @ e1, q @ e2]), intr.mm_per_unit(), z_rms
     )
     gain = abs(float(plane.normal @ rays.mean(axis=0)))
-    return offset_var + gain**2 * r_offset, tilt_cov + gain**2 * r_tilt, gain * np.sqrt(r_offset)
+    rounding_mm = float(gain * np.sqrt(r_offset))
+    return offset_var + gain**2 * r_offset, tilt_cov + gain**2 * r_tilt, rounding_mm
 
 
 def _entry_cov(

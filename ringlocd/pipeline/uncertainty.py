@@ -17,7 +17,8 @@ The entry point is built from three measured things, and its covariance adds the
    the line of sight), the ceramic's height tolerance along the axis, and the rounding of the
    depth to its unit (``rounding_covariance``): a face seen straight on lies at one depth, and when
    the noise is small against the unit its samples all round the same way, so their mean is off
-   by up to half a unit and no residual shows it.
+   by up to half a unit, and a face spanning under a unit becomes a staircase that tilts the
+   plane; no residual shows either.
 4. **Motion during the depth step** (motion.py): the ring's shift between the gray images before
    and after it, carried onto the top plane. The pose takes the middle of that bracket. When
    within it the body moved is unknown: a jump just before the depth step leaves the truth at the
