@@ -82,10 +82,14 @@ def _capture(camera: Camera, mode: QualityMode, frames: int) -> list[tuple[GrayF
     return [camera.acquire(mode) for _ in range(frames)]
 
 
-def _fill(depth: DepthFrame) -> float:
+def _central(depth: DepthFrame) -> np.ndarray:
+    """The depth map's central quarter (the middle half of each axis), where the bounds look."""
     h, w = depth.depth.shape
-    centre = depth.depth[h // 4 : 3 * h // 4, w // 4 : 3 * w // 4]
-    return float((centre > 0).mean())
+    return depth.depth[h // 4 : 3 * h // 4, w // 4 : 3 * w // 4]
+
+
+def _fill(depth: DepthFrame) -> float:
+    return float((_central(depth) > 0).mean())
 
 
 def _intrinsics_items(camera: Camera, mode: str) -> list[Item]:
@@ -107,8 +111,7 @@ def _intrinsics_items(camera: Camera, mode: str) -> list[Item]:
 
 
 def _range_item(mode: str, depth: DepthFrame, mm_per_unit: float) -> Item:
-    h, w = depth.depth.shape
-    centre = depth.depth[h // 4 : 3 * h // 4, w // 4 : 3 * w // 4]
+    centre = _central(depth)
     if not centre.any():
         return Item(mode, "depth range", "fail", None, "no valid depth in the central quarter")
     mm = float(np.median(centre[centre > 0])) * mm_per_unit
