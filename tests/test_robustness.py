@@ -22,7 +22,12 @@ from ringlocd.frames import DepthFrame, GrayFrame
 from ringlocd.pipeline import edges, fillet, locate_pair
 from ringlocd.pipeline.fit import correlation_inflation
 from ringlocd.pipeline.mask import Ellipse
-from ringlocd.pipeline.uncertainty import r95, rounding_covariance
+from ringlocd.pipeline.uncertainty import (
+    depth_inflation,
+    noise_before_rounding,
+    r95,
+    rounding_covariance,
+)
 from ringlocd.recording import TakeWriter
 
 from .daemon_util import DaemonProcess, client
@@ -153,42 +158,82 @@ def test_correlated_residuals_state_a_larger_uncertainty() -> None:
     assert correlation_inflation(smooth) > 4.0
 
 
-def _annulus_xy() -> np.ndarray:
+def _annulus_xy() -> tuple[np.ndarray, np.ndarray]:
+    """A ring's top face on a 0.5 mm grid, in its own plane, and its places on a 48 x 48 grid."""
     g = np.mgrid[-12:12:0.5, -12:12:0.5].reshape(2, -1).T
     r = np.hypot(g[:, 0], g[:, 1])
-    return g[(r > 5) & (r < 12)]  # a ring's top face on a 0.5 mm grid, in its own plane
+    keep = (r > 5) & (r < 12)
+    return g[keep], np.argwhere(keep.reshape(48, 48))
 
 
 def test_rounding_to_the_depth_unit_is_stated_where_it_cannot_average_out() -> None:
-    xy = _annulus_xy()
+    xy, _ = _annulus_xy()
     # One depth, no noise: where in its step the face lies is unknown, uniformly: step / sqrt 12.
     offset_var, _ = rounding_covariance(np.full(len(xy), 312.3), xy, 1.0, 0.0)
     assert np.sqrt(offset_var) == pytest.approx(12**-0.5, rel=0.001)
-    # A face spread over 6 steps averages the sawtooth out, and so does noise over the step.
-    offset_var, _ = rounding_covariance(312 + 0.2617 * xy[:, 0], xy, 1.0, 0.42)
+    # A face spread over 6 steps averages the sawtooth out, even without noise; noise over the
+    # step smooths it away.
+    offset_var, _ = rounding_covariance(312 + 0.2617 * xy[:, 0], xy, 1.0, 0.0)
     assert np.sqrt(offset_var) < 0.02  # the 6 mm span is no whole number of steps: 0.0096
-    assert rounding_covariance(np.full(len(xy), 312.3), xy, 1.0, 0.8)[0] < 1e-6
-    assert rounding_covariance(np.full(len(xy), 312.3), xy, 0.125, 0.1)[0] < 1e-8  # 1/8 mm
-    # Faces at random places in their step, tilted 0-10 deg, rounded to 1 mm after noise of
-    # 0-0.3 mm: the stated sigmas hold the offset and tilt the rounding really left in the
-    # plane fitted through them (the tilt's to within a quarter, where a 1-2 deg face spans
-    # under a step and its fit may come out level).
+    assert rounding_covariance(np.full(len(xy), 312.3), xy, 1.0, 0.62)[0] < 1e-6
+    assert rounding_covariance(np.full(len(xy), 312.3), xy, 0.125, 0.08)[0] < 1e-8  # 1/8 mm
+    # Faces at random places in their step, tilted 0-10 deg, rounded to 1 mm after white noise
+    # of 0-0.3 mm: the rounding term at the noise the rounded samples allow, with the residuals'
+    # own white part, holds the offset and tilt the rounding really moved the fitted plane by
+    # (the tilt to within a quarter, where a 1-2 deg face spans under a step and its fit may
+    # come out level).
     rng = np.random.default_rng(3)
     design = np.column_stack([np.ones(len(xy)), xy])
+    q = xy - xy.mean(axis=0)
+    tilt_per_var = float(np.linalg.inv(q.T @ q)[0, 0])
     for noise in (0.0, 0.1, 0.3):
         for tilt in (0.0, 1.0, 2.0, 10.0):
             slope = np.tan(np.radians(tilt))
             err, stated = [], []
-            for z0 in rng.uniform(300.0, 301.0, 60):
-                rounded = np.rint(z0 + slope * xy[:, 0] + noise * rng.standard_normal(len(xy)))
+            for z0 in rng.uniform(300.0, 301.0, 40):
+                true = z0 + slope * xy[:, 0] + noise * rng.standard_normal(len(xy))
+                rounded = np.rint(true)
                 coef, *_ = np.linalg.lstsq(design, rounded, rcond=None)
+                unrounded, *_ = np.linalg.lstsq(design, true, rcond=None)
                 fitted = design @ coef
                 rms = float(np.sqrt(np.mean((rounded - fitted) ** 2)))
-                var, tilt_cov = rounding_covariance(fitted, xy, 1.0, rms)
-                err.append((coef[0] - z0, coef[1] - slope))
-                stated.append((var, tilt_cov[0, 0]))
+                at = noise_before_rounding(rounded, xy, 1.0, rms, 1.0)
+                var, tilt_cov = rounding_covariance(fitted, xy, 1.0, at)
+                err.append(coef[:2] - unrounded[:2])
+                white = rms * rms / (len(xy) - 3)
+                stated.append((var + white, tilt_cov[0, 0] + rms * rms * tilt_per_var))
             e, v = np.sqrt(np.mean(np.square(err), axis=0)), np.sqrt(np.mean(stated, axis=0))
-            assert e[0] <= v[0] + 0.03 and e[1] <= 1.25 * v[1] + 1e-3, (noise, tilt, e, v)
+            assert e[0] <= 1.1 * v[0] and e[1] <= 1.25 * v[1] + 1e-3, (noise, tilt, e, v)
+
+
+def test_the_noise_under_rounded_depth_is_read_from_how_the_steps_mix() -> None:
+    # Correlated noise (a stereo window's width) on a face at 0-2 deg, rounded to 1 mm. The rms
+    # alone allows no noise at all below 0.5 mm (rounding a face split over two steps adds up to
+    # step^2 / 4), which states a face-on ring near 0.29 mm along the ray. How the steps mix
+    # where the plane crosses from one to the next shows the noise; its bound never exceeds it.
+    xy, pix = _annulus_xy()
+    rng = np.random.default_rng(5)
+    design = np.column_stack([np.ones(len(xy)), xy])
+    for noise in (0.1, 0.3, 0.4):
+        bounds, floors = [], []
+        for k in range(24):
+            field = cv2.GaussianBlur(rng.standard_normal((48, 48)), (0, 0), 1.5)
+            e = noise * field[pix[:, 0], pix[:, 1]] / field.std()
+            tilt = np.tan(np.radians(k % 3))
+            rounded = np.rint(rng.uniform(300.0, 301.0) + tilt * xy[:, 0] + e)
+            coef, *_ = np.linalg.lstsq(design, rounded, rcond=None)
+            res = rounded - design @ coef
+            rms = float(np.sqrt(np.mean(res**2)))
+            tau = depth_inflation(pix[:, 1].astype(float), pix[:, 0].astype(float), res)
+            bounds.append(noise_before_rounding(rounded, xy, 1.0, rms, tau))
+            floors.append(np.sqrt(max(rms * rms - 0.25, 0.0)))
+        assert max(bounds) <= noise, (noise, bounds)
+        assert min(np.subtract(bounds, floors)) >= 0.0
+        if noise >= 0.3:
+            assert np.median(bounds) >= max(0.5 * noise, 2.0 * np.median(floors)), (bounds, floors)
+    # Depth that is not on the unit's grid (averaged or resampled) keeps the rms's bound.
+    smooth = 300.3 + 0.05 * rng.standard_normal(len(xy))
+    assert noise_before_rounding(smooth, xy, 1.0, 0.05, 1.0) == 0.0
 
 
 def test_a_face_on_ring_in_whole_millimetre_depth_is_not_published_over_confident() -> None:

@@ -51,8 +51,10 @@ from ringlocd.pipeline.mask import Blob, Ellipse
 from ringlocd.pipeline.register import pose_matrix, register
 from ringlocd.pipeline.types import Quality, Rejection, RingPose
 from ringlocd.pipeline.uncertainty import (
+    depth_inflation,
     entry_covariance,
     motion_covariance,
+    noise_before_rounding,
     plane_covariance,
     r95,
     rounding_covariance,
@@ -491,18 +493,17 @@ def _plane_cov(
     res = plane.signed_distance(pts[top_mask])
     inl = np.abs(res) < 3.0 * max(plane.rms_mm, 0.3)  # the plane fit's Tukey weights drop the rest
     top = pts[top_mask][inl]
-    offset_var, tilt_cov = plane_covariance(
-        top, u[top_mask][inl], v[top_mask][inl], res[inl], e1, e2
-    )
+    inflation = depth_inflation(u[top_mask][inl], v[top_mask][inl], res[inl])
+    offset_var, tilt_cov = plane_covariance(top, res[inl], e1, e2, inflation)
     # The depth is rounded along z: a depth error b moves a point along its ray by b / ray_z,
     # and the plane by that along its normal.
     rays = top / top[:, 2:3]
     on_plane = plane.intersect(rays)
     z_rms = float(np.sqrt(np.mean((top[:, 2] - on_plane[:, 2]) ** 2)))
     q = on_plane - on_plane.mean(axis=0)
-    r_offset, r_tilt = rounding_covariance(
-        on_plane[:, 2], np.column_stack([q @ e1, q @ e2]), intr.mm_per_unit(), z_rms
-    )
+    xy, step = np.column_stack([q @ e1, q @ e2]), intr.mm_per_unit()
+    noise = noise_before_rounding(top[:, 2], xy, step, z_rms, inflation)
+    r_offset, r_tilt = rounding_covariance(on_plane[:, 2], xy, step, noise)
     gain = abs(float(plane.normal @ rays.mean(axis=0)))
     rounding_mm = float(gain * np.sqrt(r_offset))
     return offset_var + gain**2 * r_offset, tilt_cov + gain**2 * r_tilt, rounding_mm

@@ -18,7 +18,8 @@ The entry point is built from three measured things, and its covariance adds the
    depth to its unit (``rounding_covariance``): a face seen straight on lies at one depth, and when
    the noise is small against the unit its samples all round the same way, so their mean is off
    by up to half a unit, and a face spanning under a unit becomes a staircase that tilts the
-   plane; no residual shows either.
+   plane; no residual shows either. How much noise there was before rounding, which smooths
+   both away, is read from how the rounded samples mix (``noise_before_rounding``).
 4. **Motion during the depth step** (motion.py): the ring's shift between the gray images before
    and after it, carried onto the top plane. The pose takes the middle of that bracket. When
    within it the body moved is unknown: a jump just before the depth step leaves the truth at the
@@ -54,6 +55,27 @@ _MAX_LAG_PX = 12
 # Harmonics of the rounding's sawtooth summed one by one (the noise damps the higher ones; the
 # rest, 1.9 % of the sawtooth's variance without noise, is added to the offset as a bound).
 _ROUNDING_HARMONICS = 32
+# The noise before rounding, from the rounded samples (noise_before_rounding). From 0.6 steps up
+# the sawtooth is damped below 0.1 % of the step, so the histogram can add nothing there.
+_UNDAMPED_NOISE = 0.6
+_NOISE_GRID = np.geomspace(1.5, 0.02, 24)  # noise sigmas tried, in steps, wide to narrow
+_PROFILE_DROP = 1.92  # a profile likelihood's 95 % interval: half of chi-square's, 1 dof
+_NEWTON_STEPS = 20
+_LOG_PHI0 = -0.5 * np.log(2.0 * np.pi)  # log of the standard normal density at 0
+# Numerical Recipes' Chebyshev fit erfc(z) = t exp(-z^2 + c0 + c1 t + ... + c9 t^9), with
+# t = 1 / (1 + z / 2): c0 to c9.
+_ERFC_FIT = (
+    -1.26551223,
+    1.00002368,
+    0.37409196,
+    0.09678418,
+    -0.18628806,
+    0.27886807,
+    -1.13520398,
+    1.48851587,
+    -0.82215223,
+    0.17087277,
+)
 
 
 def _lag_correlation(img: np.ndarray, axis: int) -> float:
@@ -88,31 +110,28 @@ def depth_inflation(u: np.ndarray, v: np.ndarray, residuals: np.ndarray) -> floa
 
 
 def plane_covariance(
-    points: np.ndarray,
-    u: np.ndarray,
-    v: np.ndarray,
-    residuals: np.ndarray,
-    e1: np.ndarray,
-    e2: np.ndarray,
+    points: np.ndarray, residuals: np.ndarray, e1: np.ndarray, e2: np.ndarray, inflation: float
 ) -> tuple[float, np.ndarray]:
     """Variance of the plane's offset (mm^2) and 2x2 covariance of its tilt (rad^2, about e1/e2)
-    from the top-face points, their pixels and their residuals to the plane."""
+    from the top-face points, their residuals to the plane and how many neighbouring pixels
+    share one error (``depth_inflation`` of the same residuals)."""
     n = len(points)
     if n < 4:
         raise ValueError(f"a plane's uncertainty needs 4 points, got {n}")
-    s2 = float(residuals @ residuals) / (n - 3) * depth_inflation(u, v, residuals)
+    s2 = float(residuals @ residuals) / (n - 3) * inflation
     q = points - points.mean(axis=0)
     qq = np.column_stack([q @ e1, q @ e2])
     return s2 / n, s2 * np.linalg.inv(qq.T @ qq)
 
 
 def rounding_covariance(
-    z_mm: np.ndarray, plane_xy: np.ndarray, step_mm: float, rms_mm: float
+    z_mm: np.ndarray, plane_xy: np.ndarray, step_mm: float, noise_mm: float
 ) -> tuple[float, np.ndarray]:
     """What rounding depths to ``step_mm`` does to a plane fitted through them: the variance of
     its offset (mm^2, along the depth) and the 2x2 covariance of its tilt (rad^2), where the true
     depths are ``z_mm`` (the fitted plane's, at the same pixels), ``plane_xy`` the pixels'
-    in-plane coordinates (mm, any origin) and ``rms_mm`` the rounded samples' rms about it.
+    in-plane coordinates (mm, any origin) and ``noise_mm`` the depth noise's sigma before
+    rounding (``noise_before_rounding`` gives the least the samples allow).
 
     With Gaussian noise of sigma s before rounding, rounding moves a sample at depth z by
     step * sum_k (-1)^k sin(2 pi k z / step) / (pi k) * exp(-2 (pi k s / step)^2) on average: a
@@ -122,14 +141,13 @@ def rounding_covariance(
     tilts the fit. Where within a step the face lies cannot be told from its rounded samples
     (with little noise they all have one value), so the sawtooth's phase is taken as unknown,
     and these are the plane's moments over it (for one depth and no noise, an offset sigma of
-    step / sqrt(12)), the largest over the slopes the rounded face cannot tell from its fit. The
-    sigma before rounding is the rms less the most that rounding a face at one depth can add
-    (step^2 / 4, its samples split evenly over two steps), so it errs low and these err high.
+    step / sqrt(12)), the largest over the slopes the rounded face cannot tell from its fit. Less
+    noise leaves more of the sawtooth, so a noise that errs low makes these err high.
     """
     n = len(z_mm)
     if step_mm <= 0 or n < 3:
         return 0.0, np.zeros((2, 2))
-    s2 = max(rms_mm * rms_mm - step_mm * step_mm / 4.0, 0.0)
+    s2 = noise_mm * noise_mm
     k = np.arange(1, _ROUNDING_HARMONICS + 1)
     amp = step_mm / (np.pi * k) * np.exp(-2.0 * (np.pi * k / step_mm) ** 2 * s2)
     # The harmonics left out: at most the last one's damping, times the sawtooth's tail, times
@@ -168,6 +186,119 @@ def _rounding_moments(
     offset_var = float(np.sum(waves.mean(axis=0) ** 2)) / 2.0
     tilts = solve @ (waves - waves.mean(axis=0))  # (2, 2K)
     return offset_var, tilts @ tilts.T / 2.0
+
+
+def noise_before_rounding(
+    z_obs_mm: np.ndarray, plane_xy: np.ndarray, step_mm: float, rms_mm: float, inflation: float
+) -> float:
+    """The least sigma (mm) of the depth noise before rounding to ``step_mm`` that the rounded
+    depths ``z_obs_mm`` of a plane allow (``plane_xy``: their in-plane coordinates, ``rms_mm``
+    their rms about the fitted plane, ``inflation``: how many neighbouring pixels share one
+    error, ``depth_inflation``).
+
+    Two bounds, the larger is taken. Rounding adds at most step^2 / 4 to the samples' variance
+    (a face at one depth split evenly over two steps), so the noise is at least the rms less
+    that. Where that leaves the sawtooth undamped, the samples' histogram says more: how the
+    rounded values mix where the plane crosses from one step to the next is the noise's width.
+    So the plane and the noise are fitted to the rounded samples by their likelihood (each
+    sample's step is an interval of the plane plus Gaussian noise), and the bound is the least
+    noise whose profile likelihood lies within the 95 % interval, the likelihood divided by the
+    inflation, since neighbouring pixels are not independent. Samples that all have one value,
+    or split cleanly at one crossing, allow no noise at all, and the bound stays the rms's.
+    """
+    floor = float(np.sqrt(max(rms_mm * rms_mm - step_mm * step_mm / 4.0, 0.0)))
+    steps = np.asarray(z_obs_mm, dtype=float) / step_mm
+    k = np.rint(steps)
+    if (
+        floor >= _UNDAMPED_NOISE * step_mm
+        or len(k) < 20
+        or np.ptp(k) < 1
+        or np.max(np.abs(steps - k)) > 1e-3  # not on the unit's grid (resampled or averaged)
+    ):
+        return floor
+    q = plane_xy - plane_xy.mean(axis=0)
+    design = np.column_stack([np.ones(len(k)), q / np.maximum(np.ptp(q, axis=0), 1e-9)])
+    beta = np.linalg.lstsq(design, k, rcond=None)[0]
+    # From wide to narrow, each fit starting at the last one's plane, until the profile has
+    # fallen out of the interval (it has one peak); the bound is the grid's next narrower noise
+    # below the last one inside, so that it errs low between grid points.
+    drop = _PROFILE_DROP * max(inflation, 1.0)
+    best, bound = -np.inf, 0.0
+    for i, sigma in enumerate(_NOISE_GRID):
+        beta, loglik = _interval_fit(design, k, sigma, beta)
+        best = max(best, loglik)
+        if loglik < best - drop:
+            bound = float(_NOISE_GRID[i])
+            break
+    return max(floor, bound * step_mm)
+
+
+def _interval_fit(
+    design: np.ndarray, k: np.ndarray, sigma: float, beta: np.ndarray
+) -> tuple[np.ndarray, float]:
+    """The plane (``design @ beta``, in steps) that best explains samples rounded to the steps
+    ``k`` under Gaussian noise of ``sigma`` steps, by Newton's method from ``beta`` (the
+    log-likelihood is concave in the plane), and its log-likelihood."""
+    loglik, grad, hess = _interval_loglik(design, k, sigma, beta)
+    for _ in range(_NEWTON_STEPS):
+        try:
+            step = np.linalg.solve(hess, -grad)
+        except np.linalg.LinAlgError:
+            break
+        for _ in range(30):  # halve until the likelihood rises
+            trial = _interval_loglik(design, k, sigma, beta + step)
+            if trial[0] >= loglik:
+                break
+            step = step / 2.0
+        else:
+            break
+        beta = beta + step
+        gain = trial[0] - loglik
+        loglik, grad, hess = trial
+        if gain < 1e-9:
+            break
+    return beta, loglik
+
+
+def _interval_loglik(
+    design: np.ndarray, k: np.ndarray, sigma: float, beta: np.ndarray
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """Log-likelihood of the rounded steps ``k`` (each the interval k +- 1/2 of the plane plus
+    noise of ``sigma``), with its gradient and Hessian in ``beta``."""
+    mu = design @ beta
+    a, b = (k - 0.5 - mu) / sigma, (k + 0.5 - mu) / sigma
+    log_p = _log_normal_interval(a, b)
+    # d log P / d mu = (phi(a) - phi(b)) / (sigma P); its derivative follows from phi' = -x phi.
+    pa, pb = np.exp(_LOG_PHI0 - a * a / 2.0 - log_p), np.exp(_LOG_PHI0 - b * b / 2.0 - log_p)
+    d1 = (pa - pb) / sigma
+    d2 = (a * pa - b * pb) / sigma**2 - d1 * d1
+    return float(log_p.sum()), design.T @ d1, (design * d2[:, None]).T @ design
+
+
+def _log_normal_interval(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """log(Phi(b) - Phi(a)) for a < b, accurate far into either tail."""
+    # With Q the upper tail: both ends above 0, Q(a) - Q(b); both below, Q(-b) - Q(-a); across 0,
+    # 1 - Q(-a) - Q(b). Each from Q of |a| and |b|, in logs where both are tails.
+    out = np.empty(len(a))
+    upper, lower = a > 0, b < 0
+    across = ~(upper | lower)
+    for m, near, far in ((upper, a, b), (lower, -b, -a)):
+        log_near, log_far = _log_upper_tail(near[m]), _log_upper_tail(far[m])
+        out[m] = log_near + np.log1p(-np.exp(log_far - log_near))
+    tails = np.exp(_log_upper_tail(-a[across])) + np.exp(_log_upper_tail(b[across]))
+    out[across] = np.log1p(-tails)
+    return out
+
+
+def _log_upper_tail(x: np.ndarray) -> np.ndarray:
+    """log Q(x) = log P(N(0,1) > x) for x >= 0, from erfc's Chebyshev fit in Numerical Recipes
+    (relative error under 1.2e-7 everywhere), in logs so that it holds far into the tail."""
+    z = x / np.sqrt(2.0)
+    t = 1.0 / (1.0 + 0.5 * z)
+    poly = np.zeros_like(t)
+    for c in _ERFC_FIT[:0:-1]:
+        poly = (poly + c) * t
+    return np.log(t) - z * z + _ERFC_FIT[0] + poly - np.log(2.0)
 
 
 def entry_covariance(
