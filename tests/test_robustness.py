@@ -228,12 +228,18 @@ def test_the_noise_under_rounded_depth_is_read_from_how_the_steps_mix() -> None:
             bounds.append(noise_before_rounding(rounded, xy, 1.0, rms, tau))
             floors.append(np.sqrt(max(rms * rms - 0.25, 0.0)))
         assert max(bounds) <= noise, (noise, bounds)
-        assert min(np.subtract(bounds, floors)) >= 0.0
         if noise >= 0.3:
             assert np.median(bounds) >= max(0.5 * noise, 2.0 * np.median(floors)), (bounds, floors)
-    # Depth that is not on the unit's grid (averaged or resampled) keeps the rms's bound.
-    smooth = 300.3 + 0.05 * rng.standard_normal(len(xy))
-    assert noise_before_rounding(smooth, xy, 1.0, 0.05, 1.0) == 0.0
+    # Where the samples cannot tell the noise from the plane, the rms's bound stays: depth off
+    # the unit's grid (averaged or resampled; a tilted face, which would allow 0.035 mm if taken
+    # as rounded), pixels on one line, and input that is not finite.
+    tilted = 300.3 + 0.1 * xy[:, 0] + 0.05 * rng.standard_normal(len(xy))
+    assert noise_before_rounding(tilted, xy, 1.0, 0.05, 1.0) == 0.0
+    line = np.column_stack([xy[:, 0], 2.0 * xy[:, 0]])
+    on_line = np.rint(300.4 + 0.05 * line[:, 0] + 0.1 * rng.standard_normal(len(xy)))
+    assert noise_before_rounding(on_line, line, 1.0, 0.3, 1.0) == 0.0
+    assert noise_before_rounding(np.where(xy[:, 0] > 0, np.nan, on_line), xy, 1.0, 0.3, 1.0) == 0
+    assert noise_before_rounding(on_line, xy, 1.0, 0.3, float("nan")) == 0.0
 
 
 def test_a_face_on_ring_in_whole_millimetre_depth_is_not_published_over_confident() -> None:

@@ -14,7 +14,8 @@ Gray
 Depth
     Stereo depth noise sigma_z = z^2 / (f * B) * sigma_d (disparity noise sigma_d in pixels of the
     matching grid), so it grows as z^2 and doubles at 400P. It is spatially correlated over about a
-    pixel. As on the device, each of the mode's frames is rounded to its 1/8 mm unit
+    pixel. As on the device, each frame's disparity comes on the matcher's sub-pixel grid (1/32 px
+    static, 1/8 px otherwise), and each of the mode's frames is rounded to its 1/8 mm unit
     (oak/settings.DEPTH_UNITS_PER_M) and the driver averages them in that unit. Pixels are invalid
     where the right camera or the projector cannot see the point (stereo shadow), at occluding
     edges, at grazing incidence, on most black matte material, at random (1 %), and beyond the
@@ -304,9 +305,11 @@ class Renderer:
         valid &= z <= oak_settings.MAX_RANGE_MM  # the device's threshold filter
         z0 = np.where(valid, z, 0.0)
         frames = mode.depth_frames
-        # Each frame rounded to the device's unit, then the driver's mean of them (oak/camera.py).
+        # Each frame's disparity on the device's sub-pixel grid, its depth rounded to the device's
+        # unit, then the driver's mean of the frames (oak/camera.py).
         total = sum(
-            np.rint((z0 + sigma * _correlated_noise(z.shape, rng)) * per_mm) for _ in range(frames)
+            np.rint(_on_disparity_grid(z0 + sigma * _correlated_noise(z.shape, rng), mode) * per_mm)
+            for _ in range(frames)
         )
         out = np.where(valid, np.rint(np.asarray(total) / frames), 0.0).astype(np.uint16)
         if s > 1:
@@ -342,6 +345,19 @@ def _bin(z: np.ndarray, valid: np.ndarray, s: int) -> tuple[np.ndarray, np.ndarr
     zb = np.where(valid, z, 0.0).reshape(h // s, s, w // s, s)
     vb = valid.reshape(h // s, s, w // s, s)
     return zb.mean(axis=(1, 3)), np.asarray(vb.all(axis=(1, 3)))
+
+
+def _on_disparity_grid(z: np.ndarray, mode: QualityMode) -> np.ndarray:
+    """Depth ``z`` (mm, 0 = none) as the device computes it: from a disparity that the matcher
+    resolves to 1 / 2^bits of a pixel of its grid (oak/settings: 5 bits in the static modes, 3 in
+    the others), so depth comes in steps of z^2 / (f B 2^bits): 0.30 mm at 400 mm with 3 bits on
+    the 800P grid, 1.4 mm at 600 mm on 400P. The noise before it dithers the steps away (0.2 px
+    against 1/8 px), as it does on the device unless its matching is much better than that."""
+    f_match = INTRINSICS.fx / mode.depth_scale_px
+    steps = float(2 ** oak_settings.stream_settings(mode).subpixel_bits)
+    with np.errstate(divide="ignore"):
+        disparity = np.rint(f_match * BASELINE_MM / z * steps) / steps
+    return np.where(z > 0, f_match * BASELINE_MM / np.maximum(disparity, 1e-9), 0.0)
 
 
 def _correlated_noise(shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:

@@ -191,37 +191,46 @@ def _rounding_moments(
 def noise_before_rounding(
     z_obs_mm: np.ndarray, plane_xy: np.ndarray, step_mm: float, rms_mm: float, inflation: float
 ) -> float:
-    """The least sigma (mm) of the depth noise before rounding to ``step_mm`` that the rounded
-    depths ``z_obs_mm`` of a plane allow (``plane_xy``: their in-plane coordinates, ``rms_mm``
-    their rms about the fitted plane, ``inflation``: how many neighbouring pixels share one
-    error, ``depth_inflation``).
+    """A lower bound (mm) on the sigma of the depth noise before rounding to ``step_mm``, from
+    the rounded depths ``z_obs_mm`` of a plane (``plane_xy``: their in-plane coordinates,
+    ``rms_mm``: their rms about the fitted plane, ``inflation``: how many neighbouring pixels
+    share one error, ``depth_inflation``).
 
     Two bounds, the larger is taken. Rounding adds at most step^2 / 4 to the samples' variance
     (a face at one depth split evenly over two steps), so the noise is at least the rms less
     that. Where that leaves the sawtooth undamped, the samples' histogram says more: how the
     rounded values mix where the plane crosses from one step to the next is the noise's width.
     So the plane and the noise are fitted to the rounded samples by their likelihood (each
-    sample's step is an interval of the plane plus Gaussian noise), and the bound is the least
-    noise whose profile likelihood lies within the 95 % interval, the likelihood divided by the
-    inflation, since neighbouring pixels are not independent. Samples that all have one value,
-    or split cleanly at one crossing, allow no noise at all, and the bound stays the rms's.
+    sample's step is an interval of the plane plus Gaussian noise), and the bound is the 95 %
+    lower confidence bound of the noise's profile likelihood, on a grid and rounded down to it,
+    with the likelihood divided by the inflation, since neighbouring pixels are not
+    independent. Samples that all have one value, or split cleanly at one crossing, allow no
+    noise at all, and the bound stays the rms's; so does a face whose pixels do not span a plane
+    (then its plane and its noise cannot be told apart), and input that is not finite.
     """
     floor = float(np.sqrt(max(rms_mm * rms_mm - step_mm * step_mm / 4.0, 0.0)))
-    steps = np.asarray(z_obs_mm, dtype=float) / step_mm
-    k = np.rint(steps)
+    z = np.asarray(z_obs_mm, dtype=float)
     if (
-        floor >= _UNDAMPED_NOISE * step_mm
-        or len(k) < 20
-        or np.ptp(k) < 1
-        or np.max(np.abs(steps - k)) > 1e-3  # not on the unit's grid (resampled or averaged)
+        not floor < _UNDAMPED_NOISE * step_mm  # also where the rms is not finite
+        or len(z) < 20
+        or not (np.all(np.isfinite(z)) and np.all(np.isfinite(plane_xy)) and inflation < np.inf)
     ):
         return floor
+    steps = z / step_mm
+    k = np.rint(steps)
     q = plane_xy - plane_xy.mean(axis=0)
     design = np.column_stack([np.ones(len(k)), q / np.maximum(np.ptp(q, axis=0), 1e-9)])
+    if (
+        np.ptp(k) < 1
+        or np.max(np.abs(steps - k)) > 1e-3  # not on the unit's grid (resampled or averaged)
+        or np.linalg.matrix_rank(design) < 3
+    ):
+        return floor
     beta = np.linalg.lstsq(design, k, rcond=None)[0]
     # From wide to narrow, each fit starting at the last one's plane, until the profile has
-    # fallen out of the interval (it has one peak); the bound is the grid's next narrower noise
-    # below the last one inside, so that it errs low between grid points.
+    # fallen out of the interval (on a design of full rank it had one peak in every trial); the
+    # bound is the grid's next narrower noise below the last one inside, so that it errs low
+    # between grid points.
     drop = _PROFILE_DROP * max(inflation, 1.0)
     best, bound = -np.inf, 0.0
     for i, sigma in enumerate(_NOISE_GRID):
@@ -276,7 +285,8 @@ def _interval_loglik(
 
 
 def _log_normal_interval(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """log(Phi(b) - Phi(a)) for a < b, accurate far into either tail."""
+    """log(Phi(b) - Phi(a)) for a < b, accurate far into either tail for intervals that are
+    not tiny (here they are at least 1/1.5 sigma wide)."""
     # With Q the upper tail: both ends above 0, Q(a) - Q(b); both below, Q(-b) - Q(-a); across 0,
     # 1 - Q(-a) - Q(b). Each from Q of |a| and |b|, in logs where both are tails.
     out = np.empty(len(a))
