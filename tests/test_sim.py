@@ -8,8 +8,9 @@ import pytest
 from ringlocd import geometry as g
 from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
+from ringlocd.drivers.oak import settings as oak_settings
 from ringlocd.drivers.sim.params import SimParams
-from ringlocd.drivers.sim.render import INTRINSICS, Renderer, depth_sigma_mm
+from ringlocd.drivers.sim.render import BASELINE_MM, INTRINSICS, Renderer, depth_sigma_mm
 from ringlocd.drivers.sim.scene import build_scene
 from ringlocd.frames import Truth
 from ringlocd.modes import MODES
@@ -132,6 +133,25 @@ def test_averaged_depth_of_a_face_on_top_face_is_not_rounded_to_whole_millimetre
     top = (radial > 6.5) & (radial < 10.5) & (np.abs(h) < 10)
     assert top.sum() > 1000
     assert abs(float(np.mean(h[top])) - g.RING.height_mm) < 0.04
+
+
+def test_one_frame_of_depth_comes_from_a_disparity_on_the_matchers_sub_pixel_grid() -> None:
+    # dynamic_fast matches one frame on the 400P grid with 3 fractional bits: at 600 mm a
+    # disparity step is 1.4 mm of depth, far coarser than the 1/8 mm unit. Each valid pixel's
+    # depth must sit on that grid (within what the 1/8 mm rounding moves it: 0.05 of a step here),
+    # where depth without the grid would put its fraction anywhere.
+    mode = MODES["dynamic_fast"]
+    url = "sim://?seed=5&rings=0&distance_mm=600&tilt_deg=30&clock=virtual"
+    with camera_for_url(url) as cam:
+        _, depth = cam.acquire(mode)
+    z = depth.depth[depth.depth > 0] * INTRINSICS.mm_per_unit()
+    assert z.size > 10_000
+    steps = 2 ** oak_settings.stream_settings(mode).subpixel_bits
+    in_steps = INTRINSICS.fx / mode.depth_scale_px * BASELINE_MM / z * steps
+    off_grid = np.abs(in_steps - np.rint(in_steps))
+    assert np.mean(off_grid < 0.1) > 0.99
+    # The noise before the grid dithers it: the depths spread over many steps, not a few.
+    assert np.unique(np.rint(in_steps)).size > 20
 
 
 def test_each_mode_takes_its_time_on_the_clock() -> None:
