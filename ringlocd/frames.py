@@ -23,6 +23,10 @@ class Intrinsics:
     registration has not been measured: right to the nearest pixel, the sigma of a uniform
     +-0.5 px error. ``source`` says where the numbers came from (a calibration, a frame's own
     transformation, the simulator), so a wrong source shows in camera.json and in health.
+    ``baseline_mm`` is the stereo baseline the depth was matched over, 0 where it is not known
+    (older takes, other sources): with a mode's sub-pixel bits it says which depths the device
+    can deliver (QualityMode.disparity_scale_mm), and so how coarsely one frame's depth is
+    stepped.
     """
 
     width: int
@@ -34,6 +38,7 @@ class Intrinsics:
     depth_scale: float = 1000.0
     registration_px: float = 0.3
     source: str = ""
+    baseline_mm: float = 0.0
 
     @property
     def matrix(self) -> np.ndarray:

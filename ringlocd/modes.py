@@ -26,6 +26,13 @@ Resolution: every mode delivers gray and depth on the same 1280x800 pixel grid (
 ``depth_resolution`` is the grid stereo matching runs on. 800P needs extended disparity at 400 mm
 (without it the minimum depth is about 700 mm); 400P halves the focal length in pixels and so
 doubles the depth noise, and its depth is upsampled to the gray grid.
+
+Sub-pixel disparity: the matcher resolves disparity to 1/2^``subpixel_bits`` of a pixel of its
+grid, so depth takes only the values f B 2^bits / n for whole n (``disparity_scale_mm``), in
+steps of z^2 / (f B 2^bits): 0.30 mm at 400 mm on the 800P grid with 3 bits, 1.4 mm at 600 mm on
+400P. The noise of the matching dithers those steps away where it is over about a third of one;
+a face seen straight on with less becomes a staircase, and each pose states what that leaves in
+it (pipeline/uncertainty.py).
 """
 
 from __future__ import annotations
@@ -76,6 +83,20 @@ class QualityMode:
     def depth_scale_px(self) -> int:
         """How many output pixels one stereo-matching pixel spans along each axis."""
         return 2 if self.depth_resolution == "400P" else 1
+
+    @property
+    def subpixel_bits(self) -> int:
+        """The stereo matcher's fractional disparity bits: 5 in the static modes, 3 in the
+        others (the device's median filter, which their unaveraged frames need, works only
+        with 3)."""
+        return 5 if self.name.startswith("static") else 3
+
+    def disparity_scale_mm(self, fx: float, baseline_mm: float) -> float:
+        """f B 2^bits (mm): one frame's depth from the matcher is this over a whole number of
+        sub-pixel disparity steps. ``fx`` is the output grid's focal length (px; the matching
+        grid's is fx / depth_scale_px), ``baseline_mm`` the stereo baseline; 0 where the
+        baseline is not known (0)."""
+        return fx / self.depth_scale_px * baseline_mm * 2.0**self.subpixel_bits
 
 
 _TABLE = (

@@ -84,6 +84,7 @@ def camera_json(intr: Intrinsics, camera_id: str) -> dict[str, Any]:
         "depth_scale": intr.depth_scale,
         "registration_px": intr.registration_px,
         "intrinsics_source": intr.source,
+        "baseline_mm": intr.baseline_mm,
     }
 
 
@@ -118,6 +119,9 @@ def parse_camera_json(path: Path) -> tuple[Intrinsics, str]:
         if "registration_px" in doc
         else Intrinsics.registration_px
     )
+    # Optional (older takes lack it): the stereo baseline, which says how one frame's depth is
+    # stepped (QualityMode.disparity_scale_mm); 0, not known, when absent.
+    baseline = _number(path, doc, "baseline_mm", positive=False) if "baseline_mm" in doc else 0.0
     source = doc.get("intrinsics_source", "")  # optional, as above
     if not isinstance(source, str):
         raise BadRecording(path, f"'intrinsics_source' must be a string, got {source!r}")
@@ -125,7 +129,16 @@ def parse_camera_json(path: Path) -> tuple[Intrinsics, str]:
     if not isinstance(camera_id, str) or not camera_id:
         raise BadRecording(path, f"'camera_id' must be a non-empty string, got {camera_id!r}")
     intr = Intrinsics(
-        doc["width"], doc["height"], fx, fy, cx, cy, depth_scale, registration, source[:200]
+        doc["width"],
+        doc["height"],
+        fx,
+        fy,
+        cx,
+        cy,
+        depth_scale,
+        registration,
+        source[:200],
+        baseline,
     )
     return intr, camera_id
 

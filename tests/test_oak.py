@@ -221,6 +221,28 @@ def test_intrinsics_are_the_rectified_left_frames_own() -> None:
         assert intr.source == "rectified-left frame transformation"
 
 
+def test_the_stated_baseline_is_the_calibrated_one_and_puts_depth_on_its_steps() -> None:
+    # One frame of 400P depth with 3 fractional bits: the depth the device sends is f B 2^3 / n,
+    # and the driver's intrinsics must say which f B. depthai's getBaselineDistance returns the
+    # board design's 75 mm unless told otherwise; this device was calibrated at 75.1 mm, and at
+    # 400 mm those two grids are 0.9 of a step apart.
+    with OakCamera("oak://", backend=FakeOak().backend()) as cam:
+        _, depth = cam.acquire("dynamic_fast")
+        intr = cam.intrinsics
+    assert intr.baseline_mm == pytest.approx(75.1, abs=1e-3)
+    z = depth.depth[depth.depth > 0] * intr.mm_per_unit()
+    mode = MODES["dynamic_fast"]
+
+    def on_grid(baseline_mm: float) -> float:
+        n = mode.disparity_scale_mm(intr.fx, baseline_mm) / z
+        return float(np.mean(np.abs(n - np.rint(n)) < 0.1))
+
+    assert on_grid(intr.baseline_mm) > 0.99 and on_grid(75.0) < 0.5
+    with OakCamera("oak://", backend=FakeOak(calibrated_baseline=False).backend()) as cam:
+        cam.open()
+        assert cam.intrinsics.baseline_mm == 0.0  # not known: no steps are stated
+
+
 def test_unplug_is_a_lost_device_at_once_and_reopen_rebuilds() -> None:
     oak = FakeOak()  # left to depthai, the streams would idle for 10 s
     cam = OakCamera("oak://", backend=oak.backend())

@@ -90,6 +90,7 @@ def test_replay_reads_a_take_from_another_writer(tmp_path: Path) -> None:
             31.5,
             23.5,
         )
+        assert intr.baseline_mm == 0.0  # not in its camera.json: one frame's steps not known
         g, d = cam.acquire("oneshot")
         assert np.array_equal(g.image, cv2.imread(str(root / "000000.gray.png"), -1))
         assert np.array_equal(d.depth, cv2.imread(str(root / "000000.depth.png"), -1))

@@ -19,11 +19,13 @@ from ringlocd.drivers import camera_for_url
 from ringlocd.drivers.sim.variation import AXES, ImagingParams, draw, psf_kernel
 from ringlocd.errors import BadFrame, ConfigError
 from ringlocd.frames import DepthFrame, GrayFrame
+from ringlocd.modes import MODES
 from ringlocd.pipeline import edges, fillet, locate_pair
 from ringlocd.pipeline.fit import correlation_inflation
 from ringlocd.pipeline.mask import Ellipse
 from ringlocd.pipeline.uncertainty import (
     depth_inflation,
+    disparity_rounding,
     noise_before_rounding,
     r95,
     rounding_covariance,
@@ -242,6 +244,25 @@ def test_the_noise_under_rounded_depth_is_read_from_how_the_steps_mix() -> None:
     assert noise_before_rounding(on_line, xy, 1.0, 0.3, float("nan")) == 0.0
 
 
+def test_disparity_steps_are_stated_on_the_grid_of_whole_steps() -> None:
+    xy, _ = _annulus_xy()
+    scale = 440.0 * 75.0 * 8  # 400P, 3 bits: 1.14 mm steps at 560 mm
+    z = np.full(len(xy), 560.0)
+    on_grid = np.rint(scale / np.rint(scale / z) * 8) / 8  # one frame, then the 1/8 mm unit
+    offset_var, tilt_cov, step = disparity_rounding(on_grid, z, xy, scale, 0.125, 1.0)
+    assert step == pytest.approx(560.0**2 / scale)
+    # One depth and no noise: where in its step the face lies is unknown, step / sqrt 12.
+    assert np.sqrt(offset_var) == pytest.approx(step / 12**0.5, rel=0.01)
+    assert np.all(np.isfinite(tilt_cov))
+    # Noise of a step and more smooths the steps away; the rms's bound says so off the grid too.
+    rng = np.random.default_rng(2)
+    noisy = scale / np.rint(scale / (z + 1.5 * step * rng.standard_normal(len(z))))
+    assert disparity_rounding(noisy, z, xy, scale, 0.125, 1.0)[0] < 1e-6 * step**2
+    # Nothing to state where the grid is not known or finer than the unit (5 bits near).
+    assert disparity_rounding(on_grid, z, xy, 0.0, 0.125, 1.0)[2] == 0.0
+    assert disparity_rounding(on_grid, z, xy, scale, 2.0, 1.0)[0] == 0.0
+
+
 def test_a_face_on_ring_in_whole_millimetre_depth_is_not_published_over_confident() -> None:
     # A take in whole millimetres (an older driver, or another source): the face-on ring's top
     # face at 315 mm rounds one way, 0.17-0.19 mm off along the ray, where its plane's residuals
@@ -265,6 +286,46 @@ def test_a_face_on_ring_in_whole_millimetre_depth_is_not_published_over_confiden
         # The same frame in the driver's 1/8 mm: nothing to state, and the ring is published.
         fine = locate_pair(gray, depth, intr)
         assert len(fine.markers) == 1 and fine.markers[0].quality["depth_rounding_mm"] < 0.01
+
+
+@pytest.mark.parametrize(("seed", "distance"), [(210, 549.88), (217, 524.367), (223, 489.605)])
+def test_one_frames_disparity_steps_are_stated_where_the_matcher_is_better_than_the_sim(
+    seed: int, distance: float
+) -> None:
+    # dynamic_fast: one 400P frame, 3 fractional bits, so depth comes in steps of 0.9-1.1 mm at
+    # these distances. With a tenth of the simulator's matching noise (0.02 px) a face-on ring's
+    # top face is a staircase, and its plane lies up to half a step off with residuals that do
+    # not show it: without the term these rings were published 0.13-0.18 mm off along the ray
+    # outside an r95 of 0.09-0.11 mm. Stated, each is inside its r95 or refused, with the steps
+    # named.
+    url = f"sim://?seed={seed}&rings=3&distance_mm={distance}&tilt_deg=0&depth_noise=0.1"
+    with camera_for_url(url + "&clock=virtual", clock=VirtualClock()) as cam:
+        gray, depth = cam.acquire("dynamic_fast")
+        intr = cam.intrinsics
+    assert depth.truth is not None
+    res = locate_pair(gray, depth, intr)
+    assert len(res.markers) >= 2
+    for pose in res.markers:
+        err = min(
+            float(np.linalg.norm(np.subtract(pose.entry_point_mm, t.entry_point_mm)))
+            for t in depth.truth.markers
+        )
+        assert err <= pose.r95_mm, (err, pose.r95_mm)
+        step = pose.entry_point_mm[2] ** 2 / MODES["dynamic_fast"].disparity_scale_mm(
+            intr.fx, intr.baseline_mm
+        )
+        assert pose.quality["depth_step_mm"] == pytest.approx(step, rel=0.05)
+    named = [r.reason for r in res.rejected if "uncertain" in r.reason]
+    assert all("disparity steps of" in r for r in named)
+    # With the baseline unknown (an older take) nothing is stated, and the centre ring, face-on,
+    # is published outside its r95.
+    blind = locate_pair(gray, depth, replace(intr, baseline_mm=0.0))
+    assert all(p.quality["depth_step_mm"] == intr.mm_per_unit() for p in blind.markers)
+    assert any(
+        min(np.linalg.norm(np.subtract(p.entry_point_mm, t.entry_point_mm)) for t in truth)
+        > p.r95_mm
+        for p, truth in ((p, depth.truth.markers) for p in blind.markers)
+    )
 
 
 def test_every_pose_states_a_covariance_and_errors_mostly_fall_inside() -> None:

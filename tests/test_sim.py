@@ -8,7 +8,6 @@ import pytest
 from ringlocd import geometry as g
 from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
-from ringlocd.drivers.oak import settings as oak_settings
 from ringlocd.drivers.sim.params import SimParams
 from ringlocd.drivers.sim.render import BASELINE_MM, INTRINSICS, Renderer, depth_sigma_mm
 from ringlocd.drivers.sim.scene import build_scene
@@ -146,8 +145,8 @@ def test_one_frame_of_depth_comes_from_a_disparity_on_the_matchers_sub_pixel_gri
         _, depth = cam.acquire(mode)
     z = depth.depth[depth.depth > 0] * INTRINSICS.mm_per_unit()
     assert z.size > 10_000
-    steps = 2 ** oak_settings.stream_settings(mode).subpixel_bits
-    in_steps = INTRINSICS.fx / mode.depth_scale_px * BASELINE_MM / z * steps
+    assert mode.subpixel_bits == 3 and INTRINSICS.baseline_mm == BASELINE_MM
+    in_steps = INTRINSICS.fx / mode.depth_scale_px * BASELINE_MM * 2**3 / z
     off_grid = np.abs(in_steps - np.rint(in_steps))
     assert np.mean(off_grid < 0.1) > 0.99
     # The noise before the grid dithers it: the depths spread over many steps, not a few.

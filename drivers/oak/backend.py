@@ -60,13 +60,15 @@ class StreamSettings:
 @dataclass(frozen=True)
 class LinkIntrinsics:
     """Pinhole intrinsics of the rectified left image at the output size, and where they came
-    from (recorded in camera.json and health, so a wrong source is visible)."""
+    from (recorded in camera.json and health, so a wrong source is visible); the stereo
+    baseline from the device's calibration (mm, 0 where it holds none)."""
 
     fx: float
     fy: float
     cx: float
     cy: float
     source: str
+    baseline_mm: float = 0.0
 
 
 class OakLink(Protocol):

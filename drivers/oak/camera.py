@@ -148,7 +148,15 @@ class OakCamera(Camera):
         k = link.intrinsics()
         s = link.settings
         self._intr = Intrinsics(
-            s.width, s.height, k.fx, k.fy, k.cx, k.cy, DEPTH_UNITS_PER_M, source=k.source
+            s.width,
+            s.height,
+            k.fx,
+            k.fy,
+            k.cx,
+            k.cy,
+            DEPTH_UNITS_PER_M,
+            source=k.source,
+            baseline_mm=k.baseline_mm,
         )
         if link.usb_speed() not in ("super", "super_plus"):
             log.warning(

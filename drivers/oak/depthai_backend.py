@@ -163,15 +163,31 @@ class DepthaiLink:
         """
         s = self.settings
         out = (s.width, s.height)
+        baseline = self._read_baseline()
         msg = self._get(self._gray_q, FIRST_FRAME_S)
         t = msg.getTransformation() if msg is not None else None
         if t is not None and t.isValid():
             fx, fy, cx, cy = scale_intrinsics(t.getIntrinsicMatrix(), t.getSize(), out)
-            return LinkIntrinsics(fx, fy, cx, cy, "rectified-left frame transformation")
+            return LinkIntrinsics(fx, fy, cx, cy, "rectified-left frame transformation", baseline)
         log.warning("no rectified-left frame transformation; intrinsics from the CAM_C calibration")
         k = self._device.readCalibration().getCameraIntrinsics(dai.CameraBoardSocket.CAM_C, *out)
         fx, fy, cx, cy = scale_intrinsics(k, out, out)
-        return LinkIntrinsics(fx, fy, cx, cy, "calibration CAM_C (the rectified left's camera)")
+        source = "calibration CAM_C (the rectified left's camera)"
+        return LinkIntrinsics(fx, fy, cx, cy, source, baseline)
+
+    def _read_baseline(self) -> float:
+        """The stereo pair's baseline (mm) as calibrated, 0 where the calibration has no link
+        between the two cameras. depthai's default (useSpecTranslation=True) is the board
+        design's 75 mm; the calibration's is what this device measured, and it says where one
+        frame's depth steps lie (QualityMode.disparity_scale_mm)."""
+        cam = dai.CameraBoardSocket
+        try:
+            cal = self._device.readCalibration()
+            mm = cal.getBaselineDistance(cam.CAM_C, cam.CAM_B, False, dai.LengthUnit.MILLIMETER)
+        except RuntimeError as exc:
+            log.warning("no stereo baseline in the calibration (%s); depth steps not stated", exc)
+            return 0.0
+        return float(mm) if np.isfinite(mm) and mm > 0 else 0.0
 
     def intrinsics(self) -> LinkIntrinsics:
         return self._intr

@@ -111,7 +111,7 @@ def stream_settings(mode: QualityMode) -> StreamSettings:
         stereo_height=sh,
         extended_disparity=mode.extended_disparity,
         preset=mode.stereo_preset,
-        subpixel_bits=5 if static else 3,
+        subpixel_bits=mode.subpixel_bits,
         median="MEDIAN_OFF" if static else "KERNEL_5x5",  # the median works only with 3 bits
         spatial_filter=static,
         confidence=CONFIDENCE["static" if static else "dynamic"],

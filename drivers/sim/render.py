@@ -38,6 +38,7 @@ from ringlocd.frames import Intrinsics
 from ringlocd.modes import REFERENCE_EXPOSURE_US, QualityMode
 
 # --- the simulated device (one place for its physical constants) ------------------------------
+BASELINE_MM = 75.0  # OAK-D Pro stereo baseline; the right camera sits at +x
 INTRINSICS = Intrinsics(
     width=1280,
     height=800,
@@ -47,8 +48,8 @@ INTRINSICS = Intrinsics(
     cy=399.5,
     depth_scale=oak_settings.DEPTH_UNITS_PER_M,
     source="simulator",
+    baseline_mm=BASELINE_MM,
 )
-BASELINE_MM = 75.0  # OAK-D Pro stereo baseline; the right camera sits at +x
 PROJECTOR_X_MM = 37.5  # the dot projector sits between the two mono cameras
 DISPARITY_SIGMA_PX = 0.2  # sub-pixel matching noise of one stereo frame
 DEPTH_CORRELATION_PX = 1.0  # sigma of the Gaussian that correlates neighbouring depth errors
@@ -349,15 +350,15 @@ def _bin(z: np.ndarray, valid: np.ndarray, s: int) -> tuple[np.ndarray, np.ndarr
 
 def _on_disparity_grid(z: np.ndarray, mode: QualityMode) -> np.ndarray:
     """Depth ``z`` (mm, 0 = none) as the device computes it: from a disparity that the matcher
-    resolves to 1 / 2^bits of a pixel of its grid (oak/settings: 5 bits in the static modes, 3 in
-    the others), so depth comes in steps of z^2 / (f B 2^bits): 0.30 mm at 400 mm with 3 bits on
-    the 800P grid, 1.4 mm at 600 mm on 400P. The noise before it dithers the steps away (0.2 px
-    against 1/8 px), as it does on the device unless its matching is much better than that."""
-    f_match = INTRINSICS.fx / mode.depth_scale_px
-    steps = float(2 ** oak_settings.stream_settings(mode).subpixel_bits)
+    resolves to 1 / 2^bits of a pixel of its grid (QualityMode.subpixel_bits), so depth comes in
+    steps of z^2 / (f B 2^bits): 0.30 mm at 400 mm with 3 bits on the 800P grid, 1.4 mm at
+    600 mm on 400P. The noise before it dithers the steps away (0.2 px against 1/8 px), as it
+    does on the device unless its matching is much better than that (`depth_noise` under about
+    0.5 shows the steps)."""
+    scale = mode.disparity_scale_mm(INTRINSICS.fx, INTRINSICS.baseline_mm)
     with np.errstate(divide="ignore"):
-        disparity = np.rint(f_match * BASELINE_MM / z * steps) / steps
-    return np.where(z > 0, f_match * BASELINE_MM / np.maximum(disparity, 1e-9), 0.0)
+        steps = np.rint(scale / z)
+    return np.where(z > 0, scale / np.maximum(steps, 1.0), 0.0)
 
 
 def _correlated_noise(shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:

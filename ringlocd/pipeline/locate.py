@@ -132,6 +132,7 @@ def _one_roi(
     speckle: bool,
     clock: Callable[[], float],
     after: np.ndarray | None,
+    disparity_scale_mm: float,
 ) -> tuple[RingPose | Rejection, _Laps]:
     laps = _Laps(clock)
     if cfg.method == "traditional":
@@ -143,8 +144,10 @@ def _one_roi(
     try:
         motion = roi_shift(gray, after, blob.roi) if after is not None else (0.0, 0.0)
         laps("fit")
+        uf, vf = u.astype(float), v.astype(float)
+        limits = cfg.limits
         result = refine_ring(
-            gray, blob, u.astype(float), v.astype(float), z, intr, speckle, cfg.limits, laps, motion
+            gray, blob, uf, vf, z, intr, speckle, limits, laps, motion, disparity_scale_mm
         )
     except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
         # A numerical failure on one ROI (degenerate points, a singular fit) is that ROI's
@@ -198,14 +201,17 @@ def locate_frame(
     clock: Callable[[], float] = time.perf_counter,
     executor: Executor | None = None,
     after: np.ndarray | None = None,
+    disparity_scale_mm: float = 0.0,
 ) -> FrameResult:
     """Locate every ring in one registered gray/depth pair.
 
     ``speckle`` says the gray image carries the projector's dots (oneshot). ``after`` is the gray
     image taken after the depth step, if any: rings that moved while depth was taken are placed
-    half-way and carry the rest as uncertainty (motion.py). Raises BadFrame for arrays that break
-    the frame contract; everything else (no depth, a ring at the border, a distractor) becomes a
-    rejection with its reason.
+    half-way and carry the rest as uncertainty (motion.py). ``disparity_scale_mm`` says which
+    depths the camera's matcher can deliver in this frame's mode (QualityMode.disparity_scale_mm;
+    0 where not known), so each pose states the steps of one frame's depth. Raises BadFrame for
+    arrays that break the frame contract; everything else (no depth, a ring at the border, a
+    distractor) becomes a rejection with its reason.
     """
     cfg = config or PipelineConfig()
     if cfg.method not in METHODS:
@@ -220,7 +226,9 @@ def locate_frame(
     mask = label_mask(gray.shape, blobs)
     laps("mask")
     futures = [
-        pool.submit(_one_roi, k, b, gray, depth, mask, intr, cfg, speckle, clock, after)
+        pool.submit(
+            _one_roi, k, b, gray, depth, mask, intr, cfg, speckle, clock, after, disparity_scale_mm
+        )
         for k, b in enumerate(blobs)
     ]
     poses: list[RingPose] = []
@@ -249,15 +257,16 @@ def locate_pair(
     """Locate every ring in one gray/depth pair, reading the mode from the frames themselves.
 
     A replayed take delivers what was recorded whatever mode was asked for, so the frame's own
-    mode (not the one requested) says whether the gray image carries the projector's speckle.
-    Raises BadFrame when the two frames disagree on their mode or the mode is unknown.
+    mode (not the one requested) says whether the gray image carries the projector's speckle,
+    and, with the camera's baseline, which depths its matcher can deliver. Raises BadFrame when
+    the two frames disagree on their mode or the mode is unknown.
     """
     if gray.mode != depth.mode:
         raise BadFrame(
             f"gray frame {gray.seq} is {gray.mode!r} but depth frame {depth.seq} is {depth.mode!r}"
         )
     try:
-        speckle = get_mode(gray.mode).oneshot
+        mode = get_mode(gray.mode)
     except ConfigError as exc:
         raise BadFrame(f"frame {gray.seq}: {exc}") from None
     after = depth.after.image if depth.after is not None else None
@@ -266,8 +275,9 @@ def locate_pair(
         depth.depth,
         intr,
         config,
-        speckle=speckle,
+        speckle=mode.oneshot,
         clock=clock,
         executor=executor,
         after=after,
+        disparity_scale_mm=mode.disparity_scale_mm(intr.fx, intr.baseline_mm),
     )

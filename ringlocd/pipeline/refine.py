@@ -52,6 +52,7 @@ from ringlocd.pipeline.register import pose_matrix, register
 from ringlocd.pipeline.types import Quality, Rejection, RingPose
 from ringlocd.pipeline.uncertainty import (
     depth_inflation,
+    disparity_rounding,
     entry_covariance,
     motion_covariance,
     noise_before_rounding,
@@ -328,15 +329,18 @@ def refine_ring(
     limits: GateLimits,
     lap: Lap,
     motion_px: tuple[float, float] = (0.0, 0.0),
+    disparity_scale_mm: float = 0.0,
 ) -> RingPose | Rejection:
     """Locate one ring from its blob and masked depth (pixels u, v with depth z in mm).
 
     ``motion_px`` is the ring's image shift from the gray image to the one after the depth step
-    (zero where there is none)."""
+    (zero where there is none); ``disparity_scale_mm`` says which depths the matcher can deliver
+    (QualityMode.disparity_scale_mm; 0 where not known)."""
     if blob.hole is None:
         return Rejection("no hole in the blob", blob.roi)
+    motion = np.asarray(motion_px)
     try:
-        return _refine(gray, blob, u, v, z, intr, speckle, limits, lap, np.asarray(motion_px))
+        return _refine(gray, blob, u, v, z, intr, speckle, limits, lap, motion, disparity_scale_mm)
     except _Reject as why:
         return Rejection(str(why), blob.roi)
 
@@ -352,6 +356,7 @@ def _refine(
     limits: GateLimits,
     lap: Lap,
     motion: np.ndarray,
+    disparity_scale_mm: float,
 ) -> RingPose:
     pts = back_project(u, v, z, intr)
     lap("cloud")
@@ -379,7 +384,9 @@ def _refine(
     ray = top_fit / np.linalg.norm(top_fit)
     pivot = ray * float((depth_normal @ top_icp) / (depth_normal @ ray))
     lap("register")
-    offset_var, tilt_cov, rounding = _plane_cov(pts, u, v, top_mask, plane, basis, intr)
+    offset_var, tilt_cov, rounding = _plane_cov(
+        pts, u, v, top_mask, plane, basis, intr, disparity_scale_mm
+    )
     cone = _cone(outline, found, pivot, depth_normal, tilt_cov, basis)
     lap("fit")  # the cone is stage 5 too (the paper's cone and circle fitting)
     # The covariance stays the one of the circles on the depth's plane and of the depth's tilt:
@@ -409,7 +416,8 @@ def _refine(
         icp_shift_mm=float(abs(depth_normal @ (top_icp - top_fit))),
         icp_slide_mm=float(np.linalg.norm(top_icp - top_fit)),
         motion_px=float(np.hypot(*motion)),
-        depth_rounding_mm=rounding,
+        depth_rounding_mm=rounding[0],
+        depth_step_mm=rounding[1],
     )
     radius_sd = float(np.sqrt(max(circles.cov[2, 2], circles.cov[3, 3])))
     reason = _gate(quality, normal, top, radius_sd, intr, limits)
@@ -485,10 +493,11 @@ def _plane_cov(
     plane: Plane,
     basis: tuple[np.ndarray, np.ndarray],
     intr: Intrinsics,
-) -> tuple[float, np.ndarray, float]:
+    disparity_scale_mm: float,
+) -> tuple[float, np.ndarray, tuple[float, float]]:
     """The top plane's offset variance (mm^2, with the depth's rounding) and tilt covariance
     (rad^2, about ``basis``, its plane_basis) from this ROI's own residuals, and the rounding's
-    own sigma along the normal (mm; uncertainty.py)."""
+    own sigma along the normal with the step it is of (mm; uncertainty.py)."""
     e1, e2 = basis
     res = plane.signed_distance(pts[top_mask])
     inl = np.abs(res) < 3.0 * max(plane.rms_mm, 0.3)  # the plane fit's Tukey weights drop the rest
@@ -504,9 +513,15 @@ def _plane_cov(
     xy, step = np.column_stack([q @ e1, q @ e2]), intr.mm_per_unit()
     noise = noise_before_rounding(top[:, 2], xy, step, z_rms, inflation)
     r_offset, r_tilt = rounding_covariance(on_plane[:, 2], xy, step, noise)
+    # One frame's depth is stepped by the matcher's disparity grid too (coarser than 1/8 mm in
+    # the unaveraged modes); where it is, that states the staircase and the unit's term adds.
+    d_offset, d_tilt, d_step = disparity_rounding(
+        top[:, 2], on_plane[:, 2], xy, disparity_scale_mm, step, inflation
+    )
+    r_offset, r_tilt = r_offset + d_offset, r_tilt + d_tilt
     gain = abs(float(plane.normal @ rays.mean(axis=0)))
-    rounding_mm = float(gain * np.sqrt(r_offset))
-    return offset_var + gain**2 * r_offset, tilt_cov + gain**2 * r_tilt, rounding_mm
+    rounding = (float(gain * np.sqrt(r_offset)), max(step, d_step))
+    return offset_var + gain**2 * r_offset, tilt_cov + gain**2 * r_tilt, rounding
 
 
 def _entry_cov(
@@ -550,12 +565,14 @@ def _gate(
 ) -> str | None:
     if q.r95_mm > limits.max_r95_mm:
         moved = f", moved {q.motion_px:.1f} px during the depth step" if q.motion_px >= 0.1 else ""
-        step = intr.mm_per_unit()
-        rounded = (
-            f", depth rounded to {step:g} mm: {q.depth_rounding_mm:.2f} mm"
-            if q.depth_rounding_mm >= 0.05
-            else ""
+        unit = intr.mm_per_unit()
+        steps = (
+            f"rounded to {unit:g} mm"
+            if q.depth_step_mm <= unit
+            else f"in disparity steps of {q.depth_step_mm:.2f} mm"
         )
+        rounding = q.depth_rounding_mm
+        rounded = f", depth {steps}: {rounding:.2f} mm" if rounding >= 0.05 else ""
         return (
             f"uncertain: r95 {q.r95_mm:.2f} mm > {limits.max_r95_mm:.2f} "
             f"(edges rms {q.edge_rms_mm:.3f} mm, top rms {q.fit_rms_mm:.2f} mm{moved}{rounded})"

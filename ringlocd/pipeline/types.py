@@ -47,9 +47,12 @@ class Quality:
     icp_shift_mm: float  # how far registration moved the fit's top plane along the normal
     icp_slide_mm: float  # how far it moved the top centre in all (sliding is not trusted)
     motion_px: float = 0.0  # the ring's shift between the gray images around the depth step
-    # The sigma the depth's rounding to its unit adds to the top plane along its normal: a face
-    # seen straight on lies at one depth, and coarse steps (whole mm) round all of it one way.
+    # The sigma the depth's rounding adds to the top plane along its normal: a face seen straight
+    # on lies at one depth, and coarse steps (whole mm, disparity steps) round all of it one way.
     depth_rounding_mm: float = 0.0
+    # The depth's step at the top face: the coarser of its unit and one frame's disparity step
+    # there (QualityMode.disparity_scale_mm), which depth_rounding_mm is the rounding of.
+    depth_step_mm: float = 0.0
 
 
 @dataclass(frozen=True)

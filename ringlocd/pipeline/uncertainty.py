@@ -19,7 +19,9 @@ The entry point is built from three measured things, and its covariance adds the
    the noise is small against the unit its samples all round the same way, so their mean is off
    by up to half a unit, and a face spanning under a unit becomes a staircase that tilts the
    plane; no residual shows either. How much noise there was before rounding, which smooths
-   both away, is read from how the rounded samples mix (``noise_before_rounding``).
+   both away, is read from how the rounded samples mix (``noise_before_rounding``). One frame's
+   depth is stepped by the matcher too, on its sub-pixel disparity grid, and those steps are
+   coarser than the unit in the unaveraged modes (``disparity_rounding``).
 4. **Motion during the depth step** (motion.py): the ring's shift between the gray images before
    and after it, carried onto the top plane. The pose takes the middle of that bracket. When
    within it the body moved is unknown: a jump just before the depth step leaves the truth at the
@@ -240,6 +242,48 @@ def noise_before_rounding(
             bound = float(_NOISE_GRID[i])
             break
     return max(floor, bound * step_mm)
+
+
+def disparity_rounding(
+    z_obs_mm: np.ndarray,
+    z_plane_mm: np.ndarray,
+    plane_xy: np.ndarray,
+    scale_mm: float,
+    unit_mm: float,
+    inflation: float,
+) -> tuple[float, np.ndarray, float]:
+    """What the matcher's sub-pixel disparity steps do to a plane fitted through one frame's
+    depths: its offset variance (mm^2, along the depth), tilt covariance (rad^2) and the step at
+    the face (mm), as ``rounding_covariance`` states them for the depth's unit. ``z_obs_mm`` are
+    the delivered depths, ``z_plane_mm`` the fitted plane's at the same pixels, ``plane_xy``
+    their in-plane coordinates, ``scale_mm`` QualityMode.disparity_scale_mm (0: not known, and
+    nothing is stated) and ``unit_mm`` the depth's unit.
+
+    The device's depth is scale / n for a whole number n of sub-pixel steps, and a plane's
+    inverse depth is affine in its pixels, so on the grid of n the steps are a uniform rounding
+    of a plane: what ``noise_before_rounding`` and ``rounding_covariance`` take, in steps. One
+    step is z^2 / scale mm at the face, which carries their answer back to millimetres. Depth
+    that is one frame's lies within half its unit of scale / n and is put back on its whole
+    steps, so the noise is read from how the steps mix; averaged depth lies between them and
+    keeps the rms's bound. Where a step is no coarser than the unit, the unit's own term states
+    the rounding, and this states nothing.
+    """
+    none = (0.0, np.zeros((2, 2)), 0.0)
+    z_obs = np.asarray(z_obs_mm, dtype=float)
+    z_plane = np.asarray(z_plane_mm, dtype=float)
+    if not scale_mm > 0 or len(z_obs) < 3 or not np.all(np.isfinite(z_obs) & (z_obs > 0)):
+        return none
+    step_mm = float(np.mean(z_plane) ** 2 / scale_mm)
+    if not step_mm > unit_mm:
+        return none
+    n_obs, n_plane = scale_mm / z_obs, scale_mm / z_plane
+    whole = np.rint(n_obs)
+    if np.all(np.abs(z_obs - scale_mm / whole) <= unit_mm / 2.0 + 1e-9):
+        n_obs = whole
+    rms = float(np.sqrt(np.mean((n_obs - n_plane) ** 2)))
+    noise = noise_before_rounding(n_obs, plane_xy, 1.0, rms, inflation)
+    offset_var, tilt_cov = rounding_covariance(n_plane, plane_xy, 1.0, noise)
+    return offset_var * step_mm**2, tilt_cov * step_mm**2, step_mm
 
 
 def _interval_fit(

@@ -10,6 +10,9 @@ from what we meant shows up here as it would on the device:
   projector-lit pixels score 60-190, textureless ones 0-60 (and those that pass match wrongly,
   at 300 mm instead of the scene's 400);
 - **presets**: DEFAULT and HIGH_DETAIL decimate depth by 2, as in 3.12;
+- **sub-pixel disparity**: depth comes from a disparity on the configured 1/2^bits px grid, with
+  the calibrated baseline (``calibrated_baseline`` off: a calibration with no link between the
+  stereo pair);
 - **depth unit**: whole millimetres unless the config asks for a CUSTOM unit, as in 3.12, and
   nothing outside the threshold filter's range;
 - **temporal filter**: when enabled it blends each depth frame with the previous output, so
@@ -51,6 +54,10 @@ from ringlocd.drivers.oak.depthai_backend import DaiApi, DepthaiBackend
 
 CAM_B_K = [[871.0, 0.0, 652.0], [0.0, 871.0, 390.5], [0.0, 0.0, 1.0]]  # unrectified left
 CAM_C_K = [[880.0, 0.0, 639.5], [0.0, 880.0, 399.5], [0.0, 0.0, 1.0]]  # right = rectified left
+# CAM_B to CAM_C (cm): as calibrated, and the board design's, which getBaselineDistance returns
+# by default (useSpecTranslation=True).
+CAM_B_TO_C_CM = [-7.51, 0.02, 0.01]
+CAM_B_TO_C_SPEC_CM = [-7.5, 0.0, 0.0]
 DEVICE_ID = "14442C10D13EABCE00"
 DECIMATING_PRESETS = ("DEFAULT", "HIGH_DETAIL")
 MISALIGNED_ROWS = 6
@@ -81,9 +88,11 @@ class FakeOak:
         autocal_s: float = 2.5,
         temperature_c: float = 46.5,
         custom_depth_unit: bool = True,
+        calibrated_baseline: bool = True,
     ) -> None:
         self.present = present
         self.custom_depth_unit = custom_depth_unit  # False: firmware that sends mm, asked or not
+        self.calibrated_baseline = calibrated_baseline  # False: no stereo link in the EEPROM
         self.temperature_c = temperature_c
         self.speed = speed
         self.light_delay_s = light_delay_s
@@ -181,6 +190,10 @@ class FakeDevice:
         cal = dai.CalibrationHandler()
         cal.setCameraIntrinsics(dai.CameraBoardSocket.CAM_B, CAM_B_K, 1280, 800)
         cal.setCameraIntrinsics(dai.CameraBoardSocket.CAM_C, CAM_C_K, 1280, 800)
+        if self.oak.calibrated_baseline:
+            eye = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+            b, c = dai.CameraBoardSocket.CAM_B, dai.CameraBoardSocket.CAM_C
+            cal.setCameraExtrinsics(b, c, eye, CAM_B_TO_C_CM, CAM_B_TO_C_SPEC_CM)
         return cal
 
     def getUsbSpeed(self) -> dai.UsbSpeed:
@@ -380,7 +393,7 @@ class FakeStereo:
         conf = self._rng.uniform(60, 190, (h, w)) if lit else self._rng.uniform(0, 60, (h, w))
         valid = conf > cfg.getConfidenceThreshold()  # v3: over the threshold is kept
         valid[: strip if self.aligned else strip + MISALIGNED_ROWS] = False
-        depth = np.where(valid, depth, 0.0)
+        depth = np.where(valid, _on_disparity_grid(depth, w, cfg), 0.0)
         if cfg.postProcessing.temporalFilter.enable and self._previous is not None:
             prev = self._previous
             both = (depth > 0) & (prev > 0)
@@ -388,6 +401,15 @@ class FakeStereo:
         self._previous = depth
         d = max(1, int(cfg.postProcessing.decimationFilter.decimationFactor))
         return _in_depth_unit(depth[::d, ::d], cfg, self.pipeline.device.oak.custom_depth_unit)
+
+
+def _on_disparity_grid(depth_mm: np.ndarray, width: int, cfg: dai.StereoDepthConfig) -> np.ndarray:
+    """Depth from a disparity the matcher resolves to 1 / 2^bits px on its grid (``width`` px
+    wide; CAM_C's focal length scaled to it), with the calibrated baseline."""
+    control = cfg.algorithmControl
+    bits = int(control.subpixelFractionalBits) if control.enableSubpixel else 0
+    f_b = CAM_C_K[0][0] * width / 1280.0 * float(np.linalg.norm(CAM_B_TO_C_CM)) * 10.0 * 2**bits
+    return f_b / np.maximum(np.rint(f_b / np.maximum(depth_mm, 1.0)), 1.0)
 
 
 def _in_depth_unit(
