@@ -30,7 +30,16 @@ The bounds are operating guidance, each with its reason next to it:
   unit is wrong (a device that ignores the 1/8 mm asked of it puts a 400 mm scene at 50 mm);
   beyond 1500 mm the camera is not looking at the table;
 - **intrinsics**: a horizontal field of view of 60-95 deg (OAK-D Pro mono: about 72-80) and a
-  principal point within 10% of the image centre; anything else is not this camera's.
+  principal point within 10% of the image centre; anything else is not this camera's;
+- **baseline**: the stereo baseline as calibrated, 72-78 mm (the OAK-D Pro is built at 75 mm);
+  anything else is another pair or a unit slip (7.5 is centimetres). 0, not in the calibration,
+  warns: one frame's depth is then taken as continuous, and its disparity steps are not stated
+  in the poses' uncertainty (QualityMode.disparity_scale_mm);
+- **depth grid**, in the modes whose depth is one frame (dynamic_fast, oneshot): at least
+  GRID_SHARE of the central quarter's depths lie on the grid that baseline and the mode's
+  sub-pixel bits state (f B 2^bits / n for whole n, within half the unit). Less warns: the
+  firmware divides by another baseline, or filters after matching, and the poses then bound the
+  steps from the rms alone (pipeline/uncertainty.py).
 """
 
 from __future__ import annotations
@@ -47,8 +56,9 @@ import numpy as np
 from ringlocd.commands.common import positive
 from ringlocd.drivers import Camera, camera_for_url
 from ringlocd.errors import BadFrame, CameraError
-from ringlocd.frames import DepthFrame, GrayFrame
+from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
 from ringlocd.modes import MODES, QualityMode, get_mode
+from ringlocd.pipeline.uncertainty import on_disparity_grid
 from ringlocd.progress import Progress
 
 FILL = (0.8, 0.5)  # pass from, warn from (share of valid depth in the central quarter)
@@ -58,6 +68,8 @@ DRIFT_MS_PER_S = 1.0
 JITTER_MS = 2.0  # host scheduling moves a stamp by this much; only drift beyond it counts
 DEPTH_RANGE_MM = (150.0, 1500.0)  # fail nearer (a wrong depth unit), warn farther
 HFOV_DEG = (60.0, 95.0)
+BASELINE_MM = (72.0, 78.0)
+GRID_SHARE = 0.99  # one frame's depths on the stated disparity grid (the sim and the fake: 1.0)
 CENTRE_SHARE = 0.10
 EXPOSURE_DARKER = 0.8  # the mean of a half-exposure gray image, as a share of the full one's
 STATUSES = ("pass", "n/a", "warn", "fail")
@@ -107,7 +119,56 @@ def _intrinsics_items(camera: Camera, mode: str) -> list[Item]:
         status, reason = "warn", f"HFOV {hfov:.1f} deg; their source is not recorded"
     else:
         status, reason = "pass", f"HFOV {hfov:.1f} deg, from {k.source}"
-    return [Item(mode, "intrinsics", status, value, reason)]
+    return [Item(mode, "intrinsics", status, value, reason), _baseline_item(mode, k.baseline_mm)]
+
+
+def _baseline_item(mode: str, baseline_mm: float) -> Item:
+    if baseline_mm == 0:
+        return Item(
+            mode,
+            "baseline",
+            "warn",
+            0.0,
+            "not in the calibration: one frame's disparity steps are not stated in the poses",
+        )
+    if not BASELINE_MM[0] <= baseline_mm <= BASELINE_MM[1]:
+        return Item(
+            mode,
+            "baseline",
+            "fail",
+            baseline_mm,
+            f"{baseline_mm:g} mm: not an OAK-D Pro stereo pair (75 mm), or a unit slip",
+        )
+    return Item(mode, "baseline", "pass", baseline_mm, f"{baseline_mm:.2f} mm, as calibrated")
+
+
+def _grid_item(mode: QualityMode, depth: DepthFrame, intr: Intrinsics) -> Item:
+    scale = mode.disparity_scale_mm(intr.fx, intr.baseline_mm)
+    centre = _central(depth)
+    z = centre[centre > 0] * intr.mm_per_unit()
+    why = (
+        "averaged frames lie between the steps"
+        if mode.depth_frames > 1
+        else "no baseline stated"
+        if scale <= 0
+        else "no valid depth in the central quarter"
+        if not z.size
+        else "the steps are no coarser than the unit"
+        if float(np.median(z)) ** 2 / scale <= intr.mm_per_unit()
+        else ""
+    )
+    if why:
+        return Item(mode.name, "depth grid", "n/a", None, why)
+    share = float(np.mean(on_disparity_grid(z, scale, intr.mm_per_unit())))
+    step = float(np.median(z)) ** 2 / scale
+    status = "pass" if share >= GRID_SHARE else "warn"
+    reason = (
+        f"{share:.1%} of one frame's depths on the stated disparity grid "
+        f"({mode.subpixel_bits} bits, steps of {step:.2f} mm here; pass from {GRID_SHARE:.0%})"
+    )
+    if status == "warn":
+        reason += ": another baseline or a filter after matching; the poses bound the steps by rms"
+    return Item(mode.name, "depth grid", status, round(share, 4), reason)
 
 
 def _range_item(mode: str, depth: DepthFrame, mm_per_unit: float) -> Item:
@@ -127,9 +188,9 @@ def _range_item(mode: str, depth: DepthFrame, mm_per_unit: float) -> Item:
 
 
 def _frame_items(
-    mode: QualityMode, pairs: list[tuple[GrayFrame, DepthFrame]], mm_per_unit: float
+    mode: QualityMode, pairs: list[tuple[GrayFrame, DepthFrame]], intr: Intrinsics
 ) -> list[Item]:
-    depth = pairs[-1][1]
+    depth, mm_per_unit = pairs[-1][1], intr.mm_per_unit()
     out = [
         Item(
             mode.name,
@@ -151,6 +212,7 @@ def _frame_items(
         )
     )
     out.append(_range_item(mode.name, depth, mm_per_unit))
+    out.append(_grid_item(mode, depth, intr))
     stamps = [d.stamp_ns for _, d in pairs]
     if len(stamps) < 2 or stamps[-1] <= stamps[0]:
         out.append(Item(mode.name, "rate", "n/a", None, "needs 2 frames with rising stamps"))
@@ -274,7 +336,7 @@ def check_mode(camera: Camera, mode: QualityMode, frames: int) -> list[Item]:
     except (BadFrame, CameraError) as exc:
         return [Item(mode.name, "capture", "fail", None, str(exc)[:300])]
     items = _device_items(camera, mode) + _intrinsics_items(camera, mode.name)
-    return [*items, *_frame_items(mode, pairs, camera.intrinsics.mm_per_unit()), exposure]
+    return [*items, *_frame_items(mode, pairs, camera.intrinsics), exposure]
 
 
 def check_camera(

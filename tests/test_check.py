@@ -15,8 +15,9 @@ from ringlocd.modes import MODES
 from .conftest import SIM_URL
 from .fakes.fake_depthai import FakeControlQueue, FakeOak
 
-LINES = {"usb", "calibration", "temperature", "light switch", "intrinsics", "depth size",
-         "depth fill", "depth range", "rate", "clock drift", "exposure"}  # fmt: skip
+LINES = {"usb", "calibration", "temperature", "light switch", "intrinsics", "baseline",
+         "depth size", "depth fill", "depth range", "depth grid", "rate", "clock drift",
+         "exposure"}  # fmt: skip
 
 
 def _run(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, dict]:  # type: ignore[type-arg]
@@ -33,6 +34,7 @@ def test_check_passes_on_the_simulator_and_says_what_it_cannot_know(
     assert set(lines) == LINES
     assert lines["usb"]["status"] == "n/a" and "not a USB device" in lines["usb"]["reason"]
     assert lines["intrinsics"]["value"]["source"] == "simulator"
+    assert lines["baseline"]["status"] == "pass" and lines["baseline"]["value"] == 75.0
     assert lines["depth fill"]["status"] == "pass" and lines["depth fill"]["value"] >= 0.8
     assert lines["rate"]["status"] == "pass"  # virtual time keeps to the mode table
     assert lines["exposure"]["status"] == "pass" and lines["exposure"]["value"]["had"] == 0.5
@@ -67,6 +69,29 @@ def test_check_of_every_mode_on_the_oak_driver() -> None:
     assert {i.mode for i in items} == set(MODES)
     switch = [i for i in items if i.name == "light switch" and i.status == "pass"]
     assert len(switch) == len(MODES) - 1  # every two-step mode measured it; oneshot has none
+    grid = {i.mode: i.status for i in items if i.name == "depth grid"}
+    assert grid == {m.name: "pass" if m.depth_frames == 1 else "n/a" for m in MODES.values()}
+
+
+def test_check_warns_where_the_calibration_holds_no_stereo_baseline() -> None:
+    oak = FakeOak(calibrated_baseline=False)
+    items = check_camera(
+        OakCamera("oak://", backend=oak.backend()), [MODES["static_fast"]], 2, progress=False
+    )
+    line = next(i for i in items if i.name == "baseline")
+    assert line.status == "warn" and "disparity steps are not stated" in line.reason
+    assert not passed(items)
+
+
+def test_check_warns_where_the_depth_is_off_the_stated_disparity_grid() -> None:
+    # A firmware that divides by the board design's 75 mm while the calibration says 75.1: one
+    # frame's depths no longer sit on the grid the driver states.
+    oak = FakeOak(firmware_baseline_mm=75.0)
+    items = check_camera(
+        OakCamera("oak://", backend=oak.backend()), [MODES["dynamic_fast"]], 2, progress=False
+    )
+    line = next(i for i in items if i.name == "depth grid")
+    assert line.status == "warn" and line.value < 0.5 and "another baseline" in line.reason
 
 
 def test_check_fails_a_camera_whose_exposure_does_not_change(

@@ -277,13 +277,21 @@ def disparity_rounding(
     if not step_mm > unit_mm:
         return none
     n_obs, n_plane = scale_mm / z_obs, scale_mm / z_plane
-    whole = np.rint(n_obs)
-    if np.all(np.abs(z_obs - scale_mm / whole) <= unit_mm / 2.0 + 1e-9):
-        n_obs = whole
+    if np.all(on_disparity_grid(z_obs, scale_mm, unit_mm)):
+        n_obs = np.rint(n_obs)
     rms = float(np.sqrt(np.mean((n_obs - n_plane) ** 2)))
     noise = noise_before_rounding(n_obs, plane_xy, 1.0, rms, inflation)
     offset_var, tilt_cov = rounding_covariance(n_plane, plane_xy, 1.0, noise)
     return offset_var * step_mm**2, tilt_cov * step_mm**2, step_mm
+
+
+def on_disparity_grid(z_mm: np.ndarray, scale_mm: float, unit_mm: float) -> np.ndarray:
+    """Which depths (mm, > 0) can be one frame's from the matcher: within half the depth's unit
+    of scale / n for a whole n (``scale_mm``: QualityMode.disparity_scale_mm), the unit's rounding
+    after the matcher."""
+    z = np.asarray(z_mm, dtype=float)
+    whole = np.maximum(np.rint(scale_mm / z), 1.0)
+    return np.asarray(np.abs(z - scale_mm / whole) <= unit_mm / 2.0 + 1e-9)
 
 
 def _interval_fit(

@@ -10,9 +10,9 @@ from what we meant shows up here as it would on the device:
   projector-lit pixels score 60-190, textureless ones 0-60 (and those that pass match wrongly,
   at 300 mm instead of the scene's 400);
 - **presets**: DEFAULT and HIGH_DETAIL decimate depth by 2, as in 3.12;
-- **sub-pixel disparity**: depth comes from a disparity on the configured 1/2^bits px grid, with
-  the calibrated baseline (``calibrated_baseline`` off: a calibration with no link between the
-  stereo pair);
+- **sub-pixel disparity**: depth comes from a disparity on the configured 1/2^bits px grid, over
+  the calibrated baseline (``firmware_baseline_mm``: over another; ``calibrated_baseline`` off: a
+  calibration with no link between the stereo pair);
 - **depth unit**: whole millimetres unless the config asks for a CUSTOM unit, as in 3.12, and
   nothing outside the threshold filter's range;
 - **temporal filter**: when enabled it blends each depth frame with the previous output, so
@@ -89,10 +89,13 @@ class FakeOak:
         temperature_c: float = 46.5,
         custom_depth_unit: bool = True,
         calibrated_baseline: bool = True,
+        firmware_baseline_mm: float | None = None,
     ) -> None:
         self.present = present
         self.custom_depth_unit = custom_depth_unit  # False: firmware that sends mm, asked or not
         self.calibrated_baseline = calibrated_baseline  # False: no stereo link in the EEPROM
+        # What the firmware divides by, when not the calibrated baseline (the design's, say).
+        self.firmware_baseline_mm = firmware_baseline_mm
         self.temperature_c = temperature_c
         self.speed = speed
         self.light_delay_s = light_delay_s
@@ -393,7 +396,9 @@ class FakeStereo:
         conf = self._rng.uniform(60, 190, (h, w)) if lit else self._rng.uniform(0, 60, (h, w))
         valid = conf > cfg.getConfidenceThreshold()  # v3: over the threshold is kept
         valid[: strip if self.aligned else strip + MISALIGNED_ROWS] = False
-        depth = np.where(valid, _on_disparity_grid(depth, w, cfg), 0.0)
+        oak = self.pipeline.device.oak
+        baseline = oak.firmware_baseline_mm or float(np.linalg.norm(CAM_B_TO_C_CM)) * 10.0
+        depth = np.where(valid, _on_disparity_grid(depth, w, cfg, baseline), 0.0)
         if cfg.postProcessing.temporalFilter.enable and self._previous is not None:
             prev = self._previous
             both = (depth > 0) & (prev > 0)
@@ -403,12 +408,14 @@ class FakeStereo:
         return _in_depth_unit(depth[::d, ::d], cfg, self.pipeline.device.oak.custom_depth_unit)
 
 
-def _on_disparity_grid(depth_mm: np.ndarray, width: int, cfg: dai.StereoDepthConfig) -> np.ndarray:
+def _on_disparity_grid(
+    depth_mm: np.ndarray, width: int, cfg: dai.StereoDepthConfig, baseline_mm: float
+) -> np.ndarray:
     """Depth from a disparity the matcher resolves to 1 / 2^bits px on its grid (``width`` px
-    wide; CAM_C's focal length scaled to it), with the calibrated baseline."""
+    wide; CAM_C's focal length scaled to it) over ``baseline_mm``."""
     control = cfg.algorithmControl
     bits = int(control.subpixelFractionalBits) if control.enableSubpixel else 0
-    f_b = CAM_C_K[0][0] * width / 1280.0 * float(np.linalg.norm(CAM_B_TO_C_CM)) * 10.0 * 2**bits
+    f_b = CAM_C_K[0][0] * width / 1280.0 * baseline_mm * 2**bits
     return f_b / np.maximum(np.rint(f_b / np.maximum(depth_mm, 1.0)), 1.0)
 
 
