@@ -34,12 +34,14 @@ The bounds are operating guidance, each with its reason next to it:
 - **baseline**: the stereo baseline as calibrated, 72-78 mm (the OAK-D Pro is built at 75 mm);
   anything else is another pair or a unit slip (7.5 is centimetres). 0, not in the calibration,
   warns: one frame's depth is then taken as continuous, and its disparity steps are not stated
-  in the poses' uncertainty (QualityMode.disparity_scale_mm);
+  in the poses' uncertainty (QualityMode.disparity_grid);
 - **depth grid**, in the modes whose depth is one frame (dynamic_fast, oneshot): at least
   GRID_SHARE of the central quarter's depths lie on the grid that baseline and the mode's
   sub-pixel bits state (f B 2^bits / n for whole n, within half the unit). Less warns: the
   firmware divides by another baseline, or filters after matching, and the poses then bound the
-  steps from the rms alone (pipeline/uncertainty.py).
+  steps from the rms alone (pipeline/uncertainty.py). Its value also gives the share of odd n
+  nearer than extended disparity's range starts: none would confirm the coarse steps the poses
+  assume there, about half that the firmware's sub-pixel pass fills them in (modes.py).
 """
 
 from __future__ import annotations
@@ -129,7 +131,8 @@ def _baseline_item(mode: str, baseline_mm: float) -> Item:
             "baseline",
             "warn",
             0.0,
-            "not in the calibration: one frame's disparity steps are not stated in the poses",
+            "not stated (a calibration without the stereo link, or a take without it): one "
+            "frame's disparity steps are not stated in the poses",
         )
     if not BASELINE_MM[0] <= baseline_mm <= BASELINE_MM[1]:
         return Item(
@@ -143,32 +146,38 @@ def _baseline_item(mode: str, baseline_mm: float) -> Item:
 
 
 def _grid_item(mode: QualityMode, depth: DepthFrame, intr: Intrinsics) -> Item:
-    scale = mode.disparity_scale_mm(intr.fx, intr.baseline_mm)
+    grid = mode.disparity_grid(intr.fx, intr.baseline_mm)
     centre = _central(depth)
     z = centre[centre > 0] * intr.mm_per_unit()
     why = (
         "averaged frames lie between the steps"
         if mode.depth_frames > 1
         else "no baseline stated"
-        if scale <= 0
+        if grid.scale_mm <= 0
         else "no valid depth in the central quarter"
         if not z.size
         else "the steps are no coarser than the unit"
-        if float(np.median(z)) ** 2 / scale <= intr.mm_per_unit()
+        if float(np.median(z)) ** 2 / grid.scale_mm <= intr.mm_per_unit()
         else ""
     )
     if why:
         return Item(mode.name, "depth grid", "n/a", None, why)
-    share = float(np.mean(on_disparity_grid(z, scale, intr.mm_per_unit())))
-    step = float(np.median(z)) ** 2 / scale
+    share = float(np.mean(on_disparity_grid(z, grid.scale_mm, intr.mm_per_unit())))
+    # Where extended disparity matched at half size, only even steps occur, or the sub-pixel
+    # pass fills them in: the share of odd ones says which (modes.py; the poses assume even).
+    near = z[z < grid.coarse_within_mm]
+    odd = float(np.mean(np.rint(grid.scale_mm / near) % 2 == 1)) if near.size else None
     status = "pass" if share >= GRID_SHARE else "warn"
+    step = float(np.median(z)) ** 2 / grid.scale_mm
     reason = (
         f"{share:.1%} of one frame's depths on the stated disparity grid "
         f"({mode.subpixel_bits} bits, steps of {step:.2f} mm here; pass from {GRID_SHARE:.0%})"
     )
+    if odd is not None:
+        reason += f"; {odd:.0%} odd steps in extended disparity's range (none: coarse steps)"
     if status == "warn":
         reason += ": another baseline or a filter after matching; the poses bound the steps by rms"
-    return Item(mode.name, "depth grid", status, round(share, 4), reason)
+    return Item(mode.name, "depth grid", status, {"on_grid": round(share, 4), "odd": odd}, reason)
 
 
 def _range_item(mode: str, depth: DepthFrame, mm_per_unit: float) -> Item:

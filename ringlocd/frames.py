@@ -25,7 +25,7 @@ class Intrinsics:
     transformation, the simulator), so a wrong source shows in camera.json and in health.
     ``baseline_mm`` is the stereo baseline the depth was matched over, 0 where it is not known
     (older takes, other sources): with a mode's sub-pixel bits it says which depths the device
-    can deliver (QualityMode.disparity_scale_mm), and so how coarsely one frame's depth is
+    can deliver (QualityMode.disparity_grid), and so how coarsely one frame's depth is
     stepped.
     """
 

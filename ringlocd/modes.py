@@ -28,11 +28,15 @@ Resolution: every mode delivers gray and depth on the same 1280x800 pixel grid (
 doubles the depth noise, and its depth is upsampled to the gray grid.
 
 Sub-pixel disparity: the matcher resolves disparity to 1/2^``subpixel_bits`` of a pixel of its
-grid, so depth takes only the values f B 2^bits / n for whole n (``disparity_scale_mm``), in
-steps of z^2 / (f B 2^bits): 0.30 mm at 400 mm on the 800P grid with 3 bits, 1.4 mm at 600 mm on
-400P. The noise of the matching dithers those steps away where it is over about a third of one;
-a face seen straight on with less becomes a staircase, and each pose states what that leaves in
-it (pipeline/uncertainty.py).
+grid, so depth takes only the values f B 2^bits / n for whole n (``disparity_grid``), in steps of
+z^2 / (f B 2^bits): 0.30 mm at 400 mm on the 800P grid with 3 bits, 1.4 mm at 600 mm on 400P.
+With extended disparity, disparities of EXTENDED_FROM_PX and more are matched on images of half
+the size (depthai: "combined from full resolution and downscaled images"), so there the steps
+may be twice as coarse (every other n); whether the firmware's sub-pixel pass restores them is
+not documented, so the coarse case is the one stated until a device shows otherwise (ringlocd
+check's depth grid line counts the odd n). The noise of the matching dithers those steps away
+where it is over about a third of one; a face seen straight on with less becomes a staircase,
+and each pose states what that leaves in it (pipeline/uncertainty.py).
 """
 
 from __future__ import annotations
@@ -41,6 +45,9 @@ from dataclasses import dataclass
 from types import MappingProxyType
 
 from ringlocd.errors import ConfigError
+
+# The stereo engine's own search covers disparities of 0-95 px; extended disparity adds 96-190.
+EXTENDED_FROM_PX = 96
 
 REFERENCE_EXPOSURE_US = 8000  # the gray exposure that needs no extra gain (static modes)
 REFERENCE_ISO = 400  # the sensor gain at that exposure
@@ -91,12 +98,29 @@ class QualityMode:
         with 3)."""
         return 5 if self.name.startswith("static") else 3
 
-    def disparity_scale_mm(self, fx: float, baseline_mm: float) -> float:
-        """f B 2^bits (mm): one frame's depth from the matcher is this over a whole number of
-        sub-pixel disparity steps. ``fx`` is the output grid's focal length (px; the matching
-        grid's is fx / depth_scale_px), ``baseline_mm`` the stereo baseline; 0 where the
-        baseline is not known (0)."""
-        return fx / self.depth_scale_px * baseline_mm * 2.0**self.subpixel_bits
+    def disparity_grid(self, fx: float, baseline_mm: float) -> DisparityGrid:
+        """Which depths one frame of this mode can hold. ``fx`` is the output grid's focal
+        length (px; the matching grid's is fx / depth_scale_px), ``baseline_mm`` the stereo
+        baseline the device divides by (0 where not known: then nothing is known)."""
+        f_b = fx / self.depth_scale_px * baseline_mm
+        coarse = f_b / EXTENDED_FROM_PX if self.extended_disparity else 0.0
+        return DisparityGrid(f_b * 2.0**self.subpixel_bits, coarse)
+
+
+@dataclass(frozen=True)
+class DisparityGrid:
+    """One frame's depth from the matcher is ``scale_mm`` / n for a whole number n of sub-pixel
+    disparity steps (scale_mm = f B 2^bits; 0: not known). Nearer than ``coarse_within_mm`` the
+    disparity comes from extended disparity's half-size images, and only every other n may
+    occur (module docstring)."""
+
+    scale_mm: float
+    coarse_within_mm: float = 0.0
+
+    def scale_at(self, z_mm: float) -> float:
+        """The grid's constant for depths near ``z_mm``: its steps are z^2 / this, twice as
+        coarse where extended disparity may have matched them at half size."""
+        return self.scale_mm / 2.0 if z_mm < self.coarse_within_mm else self.scale_mm
 
 
 _TABLE = (

@@ -120,8 +120,12 @@ def parse_camera_json(path: Path) -> tuple[Intrinsics, str]:
         else Intrinsics.registration_px
     )
     # Optional (older takes lack it): the stereo baseline, which says how one frame's depth is
-    # stepped (QualityMode.disparity_scale_mm); 0, not known, when absent.
+    # stepped (QualityMode.disparity_grid); 0, not known, when absent.
     baseline = _number(path, doc, "baseline_mm", positive=False) if "baseline_mm" in doc else 0.0
+    if baseline < 0:
+        raise BadRecording(
+            path, f"'baseline_mm' must be 0 (not known) or positive, got {baseline!r}"
+        )
     source = doc.get("intrinsics_source", "")  # optional, as above
     if not isinstance(source, str):
         raise BadRecording(path, f"'intrinsics_source' must be a string, got {source!r}")

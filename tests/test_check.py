@@ -13,7 +13,7 @@ from ringlocd.drivers.oak.camera import OakCamera
 from ringlocd.modes import MODES
 
 from .conftest import SIM_URL
-from .fakes.fake_depthai import FakeControlQueue, FakeOak
+from .fakes.fake_depthai import FakeControlQueue, FakeOak, FakeStereo
 
 LINES = {"usb", "calibration", "temperature", "light switch", "intrinsics", "baseline",
          "depth size", "depth fill", "depth range", "depth grid", "rate", "clock drift",
@@ -69,8 +69,12 @@ def test_check_of_every_mode_on_the_oak_driver() -> None:
     assert {i.mode for i in items} == set(MODES)
     switch = [i for i in items if i.name == "light switch" and i.status == "pass"]
     assert len(switch) == len(MODES) - 1  # every two-step mode measured it; oneshot has none
-    grid = {i.mode: i.status for i in items if i.name == "depth grid"}
-    assert grid == {m.name: "pass" if m.depth_frames == 1 else "n/a" for m in MODES.values()}
+    grid = {i.mode: i for i in items if i.name == "depth grid"}
+    assert {m: i.status for m, i in grid.items()} == {
+        m.name: "pass" if m.depth_frames == 1 else "n/a" for m in MODES.values()
+    }
+    # 400 mm on 800P is in extended disparity's range, and the fake fills in every step there.
+    assert 0.3 < grid["oneshot"].value["odd"] < 0.7 and grid["dynamic_fast"].value["odd"] is None
 
 
 def test_check_warns_where_the_calibration_holds_no_stereo_baseline() -> None:
@@ -83,15 +87,18 @@ def test_check_warns_where_the_calibration_holds_no_stereo_baseline() -> None:
     assert not passed(items)
 
 
-def test_check_warns_where_the_depth_is_off_the_stated_disparity_grid() -> None:
-    # A firmware that divides by the board design's 75 mm while the calibration says 75.1: one
-    # frame's depths no longer sit on the grid the driver states.
-    oak = FakeOak(firmware_baseline_mm=75.0)
+def test_check_warns_where_the_depth_is_off_the_stated_disparity_grid(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # A driver that leaves depthai to divide by the board design's 75 mm while the calibration
+    # says 75.1: one frame's depths no longer sit on the grid the driver states.
+    monkeypatch.setattr(FakeStereo, "setDisparityToDepthUseSpecTranslation", lambda s, on: None)
     items = check_camera(
-        OakCamera("oak://", backend=oak.backend()), [MODES["dynamic_fast"]], 2, progress=False
+        OakCamera("oak://", backend=FakeOak().backend()), [MODES["dynamic_fast"]], 2, progress=False
     )
     line = next(i for i in items if i.name == "depth grid")
-    assert line.status == "warn" and line.value < 0.5 and "another baseline" in line.reason
+    assert line.status == "warn" and line.value["on_grid"] < 0.5
+    assert "another baseline" in line.reason
 
 
 def test_check_fails_a_camera_whose_exposure_does_not_change(

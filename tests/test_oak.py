@@ -234,7 +234,7 @@ def test_the_stated_baseline_is_the_calibrated_one_and_puts_depth_on_its_steps()
     mode = MODES["dynamic_fast"]
 
     def on_grid(baseline_mm: float) -> float:
-        n = mode.disparity_scale_mm(intr.fx, baseline_mm) / z
+        n = mode.disparity_grid(intr.fx, baseline_mm).scale_mm / z
         return float(np.mean(np.abs(n - np.rint(n)) < 0.1))
 
     assert on_grid(intr.baseline_mm) > 0.99 and on_grid(75.0) < 0.5

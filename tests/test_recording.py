@@ -121,6 +121,11 @@ def _break(root: Path, how: str) -> str:
         doc["schema"] = "something/2"
         (root / "camera.json").write_text(json.dumps(doc))
         return "camera.json"
+    if how == "negative baseline":
+        doc = json.loads((root / "camera.json").read_text())
+        doc["baseline_mm"] = -75.0
+        (root / "camera.json").write_text(json.dumps(doc))
+        return "camera.json"
     if how == "missing png":
         (root / "000001.depth.png").unlink()
         return "000001.depth.png"
@@ -147,6 +152,7 @@ def _break(root: Path, how: str) -> str:
         "no camera.json",
         "bad json",
         "bad schema",
+        "negative baseline",
         "missing png",
         "8-bit depth",
         "wrong size",

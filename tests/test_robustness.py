@@ -27,6 +27,7 @@ from ringlocd.pipeline.uncertainty import (
     depth_inflation,
     disparity_rounding,
     noise_before_rounding,
+    on_disparity_grid,
     r95,
     rounding_covariance,
 )
@@ -171,8 +172,11 @@ def _annulus_xy() -> tuple[np.ndarray, np.ndarray]:
 def test_rounding_to_the_depth_unit_is_stated_where_it_cannot_average_out() -> None:
     xy, _ = _annulus_xy()
     # One depth, no noise: where in its step the face lies is unknown, uniformly: step / sqrt 12.
-    offset_var, _ = rounding_covariance(np.full(len(xy), 312.3), xy, 1.0, 0.0)
+    offset_var, tilt_cov = rounding_covariance(np.full(len(xy), 312.3), xy, 1.0, 0.0)
     assert np.sqrt(offset_var) == pytest.approx(12**-0.5, rel=0.001)
+    # Its slope is unknown too, in every direction: no direction of the tilt goes unstated.
+    assert np.linalg.eigvalsh(tilt_cov)[0] == pytest.approx(np.linalg.eigvalsh(tilt_cov)[1])
+    assert tilt_cov[0, 0] > 0
     # A face spread over 6 steps averages the sawtooth out, even without noise; noise over the
     # step smooths it away.
     offset_var, _ = rounding_covariance(312 + 0.2617 * xy[:, 0], xy, 1.0, 0.0)
@@ -258,9 +262,17 @@ def test_disparity_steps_are_stated_on_the_grid_of_whole_steps() -> None:
     rng = np.random.default_rng(2)
     noisy = scale / np.rint(scale / (z + 1.5 * step * rng.standard_normal(len(z))))
     assert disparity_rounding(noisy, z, xy, scale, 0.125, 1.0)[0] < 1e-6 * step**2
-    # Nothing to state where the grid is not known or finer than the unit (5 bits near).
+    # Nothing to state where the grid is not known or finer than the unit.
     assert disparity_rounding(on_grid, z, xy, 0.0, 0.125, 1.0)[2] == 0.0
     assert disparity_rounding(on_grid, z, xy, scale, 2.0, 1.0)[0] == 0.0
+    # A plane behind the camera is refused, not stated as nothing; zero depth is on no grid.
+    with pytest.raises(ValueError, match="in front of the camera"):
+        disparity_rounding(on_grid, np.where(xy[:, 0] > 0, -z, z), xy, scale, 0.125, 1.0)
+    assert not on_disparity_grid(np.array([0.0, np.nan]), scale, 0.125).any()
+    # Extended disparity's half-size matching: steps taken twice as coarse within its range.
+    grid = MODES["oneshot"].disparity_grid(880.0, 75.0)
+    assert grid.coarse_within_mm == pytest.approx(880.0 * 75.0 / 96)
+    assert grid.scale_at(400.0) == grid.scale_mm / 2 and grid.scale_at(700.0) == grid.scale_mm
 
 
 def test_a_face_on_ring_in_whole_millimetre_depth_is_not_published_over_confident() -> None:
@@ -311,12 +323,13 @@ def test_one_frames_disparity_steps_are_stated_where_the_matcher_is_better_than_
             for t in depth.truth.markers
         )
         assert err <= pose.r95_mm, (err, pose.r95_mm)
-        step = pose.entry_point_mm[2] ** 2 / MODES["dynamic_fast"].disparity_scale_mm(
-            intr.fx, intr.baseline_mm
-        )
+        grid = MODES["dynamic_fast"].disparity_grid(intr.fx, intr.baseline_mm)
+        step = pose.entry_point_mm[2] ** 2 / grid.scale_at(pose.entry_point_mm[2])
         assert pose.quality["depth_step_mm"] == pytest.approx(step, rel=0.05)
+    # The face-on centre ring states the staircase: published with it, or refused naming it.
     named = [r.reason for r in res.rejected if "uncertain" in r.reason]
-    assert all("disparity steps of" in r for r in named)
+    stated = [p for p in res.markers if p.quality["depth_rounding_mm"] > 0.1]
+    assert all("disparity steps of" in r for r in named) and len(named) + len(stated) >= 1
     # With the baseline unknown (an older take) nothing is stated, and the centre ring, face-on,
     # is published outside its r95.
     blind = locate_pair(gray, depth, replace(intr, baseline_mm=0.0))

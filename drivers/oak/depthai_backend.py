@@ -148,6 +148,10 @@ class DepthaiLink:
         stereo.setRectification(True)
         stereo.setExtendedDisparity(s.extended_disparity)
         stereo.setLeftRightCheck(True)
+        # depthai divides by the board design's baseline unless told otherwise: depth 0.1-0.3 %
+        # off the calibration's scale (0.5 mm at 400 mm for a 75.1 mm pair), and off the grid of
+        # disparity steps the driver states from the calibrated baseline.
+        stereo.setDisparityToDepthUseSpecTranslation(False)
         configure_stereo(stereo.initialConfig, s)
         gray_q = stereo.rectifiedLeft.createOutputQueue(maxSize=4, blocking=False)
         depth_q = stereo.depth.createOutputQueue(maxSize=8, blocking=False)
@@ -178,8 +182,9 @@ class DepthaiLink:
     def _read_baseline(self) -> float:
         """The stereo pair's baseline (mm) as calibrated, 0 where the calibration has no link
         between the two cameras. depthai's default (useSpecTranslation=True) is the board
-        design's 75 mm; the calibration's is what this device measured, and it says where one
-        frame's depth steps lie (QualityMode.disparity_scale_mm)."""
+        design's 75 mm; the calibration's is what this device measured, what its depth is
+        computed with (``setDisparityToDepthUseSpecTranslation(False)`` in ``_build``), and so
+        where one frame's depth steps lie (QualityMode.disparity_grid)."""
         cam = dai.CameraBoardSocket
         try:
             cal = self._device.readCalibration()

@@ -354,8 +354,9 @@ def _on_disparity_grid(z: np.ndarray, mode: QualityMode) -> np.ndarray:
     steps of z^2 / (f B 2^bits): 0.30 mm at 400 mm with 3 bits on the 800P grid, 1.4 mm at
     600 mm on 400P. The noise before it dithers the steps away (0.2 px against 1/8 px), as it
     does on the device unless its matching is much better than that (`depth_noise` under about
-    0.5 shows the steps)."""
-    scale = mode.disparity_scale_mm(INTRINSICS.fx, INTRINSICS.baseline_mm)
+    0.5 shows the steps). Extended disparity's range is rendered on the same fine grid, the
+    kinder of the two cases modes.py names (the pipeline states the coarser)."""
+    scale = mode.disparity_grid(INTRINSICS.fx, INTRINSICS.baseline_mm).scale_mm
     with np.errstate(divide="ignore"):
         steps = np.rint(scale / z)
     return np.where(z > 0, scale / np.maximum(steps, 1.0), 0.0)

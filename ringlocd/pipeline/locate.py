@@ -20,7 +20,7 @@ import numpy as np
 
 from ringlocd.errors import BadFrame, ConfigError
 from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
-from ringlocd.modes import get_mode
+from ringlocd.modes import DisparityGrid, get_mode
 from ringlocd.pipeline.detect import (
     DETECT_SCALE,
     Detector,
@@ -132,7 +132,7 @@ def _one_roi(
     speckle: bool,
     clock: Callable[[], float],
     after: np.ndarray | None,
-    disparity_scale_mm: float,
+    grid: DisparityGrid | None,
 ) -> tuple[RingPose | Rejection, _Laps]:
     laps = _Laps(clock)
     if cfg.method == "traditional":
@@ -146,9 +146,7 @@ def _one_roi(
         laps("fit")
         uf, vf = u.astype(float), v.astype(float)
         limits = cfg.limits
-        result = refine_ring(
-            gray, blob, uf, vf, z, intr, speckle, limits, laps, motion, disparity_scale_mm
-        )
+        result = refine_ring(gray, blob, uf, vf, z, intr, speckle, limits, laps, motion, grid)
     except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
         # A numerical failure on one ROI (degenerate points, a singular fit) is that ROI's
         # rejection; it must not take the other rings of the frame down with it.
@@ -201,15 +199,15 @@ def locate_frame(
     clock: Callable[[], float] = time.perf_counter,
     executor: Executor | None = None,
     after: np.ndarray | None = None,
-    disparity_scale_mm: float = 0.0,
+    disparity_grid: DisparityGrid | None = None,
 ) -> FrameResult:
     """Locate every ring in one registered gray/depth pair.
 
     ``speckle`` says the gray image carries the projector's dots (oneshot). ``after`` is the gray
     image taken after the depth step, if any: rings that moved while depth was taken are placed
-    half-way and carry the rest as uncertainty (motion.py). ``disparity_scale_mm`` says which
-    depths the camera's matcher can deliver in this frame's mode (QualityMode.disparity_scale_mm;
-    0 where not known), so each pose states the steps of one frame's depth. Raises BadFrame for
+    half-way and carry the rest as uncertainty (motion.py). ``disparity_grid`` says which depths
+    the camera's matcher can deliver in this frame's mode (QualityMode.disparity_grid; None where
+    not known), so each pose states the steps of one frame's depth. Raises BadFrame for
     arrays that break the frame contract; everything else (no depth, a ring at the border, a
     distractor) becomes a rejection with its reason.
     """
@@ -227,7 +225,7 @@ def locate_frame(
     laps("mask")
     futures = [
         pool.submit(
-            _one_roi, k, b, gray, depth, mask, intr, cfg, speckle, clock, after, disparity_scale_mm
+            _one_roi, k, b, gray, depth, mask, intr, cfg, speckle, clock, after, disparity_grid
         )
         for k, b in enumerate(blobs)
     ]
@@ -279,5 +277,5 @@ def locate_pair(
         clock=clock,
         executor=executor,
         after=after,
-        disparity_scale_mm=mode.disparity_scale_mm(intr.fx, intr.baseline_mm),
+        disparity_grid=mode.disparity_grid(intr.fx, intr.baseline_mm),
     )

@@ -32,6 +32,7 @@ import numpy as np
 
 from ringlocd.frames import Intrinsics
 from ringlocd.geometry import RING
+from ringlocd.modes import DisparityGrid
 from ringlocd.pipeline import edges, fillet
 from ringlocd.pipeline.cloud import back_project, pixel_rays
 from ringlocd.pipeline.cone import Cone, fit_cone
@@ -329,18 +330,18 @@ def refine_ring(
     limits: GateLimits,
     lap: Lap,
     motion_px: tuple[float, float] = (0.0, 0.0),
-    disparity_scale_mm: float = 0.0,
+    grid: DisparityGrid | None = None,
 ) -> RingPose | Rejection:
     """Locate one ring from its blob and masked depth (pixels u, v with depth z in mm).
 
     ``motion_px`` is the ring's image shift from the gray image to the one after the depth step
-    (zero where there is none); ``disparity_scale_mm`` says which depths the matcher can deliver
-    (QualityMode.disparity_scale_mm; 0 where not known)."""
+    (zero where there is none); ``grid`` says which depths the matcher can deliver
+    (QualityMode.disparity_grid; None where not known)."""
     if blob.hole is None:
         return Rejection("no hole in the blob", blob.roi)
     motion = np.asarray(motion_px)
     try:
-        return _refine(gray, blob, u, v, z, intr, speckle, limits, lap, motion, disparity_scale_mm)
+        return _refine(gray, blob, u, v, z, intr, speckle, limits, lap, motion, grid)
     except _Reject as why:
         return Rejection(str(why), blob.roi)
 
@@ -356,7 +357,7 @@ def _refine(
     limits: GateLimits,
     lap: Lap,
     motion: np.ndarray,
-    disparity_scale_mm: float,
+    grid: DisparityGrid | None,
 ) -> RingPose:
     pts = back_project(u, v, z, intr)
     lap("cloud")
@@ -384,9 +385,7 @@ def _refine(
     ray = top_fit / np.linalg.norm(top_fit)
     pivot = ray * float((depth_normal @ top_icp) / (depth_normal @ ray))
     lap("register")
-    offset_var, tilt_cov, rounding = _plane_cov(
-        pts, u, v, top_mask, plane, basis, intr, disparity_scale_mm
-    )
+    offset_var, tilt_cov, rounding = _plane_cov(pts, u, v, top_mask, plane, basis, intr, grid)
     cone = _cone(outline, found, pivot, depth_normal, tilt_cov, basis)
     lap("fit")  # the cone is stage 5 too (the paper's cone and circle fitting)
     # The covariance stays the one of the circles on the depth's plane and of the depth's tilt:
@@ -493,7 +492,7 @@ def _plane_cov(
     plane: Plane,
     basis: tuple[np.ndarray, np.ndarray],
     intr: Intrinsics,
-    disparity_scale_mm: float,
+    grid: DisparityGrid | None,
 ) -> tuple[float, np.ndarray, tuple[float, float]]:
     """The top plane's offset variance (mm^2, with the depth's rounding) and tilt covariance
     (rad^2, about ``basis``, its plane_basis) from this ROI's own residuals, and the rounding's
@@ -515,8 +514,9 @@ def _plane_cov(
     r_offset, r_tilt = rounding_covariance(on_plane[:, 2], xy, step, noise)
     # One frame's depth is stepped by the matcher's disparity grid too (coarser than 1/8 mm in
     # the unaveraged modes); where it is, that states the staircase and the unit's term adds.
+    scale = grid.scale_at(float(np.mean(on_plane[:, 2]))) if grid is not None else 0.0
     d_offset, d_tilt, d_step = disparity_rounding(
-        top[:, 2], on_plane[:, 2], xy, disparity_scale_mm, step, inflation
+        top[:, 2], on_plane[:, 2], xy, scale, step, inflation
     )
     r_offset, r_tilt = r_offset + d_offset, r_tilt + d_tilt
     gain = abs(float(plane.normal @ rays.mean(axis=0)))

@@ -51,7 +51,7 @@ class Quality:
     # on lies at one depth, and coarse steps (whole mm, disparity steps) round all of it one way.
     depth_rounding_mm: float = 0.0
     # The depth's step at the top face: the coarser of its unit and one frame's disparity step
-    # there (QualityMode.disparity_scale_mm), which depth_rounding_mm is the rounding of.
+    # there (QualityMode.disparity_grid), which depth_rounding_mm is the rounding of.
     depth_step_mm: float = 0.0
 
 

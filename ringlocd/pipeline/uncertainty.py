@@ -169,13 +169,17 @@ def rounding_covariance(
     solve = np.linalg.solve(q.T @ q, q.T)  # (2, n): a depth error pattern's tilt, least squares
     # The fit's own slope is as unsure as the rounding: a step over the face's extent is what a
     # face rounded to one or two values cannot tell apart. The moments are the largest over it.
+    # Each slope's tilt covariance may be flat in one direction (a staircase along the other),
+    # and which slope the face has is unknown, so the tilt is the largest variance over all of
+    # them in every direction: a covariance that holds each.
     reach = step_mm / np.maximum(np.ptp(q, axis=0), 1e-9)
-    best: tuple[float, np.ndarray] = (0.0, np.zeros((2, 2)))
+    offset_var, tilt_var = 0.0, 0.0
     for dx in (-1.0, 0.0, 1.0):
         for dy in (-1.0, 0.0, 1.0):
             moments = _rounding_moments(z_mm + q @ (reach * (dx, dy)), solve, k, amp, step_mm)
-            best = (max(best[0], moments[0]), max(best[1], moments[1], key=np.trace))
-    return best[0] + float(tail / 2.0), best[1]
+            offset_var = max(offset_var, moments[0])
+            tilt_var = max(tilt_var, float(np.linalg.eigvalsh(moments[1])[-1]))
+    return offset_var + float(tail / 2.0), tilt_var * np.eye(2)
 
 
 def _rounding_moments(
@@ -256,23 +260,29 @@ def disparity_rounding(
     depths: its offset variance (mm^2, along the depth), tilt covariance (rad^2) and the step at
     the face (mm), as ``rounding_covariance`` states them for the depth's unit. ``z_obs_mm`` are
     the delivered depths, ``z_plane_mm`` the fitted plane's at the same pixels, ``plane_xy``
-    their in-plane coordinates, ``scale_mm`` QualityMode.disparity_scale_mm (0: not known, and
-    nothing is stated) and ``unit_mm`` the depth's unit.
+    their in-plane coordinates, ``scale_mm`` the grid's constant at the face
+    (DisparityGrid.scale_at; 0: not known, and nothing is stated) and ``unit_mm`` the depth's
+    unit.
 
     The device's depth is scale / n for a whole number n of sub-pixel steps, and a plane's
     inverse depth is affine in its pixels, so on the grid of n the steps are a uniform rounding
     of a plane: what ``noise_before_rounding`` and ``rounding_covariance`` take, in steps. One
     step is z^2 / scale mm at the face, which carries their answer back to millimetres. Depth
-    that is one frame's lies within half its unit of scale / n and is put back on its whole
-    steps, so the noise is read from how the steps mix; averaged depth lies between them and
-    keeps the rms's bound. Where a step is no coarser than the unit, the unit's own term states
-    the rounding, and this states nothing.
+    that lies within half its unit of scale / n everywhere (one frame's, or frames that all
+    agreed) is put back on its whole steps, so the noise is read from how the steps mix; where
+    averaged frames disagreed it lies between the steps and keeps the rms's bound. Where a step
+    is no coarser than the unit, the unit's own term states the rounding, and this states
+    nothing. Raises ValueError where the depths are not finite and positive.
     """
     none = (0.0, np.zeros((2, 2)), 0.0)
     z_obs = np.asarray(z_obs_mm, dtype=float)
     z_plane = np.asarray(z_plane_mm, dtype=float)
-    if not scale_mm > 0 or len(z_obs) < 3 or not np.all(np.isfinite(z_obs) & (z_obs > 0)):
+    if not scale_mm > 0 or len(z_obs) < 3:
         return none
+    if not np.all(np.isfinite(z_obs) & (z_obs > 0) & np.isfinite(z_plane) & (z_plane > 0)):
+        # A plane behind the camera, or depth that is not a depth: stating nothing would be the
+        # confident direction, so the ROI is refused instead (locate.py catches it).
+        raise ValueError("the top plane's depths are not all finite and in front of the camera")
     step_mm = float(np.mean(z_plane) ** 2 / scale_mm)
     if not step_mm > unit_mm:
         return none
@@ -287,11 +297,13 @@ def disparity_rounding(
 
 def on_disparity_grid(z_mm: np.ndarray, scale_mm: float, unit_mm: float) -> np.ndarray:
     """Which depths (mm, > 0) can be one frame's from the matcher: within half the depth's unit
-    of scale / n for a whole n (``scale_mm``: QualityMode.disparity_scale_mm), the unit's rounding
+    of scale / n for a whole n (``scale_mm``: QualityMode.disparity_grid), the unit's rounding
     after the matcher."""
     z = np.asarray(z_mm, dtype=float)
-    whole = np.maximum(np.rint(scale_mm / z), 1.0)
-    return np.asarray(np.abs(z - scale_mm / whole) <= unit_mm / 2.0 + 1e-9)
+    ok = np.isfinite(z) & (z > 0)
+    safe = np.where(ok, z, scale_mm)
+    whole = np.maximum(np.rint(scale_mm / safe), 1.0)
+    return np.asarray(ok & (np.abs(safe - scale_mm / whole) <= unit_mm / 2.0 + 1e-9))
 
 
 def _interval_fit(

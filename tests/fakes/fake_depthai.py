@@ -10,9 +10,10 @@ from what we meant shows up here as it would on the device:
   projector-lit pixels score 60-190, textureless ones 0-60 (and those that pass match wrongly,
   at 300 mm instead of the scene's 400);
 - **presets**: DEFAULT and HIGH_DETAIL decimate depth by 2, as in 3.12;
-- **sub-pixel disparity**: depth comes from a disparity on the configured 1/2^bits px grid, over
-  the calibrated baseline (``firmware_baseline_mm``: over another; ``calibrated_baseline`` off: a
-  calibration with no link between the stereo pair);
+- **sub-pixel disparity**: depth comes from a disparity on the configured 1/2^bits px grid,
+  divided by the board design's baseline (75 mm) unless the driver asks for the calibrated one
+  (75.1 mm) with ``setDisparityToDepthUseSpecTranslation(False)``, as in 3.12
+  (``calibrated_baseline`` off: a calibration with no link between the stereo pair);
 - **depth unit**: whole millimetres unless the config asks for a CUSTOM unit, as in 3.12, and
   nothing outside the threshold filter's range;
 - **temporal filter**: when enabled it blends each depth frame with the previous output, so
@@ -89,13 +90,10 @@ class FakeOak:
         temperature_c: float = 46.5,
         custom_depth_unit: bool = True,
         calibrated_baseline: bool = True,
-        firmware_baseline_mm: float | None = None,
     ) -> None:
         self.present = present
         self.custom_depth_unit = custom_depth_unit  # False: firmware that sends mm, asked or not
         self.calibrated_baseline = calibrated_baseline  # False: no stereo link in the EEPROM
-        # What the firmware divides by, when not the calibrated baseline (the design's, say).
-        self.firmware_baseline_mm = firmware_baseline_mm
         self.temperature_c = temperature_c
         self.speed = speed
         self.light_delay_s = light_delay_s
@@ -343,6 +341,7 @@ class FakeStereo:
         self.size = (1280, 800)
         self.preset: Any = None
         self.rectification = self.extended = self.lr_check = False
+        self.spec_translation = True  # depthai 3.12's default for disparity to depth
         self.rectifiedLeft = FakeOutput(self, "gray")
         self.depth = FakeOutput(self, "depth")
         self._previous: np.ndarray | None = None
@@ -370,6 +369,9 @@ class FakeStereo:
     def setLeftRightCheck(self, on: bool) -> None:
         self.lr_check = on
 
+    def setDisparityToDepthUseSpecTranslation(self, on: bool) -> None:
+        self.spec_translation = on
+
     @property
     def aligned(self) -> bool:
         rectified_left = dai.StereoDepthConfig.AlgorithmControl.DepthAlign.RECTIFIED_LEFT
@@ -396,8 +398,8 @@ class FakeStereo:
         conf = self._rng.uniform(60, 190, (h, w)) if lit else self._rng.uniform(0, 60, (h, w))
         valid = conf > cfg.getConfidenceThreshold()  # v3: over the threshold is kept
         valid[: strip if self.aligned else strip + MISALIGNED_ROWS] = False
-        oak = self.pipeline.device.oak
-        baseline = oak.firmware_baseline_mm or float(np.linalg.norm(CAM_B_TO_C_CM)) * 10.0
+        spec = self.spec_translation or not self.pipeline.device.oak.calibrated_baseline
+        baseline = float(np.linalg.norm(CAM_B_TO_C_SPEC_CM if spec else CAM_B_TO_C_CM)) * 10.0
         depth = np.where(valid, _on_disparity_grid(depth, w, cfg, baseline), 0.0)
         if cfg.postProcessing.temporalFilter.enable and self._previous is not None:
             prev = self._previous
