@@ -142,7 +142,7 @@ def _baseline_item(mode: str, baseline_mm: float) -> Item:
             baseline_mm,
             f"{baseline_mm:g} mm: not an OAK-D Pro stereo pair (75 mm), or a unit slip",
         )
-    return Item(mode, "baseline", "pass", baseline_mm, f"{baseline_mm:.2f} mm, as calibrated")
+    return Item(mode, "baseline", "pass", baseline_mm, f"{baseline_mm:.2f} mm (built at 75)")
 
 
 def _grid_item(mode: QualityMode, depth: DepthFrame, intr: Intrinsics) -> Item:
@@ -174,7 +174,10 @@ def _grid_item(mode: QualityMode, depth: DepthFrame, intr: Intrinsics) -> Item:
         f"({mode.subpixel_bits} bits, steps of {step:.2f} mm here; pass from {GRID_SHARE:.0%})"
     )
     if odd is not None:
-        reason += f"; {odd:.0%} odd steps in extended disparity's range (none: coarse steps)"
+        # Coarse steps leave no odd n (the 1/8 mm unit moves a depth by under a quarter step);
+        # fine ones about half: 0.1 lies well between.
+        holds = "every step" if odd > 0.1 else "every other step, as the poses assume"
+        reason += f"; {odd:.0%} odd steps in extended disparity's range: it holds {holds}"
     if status == "warn":
         reason += ": another baseline or a filter after matching; the poses bound the steps by rms"
     return Item(mode.name, "depth grid", status, {"on_grid": round(share, 4), "odd": odd}, reason)
