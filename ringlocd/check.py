@@ -149,6 +149,7 @@ def _grid_item(mode: QualityMode, depth: DepthFrame, intr: Intrinsics) -> Item:
     grid = mode.disparity_grid(intr.fx, intr.baseline_mm)
     centre = _central(depth)
     z = centre[centre > 0] * intr.mm_per_unit()
+    step = float(np.median(z)) ** 2 / grid.scale_mm if z.size and grid.scale_mm > 0 else 0.0
     why = (
         "averaged frames lie between the steps"
         if mode.depth_frames > 1
@@ -157,7 +158,7 @@ def _grid_item(mode: QualityMode, depth: DepthFrame, intr: Intrinsics) -> Item:
         else "no valid depth in the central quarter"
         if not z.size
         else "the steps are no coarser than the unit"
-        if float(np.median(z)) ** 2 / grid.scale_mm <= intr.mm_per_unit()
+        if step <= intr.mm_per_unit()
         else ""
     )
     if why:
@@ -168,7 +169,6 @@ def _grid_item(mode: QualityMode, depth: DepthFrame, intr: Intrinsics) -> Item:
     near = z[z < grid.coarse_within_mm]
     odd = float(np.mean(np.rint(grid.scale_mm / near) % 2 == 1)) if near.size else None
     status = "pass" if share >= GRID_SHARE else "warn"
-    step = float(np.median(z)) ** 2 / grid.scale_mm
     reason = (
         f"{share:.1%} of one frame's depths on the stated disparity grid "
         f"({mode.subpixel_bits} bits, steps of {step:.2f} mm here; pass from {GRID_SHARE:.0%})"
