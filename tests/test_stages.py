@@ -169,12 +169,13 @@ def test_a_clipped_ring_is_refused_with_the_exposure_named() -> None:
     assert isinstance(why, str) and "under 20 levels" in why
 
 
-def _dotted_ring(dots: bool) -> np.ndarray:
-    """A blurred ring (rim 24 px, hole 10 px) at (100.3, 99.8), 200 DN on 40 DN skin, with a dense
-    field of projector dots (one per 16 px^2, about 2 px across, clipped on the ceramic)."""
+def _dotted_ring(dots: bool, rim: float = 24.0, hole: float = 10.0) -> np.ndarray:
+    """A blurred ring (rim 24 px, hole 10 px unless told) at (100.3, 99.8), 200 DN on 40 DN skin,
+    with a dense field of projector dots (one per 16 px^2, about 2 px across, clipped on the
+    ceramic)."""
     yy, xx = np.mgrid[0:200, 0:200].astype(np.float64)
     rr = np.hypot(xx - 100.3, yy - 99.8)
-    img = cv2.GaussianBlur(np.where((rr <= 24) & (rr >= 10), 200.0, 40.0), (0, 0), 1.2)
+    img = cv2.GaussianBlur(np.where((rr <= rim) & (rr >= hole), 200.0, 40.0), (0, 0), 1.2)
     if dots:
         impulses = np.zeros((200, 200))
         rng = np.random.default_rng(3)
@@ -184,8 +185,15 @@ def _dotted_ring(dots: bool) -> np.ndarray:
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 
+def _edge_radius(img: np.ndarray, r: float, polarity: int, speckle: bool, half: float) -> float:
+    """The mean radius of the edge points found around the synthetic ring's circle of ``r``."""
+    patch = edges.prepare(img, (40, 40, 120, 120), speckle=speckle)
+    pts, _, _ = edges.edge_points(patch, (40, 40), mask.Ellipse(100.3, 99.8, r, r, 0), polarity, half)
+    return float(np.mean(np.hypot(pts[:, 0] - 100.3, pts[:, 1] - 99.8)))
+
+
 def test_despeckle_takes_the_dots_off_and_leaves_the_edges() -> None:
-    """Oneshot's gray image carries the projector's dots; the opening removes them from skin
+    """Oneshot's gray image carries the projector's dots; despeckling removes them from skin
     and ceramic alike and leaves the ring's edges where the undotted image has them."""
     yy, xx = np.mgrid[0:200, 0:200]
     rr = np.hypot(xx - 100.3, yy - 99.8)
@@ -193,18 +201,41 @@ def test_despeckle_takes_the_dots_off_and_leaves_the_edges() -> None:
     lift = dotted.astype(float) - clean
     assert lift[(rr > 30) & (rr < 60)].mean() > 8.0  # the trap is real: dots brighten the skin
     left = mask.despeckle(dotted).astype(float) - clean
-    for band in ((rr > 30) & (rr < 60), (rr > 13) & (rr < 21), rr < 6):  # skin, ceramic, hole
-        assert abs(left[band].mean()) < 1.5
+    # Skin and ceramic keep under a quarter of the dots' lift. The hole keeps more: it is only a
+    # few discs across, and specks that touch its slope come partly back (mask.DESPECKLE_PX).
+    for band, share in (((rr > 30) & (rr < 60), 0.25), ((rr > 13) & (rr < 21), 0.25), (rr < 6, 0.7)):
+        assert abs(left[band].mean()) < share * lift[band].mean()
+    for r, polarity, most in ((24, -1, 0.15), (10, +1, 0.25)):
+        moved = _edge_radius(dotted, r, polarity, True, 4) - _edge_radius(clean, r, polarity, False, 4)
+        assert abs(moved) < most
 
-    def radius(img: np.ndarray, r: float, polarity: int) -> float:
-        patch = edges.prepare(img, (40, 40, 120, 120), speckle=img is dotted)
-        pts, _, _ = edges.edge_points(
-            patch, (40, 40), mask.Ellipse(100.3, 99.8, r, r, 0), polarity, 4
-        )
-        return float(np.mean(np.hypot(pts[:, 0] - 100.3, pts[:, 1] - 99.8)))
 
-    assert abs(radius(dotted, 24, -1) - radius(clean, 24, -1)) < 0.15
-    assert abs(radius(dotted, 10, +1) - radius(clean, 10, +1)) < 0.25
+def test_despeckle_gives_back_what_the_opening_trims_off_a_narrow_annulus() -> None:
+    """A ring far off and steeply tilted shows an annulus about as narrow as the opening's disc
+    (7 px: 600 mm, 45 degrees), which the opening alone trims, darkening the ceramic and moving
+    both edges into it; the reconstruction steps give part of that back."""
+    yy, xx = np.mgrid[0:200, 0:200]
+    rr = np.hypot(xx - 100.3, yy - 99.8)
+    clean, dotted = _dotted_ring(False, 12.0, 5.0), _dotted_ring(True, 12.0, 5.0)
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (mask.DESPECKLE_PX, mask.DESPECKLE_PX))
+    ceramic = (rr > 7) & (rr < 10)
+    opened = cv2.morphologyEx(dotted, cv2.MORPH_OPEN, disc).astype(float) - clean
+    kept = mask.despeckle(dotted).astype(float) - clean
+    assert opened[ceramic].mean() < -10.0  # the trap is real
+    assert kept[ceramic].mean() > opened[ceramic].mean() + 3.0
+
+    def moved(img: np.ndarray) -> float:
+        rim = _edge_radius(img, 12, -1, True, 3) - _edge_radius(clean, 12, -1, False, 3)
+        hole = _edge_radius(img, 5, +1, True, 3) - _edge_radius(clean, 5, +1, False, 3)
+        return rim - hole
+
+    plain = edges.despeckle
+    try:
+        edges.despeckle = lambda w: cv2.morphologyEx(np.asarray(w), cv2.MORPH_OPEN, disc)
+        trimmed = moved(dotted)
+    finally:
+        edges.despeckle = plain
+    assert moved(dotted) < trimmed - 0.05 and trimmed > 0.3
 
 
 def _ring_rays(

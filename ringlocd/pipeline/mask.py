@@ -73,24 +73,38 @@ def grow_box(box: Box, shape: tuple[int, int], grow: float = ROI_GROW) -> Box:
 
 
 # The projector's dots in a oneshot gray image are bright specks 1-3 px across that add to the
-# flood-lit scene. A grey opening (erode, then dilate) with a disc wider than a dot takes them off
-# and leaves every bright region wider than the disc where it was. The ring's annulus is 7 of its
-# 24 mm, foreshortened across the tilt: 15 px wide at 400 mm straight on, but 7 px at 600 mm and
-# 45 degrees, where the blurred plateau is no wider than the disc and the opening trims its
-# shoulders, moving the rim out and the hole in across the tilt (+0.10 / -0.07 mm there without
-# dots or noise, +0.24 / -0.15 mm at 700 mm). A disc shrunk to half the annulus (3 px there) left
-# dots behind and was worse on the oneshot scenes (12 x 2 frames: error p95 0.35 -> 0.39 mm,
-# coverage 0.96 -> 0.93), so the disc stays 5 px. A median filter, used before, took the middle
-# of dot and flood light where the dots are dense, so it lifted the dark side of an edge more
-# than the bright side and moved the edge (oneshot poses 0.09 mm too near the camera on the
-# simulator, 22 % of them outside their own r95).
+# flood-lit scene. A grey opening (erode, then dilate) with a disc wider than a dot takes them off,
+# but it also trims every bright region about as narrow as the disc: the ring's annulus is 7 of
+# its 24 mm, 15 px wide at 400 mm straight on but 7 px at 600 mm and 45 degrees, where the
+# opening alone moved the rim out and the hole in across the tilt (+0.10 / -0.07 mm there without
+# dots or noise). So the opening is followed by a few steps of geodesic reconstruction under the
+# image (a truncated opening by reconstruction): 3x3 dilations, never above the image, give back
+# the shoulders the opening trimmed within one disc's width of what it kept, while a speck on
+# flat skin stays off, as nothing brighter that survived the erosion reaches it. Specks on an
+# edge's slope come partly back, as high as the slope where they touch it. Measured against the
+# opening alone, 24 scenes x 2 frames each, poses with the r95 gate lifted (published: r95 <= 0.5
+# mm; inside: also within it): `oneshot` (300-600 mm, 0-45 deg) error across the ray rms 0.168 ->
+# 0.142 mm, 121 -> 121 inside; `mixed` 0.276 -> 0.233 mm, 51 -> 56 inside; at 540-600 mm and
+# 38-45 deg 0.188 -> 0.159 mm, 24 -> 29 inside. A 7 px disc, with or without the steps, trimmed
+# narrow annuli more than it gained; a full reconstruction (until nothing changes) costs 20 times
+# as much. A disc shrunk to 3 px left dots behind (oneshot error p95 0.35 -> 0.39 mm). A median
+# filter, used before, took the middle of dot and flood light where the dots are dense, so it
+# lifted the dark side of an edge more than the bright side and moved the edge (oneshot poses
+# 0.09 mm too near the camera on the simulator, 22 % of them outside their own r95).
 DESPECKLE_PX = 5
+_RECONSTRUCT_STEPS = DESPECKLE_PX  # one disc's width of 3x3 steps
 
 
 def despeckle(window: np.ndarray) -> np.ndarray:
-    """``window`` without the projector's dots (a grey opening; see DESPECKLE_PX)."""
+    """``window`` without the projector's dots: a grey opening, then reconstruction under the
+    window (see DESPECKLE_PX)."""
     disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (DESPECKLE_PX, DESPECKLE_PX))
-    return np.asarray(cv2.morphologyEx(window, cv2.MORPH_OPEN, disc))
+    image = np.asarray(window)
+    out = np.asarray(cv2.morphologyEx(image, cv2.MORPH_OPEN, disc))
+    step = np.ones((3, 3), np.uint8)
+    for _ in range(_RECONSTRUCT_STEPS):
+        out = np.minimum(cv2.dilate(out, step), image)
+    return out
 
 
 def touches_border(box: Box, shape: tuple[int, int], margin: int = 2) -> bool:
