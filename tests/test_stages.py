@@ -188,7 +188,9 @@ def _dotted_ring(dots: bool, rim: float = 24.0, hole: float = 10.0) -> np.ndarra
 def _edge_radius(img: np.ndarray, r: float, polarity: int, speckle: bool, half: float) -> float:
     """The mean radius of the edge points found around the synthetic ring's circle of ``r``."""
     patch = edges.prepare(img, (40, 40, 120, 120), speckle=speckle)
-    pts, _, _ = edges.edge_points(patch, (40, 40), mask.Ellipse(100.3, 99.8, r, r, 0), polarity, half)
+    pts, _, _ = edges.edge_points(
+        patch, (40, 40), mask.Ellipse(100.3, 99.8, r, r, 0), polarity, half
+    )
     return float(np.mean(np.hypot(pts[:, 0] - 100.3, pts[:, 1] - 99.8)))
 
 
@@ -203,10 +205,16 @@ def test_despeckle_takes_the_dots_off_and_leaves_the_edges() -> None:
     left = mask.despeckle(dotted).astype(float) - clean
     # Skin and ceramic keep under a quarter of the dots' lift. The hole keeps more: it is only a
     # few discs across, and specks that touch its slope come partly back (mask.DESPECKLE_PX).
-    for band, share in (((rr > 30) & (rr < 60), 0.25), ((rr > 13) & (rr < 21), 0.25), (rr < 6, 0.7)):
+    for band, share in (
+        ((rr > 30) & (rr < 60), 0.25),
+        ((rr > 13) & (rr < 21), 0.25),
+        (rr < 6, 0.7),
+    ):
         assert abs(left[band].mean()) < share * lift[band].mean()
     for r, polarity, most in ((24, -1, 0.15), (10, +1, 0.25)):
-        moved = _edge_radius(dotted, r, polarity, True, 4) - _edge_radius(clean, r, polarity, False, 4)
+        moved = _edge_radius(dotted, r, polarity, True, 4) - _edge_radius(
+            clean, r, polarity, False, 4
+        )
         assert abs(moved) < most
 
 
