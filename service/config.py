@@ -48,10 +48,13 @@ class DaemonConfig:
     backoff_initial_s: float = 0.5
     backoff_max_s: float = 10.0
     # Pool threads one frame's localisation may use beside the calling thread (which detects on
-    # the original image while the pool does the enhanced one, then waits for the rings). Most
-    # per-ring work is Python holding the GIL, so on 2 cores a pool of 2 gains little over 1:
-    # 70.9 against 74.2 ms p50 for 4 rings, runs interleaved.
+    # the original image while the pool does the enhanced one).
     workers: int = 2
+    # Worker processes for the rings; 0 runs them on the threads above. Most per-ring work is
+    # Python holding the GIL, so threads barely overlap it: on 2 cores, 4 rings took 108-118 ms
+    # p50 on 2 threads and 67-71 ms on 2 processes (bench latency, runs interleaved). More cores
+    # take more processes; each costs about a second at start (it imports the pipeline).
+    processes: int = 2
     detector: str = DEFAULT_DETECTOR
     model: str = ""  # an ONNX file for the onnx detector; empty: the model shipped in the package
 
@@ -83,6 +86,7 @@ _SCHEMA: dict[str, dict[str, tuple[str, type]]] = {
     },
     "pipeline": {
         "workers": ("workers", int),
+        "processes": ("processes", int),
         "detector": ("detector", str),
         "model": ("model", str),
     },
@@ -182,6 +186,8 @@ def validate(cfg: DaemonConfig) -> None:
         raise ConfigError(f"[stats] latency_window: {cfg.latency_window} must be 10..100000")
     if not 1 <= cfg.workers <= 8:
         raise ConfigError(f"[pipeline] workers: {cfg.workers} must be 1..8")
+    if not 0 <= cfg.processes <= 16:
+        raise ConfigError(f"[pipeline] processes: {cfg.processes} must be 0..16")
     if cfg.detector not in DETECTORS:
         raise ConfigError(
             f"[pipeline] detector: {cfg.detector!r} must be one of {', '.join(DETECTORS)}"

@@ -30,7 +30,8 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass
 from typing import Any, Generic, TypeVar
 
@@ -55,6 +56,7 @@ from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
 from ringlocd.modes import MODES, get_mode
 from ringlocd.pipeline import FrameResult, PipelineConfig, locate_pair
 from ringlocd.pipeline.detect import make_detector
+from ringlocd.pipeline.locate import ring_processes
 from ringlocd.schema import HEALTH_SCHEMA, LATENCY_SCHEMA, MODE_SCHEMA, key, poses_message
 from ringlocd.service.config import DaemonConfig
 from ringlocd.service.health import CameraView, Health
@@ -87,6 +89,29 @@ def _init_zenoh_log(level: str) -> None:
         if not _zenoh_log_started:
             zenoh.init_log_from_env_or(level)
             _zenoh_log_started = True
+
+
+class _RingPool:
+    """The worker processes that refine the rings (``[pipeline] processes``; none at 0, and the
+    rings run on the threads), restarted after one of them dies."""
+
+    def __init__(self, processes: int) -> None:
+        self.processes = processes
+        self.executor: ProcessPoolExecutor | None = None
+
+    def __enter__(self) -> _RingPool:
+        self.executor = ring_processes(self.processes) if self.processes else None
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.executor is not None:
+            self.executor.shutdown(wait=True, cancel_futures=True)
+
+    def restart(self) -> None:
+        """A fresh pool in place of a broken one."""
+        if self.executor is not None:
+            self.executor.shutdown(wait=False, cancel_futures=True)
+            self.executor = ring_processes(self.processes)
 
 
 @dataclass(frozen=True)
@@ -198,6 +223,7 @@ class Daemon:
             pool = stack.enter_context(
                 ThreadPoolExecutor(self.cfg.workers, thread_name_prefix="pipeline")
             )
+            rings = stack.enter_context(_RingPool(self.cfg.processes))
             log.info(
                 "ringlocd %s: camera %s (%s) on %s, mode %s, listening on %s",
                 __version__,
@@ -209,7 +235,9 @@ class Daemon:
             )
             threads = [
                 threading.Thread(target=self._acquire_loop, args=(camera,), name="acquire"),
-                threading.Thread(target=self._process_loop, args=(outlets, pool), name="process"),
+                threading.Thread(
+                    target=self._process_loop, args=(outlets, pool, rings), name="process"
+                ),
                 threading.Thread(target=self._query_loop, name="queries"),
                 threading.Thread(target=self._stats_loop, name="stats"),
                 threading.Thread(target=self._watchdog_loop, name="watchdog"),
@@ -373,7 +401,7 @@ class Daemon:
                 self._slot.wait_empty(1.0)  # as fast as processing, without dropping
 
     # --- processing ------------------------------------------------------------------------------
-    def _process_loop(self, outlets: Outlets, pool: ThreadPoolExecutor) -> None:
+    def _process_loop(self, outlets: Outlets, pool: ThreadPoolExecutor, rings: _RingPool) -> None:
         config = self._pipeline
         last_preview = 0.0
         while not self._stop.is_set():
@@ -382,13 +410,31 @@ class Daemon:
             if pair is None:
                 continue
             try:
-                result = locate_pair(pair.gray, pair.depth, pair.intrinsics, config, executor=pool)
+                result = locate_pair(
+                    pair.gray,
+                    pair.depth,
+                    pair.intrinsics,
+                    config,
+                    executor=pool,
+                    ring_executor=rings.executor,
+                )
                 # Decided here, inside the guard: the next acquisition's exposure, from this
                 # frame's rings (the acquiring thread reads it; a float assignment is atomic).
                 if self.cfg.auto_exposure:
                     self._exposure_next = next_exposure(pair.gray, result, pair.exposure)
             except (BadFrame, CameraError) as exc:
                 self._health.error("bad frame", exc)
+                self._health.settle()
+                continue
+            except BrokenProcessPool as exc:
+                # A ring's worker died (a crash in a native library, the OOM killer): that frame
+                # is lost, the daemon is not; a fresh pool takes the next one. A stop signal to
+                # the whole service ends the workers too: then the daemon is stopping, not hurt.
+                if self._stop.wait(0.5):
+                    continue
+                log.error("a ring worker died on frame %s: %s; restarting them", pair.gray.seq, exc)
+                self._health.error("ring worker died", exc)
+                rings.restart()
                 self._health.settle()
                 continue
             except Exception as exc:  # a pipeline bug must not stop the daemon

@@ -287,6 +287,9 @@ def test_bad_config_is_named(tmp_path: Path) -> None:
     bad.write_text("[zenoh]\nlisten = [7447]\n")
     with pytest.raises(ConfigError, match=r"\[zenoh\] listen: expected a list of strings"):
         load_config(bad)
+    bad.write_text("[pipeline]\nprocesses = -1\n")
+    with pytest.raises(ConfigError, match=r"\[pipeline\] processes: -1 must be 0..16"):
+        load_config(bad)
     bad.write_text("[camera\n")
     with pytest.raises(ConfigError, match="bad TOML"):
         load_config(bad)

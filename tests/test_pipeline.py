@@ -15,8 +15,9 @@ from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
 from ringlocd.errors import BadFrame
 from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
-from ringlocd.pipeline import FrameResult, PipelineConfig, locate_frame
+from ringlocd.pipeline import FrameResult, PipelineConfig, locate_frame, locate_pair
 from ringlocd.pipeline.detect import ClassicalDetector
+from ringlocd.pipeline.locate import ring_processes
 
 SCENE = "sim://?seed=21&rings=3&distractors=2&tilt_deg=20&clock=virtual"
 DISTRACTORS = "sim://?seed=22&rings=0&distractors=4&tilt_deg=10&clock=virtual"
@@ -88,14 +89,26 @@ def test_each_distractor_gets_a_geometric_rejection() -> None:
         assert any(word in reasons[0] for word in ("height", "not flat", "radius")), reasons
 
 
-def test_same_input_gives_the_same_bits_serial_or_threaded(
+def test_same_input_gives_the_same_bits_serial_threaded_or_in_worker_processes(
     scene: tuple[GrayFrame, DepthFrame, Intrinsics],
 ) -> None:
+    """The rings may run inline, on threads or on the daemon's worker processes (each sent only
+    its ROI's task): the same bits every way, also with the speckled oneshot image and with a
+    ring that moved between the gray images around the depth step (the after-image's window)."""
     gray, depth, intr = scene
     first = _canon(locate_frame(gray.image, depth.depth, intr))
     assert _canon(locate_frame(gray.image, depth.depth, intr)) == first
-    with ThreadPoolExecutor(2) as pool:
+    oneshot = _capture(SCENE, "oneshot")
+    moved = _capture("sim://?seed=5&rings=3&tilt_deg=30&motion_mm=0.4&clock=virtual")
+    assert moved[1].after is not None
+    inline = [_canon(locate_pair(g, d, i)) for g, d, i in (oneshot, moved)]
+    assert all(json.loads(r)["markers"] for r in inline)
+    with ThreadPoolExecutor(2) as pool, ring_processes(2) as rings:
         assert _canon(locate_frame(gray.image, depth.depth, intr, executor=pool)) == first
+        got = locate_frame(gray.image, depth.depth, intr, executor=pool, ring_executor=rings)
+        assert _canon(got) == first
+        for (g, d, i), want in zip((oneshot, moved), inline, strict=True):
+            assert _canon(locate_pair(g, d, i, executor=pool, ring_executor=rings)) == want
 
 
 def test_all_zero_depth_rejects_every_ring_with_a_reason(

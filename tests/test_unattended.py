@@ -28,6 +28,7 @@ from ringlocd.service.queries import (
 )
 
 from .daemon_util import DaemonProcess, client, endpoint, free_port, get_json
+from .test_daemon import _poses
 from .test_schemas import validate
 
 pytestmark = pytest.mark.slow
@@ -278,6 +279,54 @@ def test_a_pipeline_exception_is_counted_not_fatal_and_degraded_returns_to_ok() 
         code, _, err = d.terminate()
         assert code == 0, err[-2000:]
         assert "pipeline failed on frame" in err  # logged with its traceback
+    finally:
+        if d.proc.poll() is None:
+            d.proc.kill()
+
+
+def _children(task: Path) -> list[str]:
+    with contextlib.suppress(FileNotFoundError):  # a thread that just ended
+        return (task / "children").read_text().split()
+    return []
+
+
+def _ring_workers(pid: int) -> list[int]:
+    """The daemon's ring worker processes: its children that multiprocessing spawned (not its
+    resource tracker), from whichever of its threads started them."""
+    children = [c for t in Path(f"/proc/{pid}/task").iterdir() for c in _children(t)]
+    workers = []
+    for c in children:
+        with contextlib.suppress(FileNotFoundError):
+            cmd = Path(f"/proc/{c}/cmdline").read_bytes().replace(b"\0", b" ")
+            if b"spawn_main" in cmd:
+                workers.append(int(c))
+    return workers
+
+
+def test_a_ring_worker_that_dies_costs_a_frame_not_the_daemon() -> None:
+    """A crash in a native library while refining a ring kills a worker process, not the
+    daemon: the frame is counted as a fault, the workers are started afresh, and the next
+    frames are located as before."""
+    d = DaemonProcess("sim://?seed=4&rings=2&clock=virtual")
+    try:
+        d.wait_ready()
+        workers = _ring_workers(d.proc.pid)
+        assert len(workers) == 2  # [pipeline] processes, the daemon's default
+        os.kill(workers[0], 9)
+        hurt = _health_until(d, lambda h: h["faults"].get("ring worker died", 0) >= 1)[-1]
+        after = hurt["frames"]["processed"]
+        healed = _health_until(
+            d, lambda h: h["frames"]["processed"] > after + 2 and h["state"] == "ok", timeout=60
+        )[-1]
+        assert healed["faults"]["ring worker died"] == 1
+        fresh = _ring_workers(d.proc.pid)
+        assert len(fresh) == 2 and workers[0] not in fresh
+        (msg,) = _poses(d.port, "ringloc/cam0/poses", 1)
+        assert len(msg["markers"]) == 2  # type: ignore[arg-type]
+        code, _, err = d.terminate()
+        assert code == 0, err[-2000:]
+        assert "a ring worker died on frame" in err
+        assert not [w for w in fresh if Path(f"/proc/{w}").exists()]  # stopped with the daemon
     finally:
         if d.proc.poll() is None:
             d.proc.kill()

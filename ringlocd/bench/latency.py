@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from concurrent.futures import Executor, ThreadPoolExecutor
 from typing import Any
 
@@ -11,6 +12,7 @@ from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
 from ringlocd.pipeline import PipelineConfig, locate_pair
 from ringlocd.pipeline.detect import Detector
+from ringlocd.pipeline.locate import ring_processes
 from ringlocd.progress import Progress
 
 SCENES = {
@@ -21,18 +23,26 @@ CAPTURES = 4  # distinct captures per scene; the frames cycle through them
 
 
 def run(
-    frames: int, detector: Detector | None = None, progress: bool = True, workers: int = 1
+    frames: int,
+    detector: Detector | None = None,
+    progress: bool = True,
+    workers: int = 1,
+    processes: int = 0,
 ) -> dict[str, Any]:
     """Time ``frames`` pipeline runs per scene; report p50/p95/p99/max per stage.
 
-    Each frame runs on a pool of ``workers`` threads beside the calling one, as the daemon's
-    ``[pipeline] workers`` does.
+    Each frame runs on a pool of ``workers`` threads beside the calling one, and its rings on
+    ``processes`` worker processes where that is not 0, as the daemon's ``[pipeline] workers``
+    and ``processes`` do.
     """
-    with ThreadPoolExecutor(workers, thread_name_prefix="pipeline") as pool:
-        scenes, width, height, name = _timed_scenes(frames, detector, progress, pool)
+    with contextlib.ExitStack() as stack:
+        pool = stack.enter_context(ThreadPoolExecutor(workers, thread_name_prefix="pipeline"))
+        rings = stack.enter_context(ring_processes(processes)) if processes else None
+        scenes, width, height, name = _timed_scenes(frames, detector, progress, pool, rings)
     return {
         "frames": frames,
         "workers": workers,
+        "processes": processes,
         "width": width,
         "height": height,
         "detector": name,
@@ -41,7 +51,11 @@ def run(
 
 
 def _timed_scenes(
-    frames: int, detector: Detector | None, progress: bool, pool: Executor
+    frames: int,
+    detector: Detector | None,
+    progress: bool,
+    pool: Executor,
+    rings: Executor | None,
 ) -> tuple[dict[str, Any], int, int, str]:
     config = PipelineConfig() if detector is None else PipelineConfig(detector=detector)
     bar = Progress(frames * len(SCENES), "bench latency", enabled=progress)
@@ -52,11 +66,11 @@ def _timed_scenes(
             intr = cam.intrinsics
             width, height = intr.width, intr.height
             pairs = [cam.acquire("static_balance") for _ in range(CAPTURES)]
-        locate_pair(*pairs[0], intr, config, executor=pool)  # warm caches
+        locate_pair(*pairs[0], intr, config, executor=pool, ring_executor=rings)  # warm caches
         laps: dict[str, list[float]] = {}
         for i in range(frames):
             gray, depth = pairs[i % CAPTURES]
-            res = locate_pair(gray, depth, intr, config, executor=pool)
+            res = locate_pair(gray, depth, intr, config, executor=pool, ring_executor=rings)
             for stage, ms in res.latency_ms.items():
                 laps.setdefault(stage, []).append(ms)
             bar.update()

@@ -184,7 +184,9 @@ def latency_text(report: dict[str, Any]) -> str:
     for scene, stages in report["scenes"].items():
         lines.append(
             f"{scene} ({report['frames']} frames, {report['width']}x{report['height']}, "
-            f"{report.get('detector', '?')} detector, {report.get('workers', 1)} worker(s))"
+            f"{report.get('detector', '?')} detector, {report.get('workers', 1)} thread(s), "
+            f"rings on {report.get('processes', 0) or 'the threads'}"
+            f"{' processes' if report.get('processes') else ''})"
         )
         lines.append(f"  {'stage':<10} {'p50':>8} {'p95':>8} {'p99':>8} {'max':>8}   ms")
         for stage, q in stages.items():

@@ -8,7 +8,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from ringlocd.commands.common import add_detector, detector_of, positive
+from ringlocd.commands.common import add_detector, detector_of, non_negative, positive
 
 Runner = Callable[[argparse.Namespace], tuple[dict[str, Any], str]]
 
@@ -74,7 +74,11 @@ def _latency(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
     from ringlocd.bench import latency, report
 
     result = latency.run(
-        args.frames, detector_of(args), progress=not args.json, workers=args.workers
+        args.frames,
+        detector_of(args),
+        progress=not args.json,
+        workers=args.workers,
+        processes=args.processes,
     )
     return result, report.latency_text(result)
 
@@ -220,6 +224,13 @@ def _add_robustness_and_latency(benches: Any) -> None:
         default=DaemonConfig.workers,
         help="pool threads per frame beside the caller's, as the daemon's [pipeline] workers "
         f"(default: {DaemonConfig.workers}, the daemon's default)",
+    )
+    b.add_argument(
+        "--processes",
+        type=non_negative,
+        default=DaemonConfig.processes,
+        help="worker processes for the rings, as the daemon's [pipeline] processes; 0 runs them "
+        f"on the threads (default: {DaemonConfig.processes}, the daemon's default)",
     )
     add_detector(b)
     _json(b)

@@ -10,9 +10,12 @@ rings side by side; results are gathered in a fixed order, so threads change the
 
 from __future__ import annotations
 
+import multiprocessing
+import os
+import signal
 import time
 from collections.abc import Callable
-from concurrent.futures import Executor, Future
+from concurrent.futures import Executor, Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -32,10 +35,10 @@ from ringlocd.pipeline.detect import (
 from ringlocd.pipeline.enhance import enhance
 from ringlocd.pipeline.gate import GateLimits
 from ringlocd.pipeline.mask import Blob, analyse_blob, label_mask, masked_depth, touches_border
-from ringlocd.pipeline.motion import roi_shift
+from ringlocd.pipeline.motion import context, roi_shift
 from ringlocd.pipeline.refine import refine_ring
 from ringlocd.pipeline.traditional import locate_traditional
-from ringlocd.pipeline.types import Detection, FrameResult, Rejection, RingPose
+from ringlocd.pipeline.types import Box, Detection, FrameResult, Rejection, RingPose
 
 METHODS = ("refined", "traditional")
 STAGES = ("enhance", "detect", "mask", "cloud", "fit", "register", "gate")
@@ -121,7 +124,27 @@ def _enhanced_branch(
     return found, laps
 
 
-def _one_roi(
+@dataclass(frozen=True)
+class _RoiTask:
+    """Everything one ROI's refinement reads, and nothing else: its blob, its masked depth
+    (pixels u, v with depth z in mm), and the gray images' window around it. Small and picklable,
+    so the rings can run in worker processes as well as threads (``locate_frame``)."""
+
+    blob: Blob
+    u: np.ndarray
+    v: np.ndarray
+    z: np.ndarray
+    window: Box  # motion.context: the ROI with a margin, which is all the refinement reads
+    gray: np.ndarray  # the gray image inside ``window``
+    after: np.ndarray | None  # the after-gray image inside ``window``, if any
+    shape: tuple[int, int]  # the full image's
+    intr: Intrinsics
+    limits: GateLimits
+    speckle: bool
+    grid: DisparityGrid | None
+
+
+def _roi_task(
     k: int,
     blob: Blob,
     gray: np.ndarray,
@@ -130,27 +153,100 @@ def _one_roi(
     intr: Intrinsics,
     cfg: PipelineConfig,
     speckle: bool,
-    clock: Callable[[], float],
     after: np.ndarray | None,
     grid: DisparityGrid | None,
-) -> tuple[RingPose | Rejection, _Laps]:
-    laps = _Laps(clock)
-    if cfg.method == "traditional":
-        result: RingPose | Rejection = locate_traditional(blob, depth, intr)
-        laps("fit")
-        return result, laps
+) -> _RoiTask:
+    """ROI ``k``'s task: its masked depth and its window of the gray images."""
     u, v, z = masked_depth(depth, mask, k + 1, blob.roi, intr.mm_per_unit())
+    window = context(blob.roi, gray.shape)
+    x, y, w, h = window
+    cut = (slice(y, y + h), slice(x, x + w))
+    return _RoiTask(
+        blob,
+        u.astype(float),
+        v.astype(float),
+        z,
+        window,
+        gray[cut].copy(),
+        after[cut].copy() if after is not None else None,
+        gray.shape,
+        intr,
+        cfg.limits,
+        speckle,
+        grid,
+    )
+
+
+def _canvas(task: _RoiTask, image: np.ndarray) -> np.ndarray:
+    """A full-size image holding ``image`` at the task's window (zero elsewhere, where the
+    refinement never reads), so the ROI keeps its full-image coordinates."""
+    out = np.zeros(task.shape, np.uint8)
+    x, y, w, h = task.window
+    out[y : y + h, x : x + w] = image
+    return out
+
+
+def _one_roi(task: _RoiTask, clock: Callable[[], float]) -> tuple[RingPose | Rejection, _Laps]:
+    """Refine one ROI (module-level and fed a picklable task: it may run in another process)."""
+    laps = _Laps(clock)
+    blob = task.blob
+    gray = _canvas(task, task.gray)
+    after = _canvas(task, task.after) if task.after is not None else None
     laps("mask")
     try:
         motion = roi_shift(gray, after, blob.roi) if after is not None else (0.0, 0.0)
         laps("fit")
-        uf, vf = u.astype(float), v.astype(float)
-        limits = cfg.limits
-        result = refine_ring(gray, blob, uf, vf, z, intr, speckle, limits, laps, motion, grid)
+        result = refine_ring(
+            gray,
+            blob,
+            task.u,
+            task.v,
+            task.z,
+            task.intr,
+            task.speckle,
+            task.limits,
+            laps,
+            motion,
+            task.grid,
+        )
     except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
         # A numerical failure on one ROI (degenerate points, a singular fit) is that ROI's
         # rejection; it must not take the other rings of the frame down with it.
         result = Rejection(f"numerical failure: {exc}", blob.roi)
+    return result, laps
+
+
+def ring_processes(processes: int) -> ProcessPoolExecutor:
+    """A pool of ``processes`` worker processes for the rings (``locate_frame``'s
+    ``ring_executor``), started before it is returned.
+
+    They are spawned, not forked: a fork copies a process's threads' locks (Zenoh's, ONNX
+    Runtime's) in whatever state they were, and a spawned worker imports only the pipeline.
+    """
+    pool = ProcessPoolExecutor(
+        processes, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_start
+    )
+    # Every submission with no idle worker starts one; the initializer imports the pipeline
+    # (about a second), so the first frame does not wait for that.
+    for f in [pool.submit(os.getpid) for _ in range(processes)]:
+        f.result()
+    return pool
+
+
+def _worker_start() -> None:
+    """A worker leaves Ctrl-C (SIGINT, sent to the terminal's whole process group) to its
+    parent, which ends the pool when it stops. SIGTERM still ends it: the pool itself sends it to
+    the survivors when one of them dies, and systemd's stop sends it to every process."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _traditional(
+    blob: Blob, depth: np.ndarray, intr: Intrinsics, clock: Callable[[], float]
+) -> tuple[RingPose | Rejection, _Laps]:
+    """The paper's traditional method on one ROI (the baseline; it runs in the caller)."""
+    laps = _Laps(clock)
+    result = locate_traditional(blob, depth, intr)
+    laps("fit")
     return result, laps
 
 
@@ -198,6 +294,7 @@ def locate_frame(
     speckle: bool = False,
     clock: Callable[[], float] = time.perf_counter,
     executor: Executor | None = None,
+    ring_executor: Executor | None = None,
     after: np.ndarray | None = None,
     disparity_grid: DisparityGrid | None = None,
 ) -> FrameResult:
@@ -210,6 +307,11 @@ def locate_frame(
     not known), so each pose states the steps of one frame's depth. Raises BadFrame for
     arrays that break the frame contract; everything else (no depth, a ring at the border, a
     distractor) becomes a rejection with its reason.
+
+    ``executor`` runs the enhanced image's detection beside the original's, and the rings side by
+    side unless ``ring_executor`` is given. The rings' work is many small numpy calls that hold
+    the GIL, so threads barely overlap it; worker processes do (a ``ProcessPoolExecutor``: each
+    ring is sent only what it reads, ``_RoiTask``). Either way the results are the same bits.
     """
     cfg = config or PipelineConfig()
     if cfg.method not in METHODS:
@@ -223,15 +325,18 @@ def locate_frame(
     blobs, rejected = _blobs(gray, detections, speckle, cfg.method)
     mask = label_mask(gray.shape, blobs)
     laps("mask")
-    futures = [
-        pool.submit(
-            _one_roi, k, b, gray, depth, mask, intr, cfg, speckle, clock, after, disparity_grid
-        )
-        for k, b in enumerate(blobs)
-    ]
+    if cfg.method == "traditional":
+        results = [_traditional(b, depth, intr, clock) for b in blobs]
+    else:
+        tasks = [
+            _roi_task(k, b, gray, depth, mask, intr, cfg, speckle, after, disparity_grid)
+            for k, b in enumerate(blobs)
+        ]
+        laps("mask")
+        rings = ring_executor or pool
+        results = [f.result() for f in [rings.submit(_one_roi, t, clock) for t in tasks]]
     poses: list[RingPose] = []
-    for f in futures:
-        result, roi_laps = f.result()
+    for result, roi_laps in results:
         laps.add(roi_laps)
         if isinstance(result, RingPose):
             poses.append(result)
@@ -251,6 +356,7 @@ def locate_pair(
     *,
     clock: Callable[[], float] = time.perf_counter,
     executor: Executor | None = None,
+    ring_executor: Executor | None = None,
 ) -> FrameResult:
     """Locate every ring in one gray/depth pair, reading the mode from the frames themselves.
 
@@ -276,6 +382,7 @@ def locate_pair(
         speckle=mode.oneshot,
         clock=clock,
         executor=executor,
+        ring_executor=ring_executor,
         after=after,
         disparity_grid=mode.disparity_grid(intr.fx, intr.baseline_mm),
     )

@@ -26,6 +26,14 @@ SMOOTH_PX = 1.0  # pre-smoothing: keeps the gradients' noise down, and the linea
 STEPS = 6  # Gauss-Newton steps (they converge in 2-3 on a ring)
 
 
+def context(roi: Box, shape: tuple[int, int]) -> Box:
+    """The window ``roi_shift`` reads: ``roi`` with PAD_PX on every side, clipped to the image."""
+    x, y, w, h = roi
+    x0, y0 = max(x - PAD_PX, 0), max(y - PAD_PX, 0)
+    x1, y1 = min(x + w + PAD_PX, shape[1]), min(y + h + PAD_PX, shape[0])
+    return (x0, y0, x1 - x0, y1 - y0)
+
+
 def roi_shift(before: np.ndarray, after: np.ndarray, roi: Box) -> tuple[float, float]:
     """Sub-pixel image shift (du, dv) of the ROI's content from ``before`` to ``after``.
 
@@ -34,10 +42,8 @@ def roi_shift(before: np.ndarray, after: np.ndarray, roi: Box) -> tuple[float, f
     frequency alike, so on a blurred ring its peak follows the noise; least squares weighs each
     pixel by its gradient, which is where the shift is seen.
     """
-    x, y, w, h = roi
-    rows, cols = before.shape
-    x0, y0 = max(x - PAD_PX, 0), max(y - PAD_PX, 0)
-    x1, y1 = min(x + w + PAD_PX, cols), min(y + h + PAD_PX, rows)
+    x0, y0, w, h = context(roi, before.shape)
+    x1, y1 = x0 + w, y0 + h
     a = cv2.GaussianBlur(before[y0:y1, x0:x1].astype(np.float32), (0, 0), SMOOTH_PX)
     b = cv2.GaussianBlur(after[y0:y1, x0:x1].astype(np.float32), (0, 0), SMOOTH_PX)
     window = cv2.createHanningWindow((x1 - x0, y1 - y0), cv2.CV_32F)
