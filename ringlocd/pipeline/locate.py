@@ -334,7 +334,11 @@ def locate_frame(
         ]
         laps("mask")
         rings = ring_executor or pool
-        results = [f.result() for f in [rings.submit(_one_roi, t, clock) for t in tasks]]
+        # The caller refines the last ring itself while the pool has the others: it would
+        # only wait otherwise, and a lone ring then costs no hand-over at all.
+        futures = [rings.submit(_one_roi, t, clock) for t in tasks[:-1]]
+        last = [_one_roi(t, clock) for t in tasks[-1:]]
+        results = [f.result() for f in futures] + last
     poses: list[RingPose] = []
     for result, roi_laps in results:
         laps.add(roi_laps)
