@@ -51,8 +51,8 @@ class DaemonConfig:
     # the original image while the pool does the enhanced one).
     workers: int = 2
     # Worker processes for the rings; 0 runs them on the threads above. Most per-ring work is
-    # Python holding the GIL, so threads barely overlap it: on 2 cores, 4 rings took 108-118 ms
-    # p50 on 2 threads and 67-71 ms on 2 processes (bench latency, runs interleaved). More cores
+    # Python holding the GIL, so threads barely overlap it: on 2 cores, 4 rings took 90-118 ms
+    # p50 on 2 threads and 54-72 ms on 2 processes (bench latency, runs interleaved). More cores
     # take more processes; each costs about a second at start (it imports the pipeline).
     processes: int = 2
     detector: str = DEFAULT_DETECTOR
