@@ -35,8 +35,11 @@ def test_latency_figures_are_the_stages_measured() -> None:
         assert {"enhance", "detect", "fit", "register", "total"} <= set(stages)
         for s in stages.values():
             assert 0 <= s["p50"] <= s["p95"] <= s["p99"] <= s["max"]
-        # Wall time of a frame covers its slowest stage (stages may overlap in threads).
-        assert stages["total"]["max"] >= max(v["p50"] for k, v in stages.items() if k != "total")
+        # A stage's figure is its work summed over the rings, which run side by side on the pool
+        # and the calling thread: wall time covers it once per thread, at most.
+        threads = report["workers"] + 1
+        work = max(v["p50"] for k, v in stages.items() if k != "total")
+        assert stages["total"]["max"] * threads >= work
     # More rings, more fitting work.
     assert report["scenes"]["4 rings"]["fit"]["p50"] > report["scenes"]["1 ring"]["fit"]["p50"]
 
