@@ -50,11 +50,11 @@ class DaemonConfig:
     # Pool threads one frame's localisation may use beside the calling thread (which detects on
     # the original image while the pool does the enhanced one).
     workers: int = 2
-    # Worker processes for the rings; 0 runs them on the threads above. Most per-ring work is
-    # Python holding the GIL, so threads barely overlap it: on 2 cores, 4 rings took 90-118 ms
-    # p50 on 2 threads and 54-72 ms on 2 processes (bench latency, runs interleaved). More cores
-    # take more processes; each costs about a second at start (it imports the pipeline).
-    processes: int = 2
+    # Worker processes for the rings; 0 (the default) runs them on the threads above. Most
+    # per-ring work is Python holding the GIL, so threads barely overlap it: on 2 cores, 4 rings
+    # took 90-118 ms p50 on 2 threads and 54-72 ms on 2 processes (bench latency, interleaved).
+    # Each worker costs about a second at start and 236 MB (README, Configuration).
+    processes: int = 0
     detector: str = DEFAULT_DETECTOR
     model: str = ""  # an ONNX file for the onnx detector; empty: the model shipped in the package
 

@@ -93,25 +93,61 @@ def _init_zenoh_log(level: str) -> None:
 
 class _RingPool:
     """The worker processes that refine the rings (``[pipeline] processes``; none at 0, and the
-    rings run on the threads), restarted after one of them dies."""
+    rings run on the threads).
 
-    def __init__(self, processes: int) -> None:
+    A worker that dies (a crash in a native library, the OOM killer) breaks the pool: ``died``
+    starts fresh workers after a back-off that doubles with each death in a row, and after
+    GIVE_UP deaths in a row, or workers that do not start, leaves the rings on the threads for
+    the rest of the run, so a ring that kills its worker every time costs frames, not the host.
+    """
+
+    GIVE_UP = 3
+
+    def __init__(self, processes: int, backoff_initial_s: float, backoff_max_s: float) -> None:
         self.processes = processes
+        self.backoff = (backoff_initial_s, backoff_max_s)
         self.executor: ProcessPoolExecutor | None = None
+        self.deaths = 0  # in a row: since the last frame that was located
+        self._lock = threading.Lock()  # the stop's __exit__ against a restart in progress
+        self._closed = False
 
     def __enter__(self) -> _RingPool:
         self.executor = ring_processes(self.processes) if self.processes else None
         return self
 
     def __exit__(self, *exc: object) -> None:
-        if self.executor is not None:
-            self.executor.shutdown(wait=True, cancel_futures=True)
+        with self._lock:
+            self._closed = True
+            executor, self.executor = self.executor, None
+        if executor is not None:
+            executor.shutdown(wait=True, cancel_futures=True)
 
-    def restart(self) -> None:
-        """A fresh pool in place of a broken one."""
-        if self.executor is not None:
-            self.executor.shutdown(wait=False, cancel_futures=True)
-            self.executor = ring_processes(self.processes)
+    def located(self) -> None:
+        """A frame went through: the deaths before it were not in a row."""
+        self.deaths = 0
+
+    def died(self, stop: threading.Event) -> str:
+        """Replace the broken pool (or give up on workers); return what was done, for the log."""
+        self.deaths += 1
+        with self._lock:
+            broken, self.executor = self.executor, None
+        if broken is not None:
+            broken.shutdown(wait=False, cancel_futures=True)
+        if self.deaths >= self.GIVE_UP:
+            return f"{self.deaths} in a row: the rings run on the threads from now on"
+        wait = min(self.backoff[0] * 2 ** (self.deaths - 1), self.backoff[1])
+        if stop.wait(wait):
+            return "stopping"
+        try:
+            fresh = ring_processes(self.processes)
+        except Exception as exc:  # noqa: BLE001 - whatever kept them from starting: go on
+            return f"fresh workers did not start ({exc}): the rings run on the threads from now on"
+        with self._lock:
+            if self._closed:
+                fresh.shutdown(wait=False, cancel_futures=True)
+                return "stopping"
+            self.executor = fresh
+        return f"fresh workers started after {wait:.1f} s"
 
 
 @dataclass(frozen=True)
@@ -223,7 +259,9 @@ class Daemon:
             pool = stack.enter_context(
                 ThreadPoolExecutor(self.cfg.workers, thread_name_prefix="pipeline")
             )
-            rings = stack.enter_context(_RingPool(self.cfg.processes))
+            rings = stack.enter_context(
+                _RingPool(self.cfg.processes, self.cfg.backoff_initial_s, self.cfg.backoff_max_s)
+            )
             log.info(
                 "ringlocd %s: camera %s (%s) on %s, mode %s, listening on %s",
                 __version__,
@@ -427,14 +465,15 @@ class Daemon:
                 self._health.settle()
                 continue
             except BrokenProcessPool as exc:
-                # A ring's worker died (a crash in a native library, the OOM killer): that frame
-                # is lost, the daemon is not; a fresh pool takes the next one. A stop signal to
-                # the whole service ends the workers too: then the daemon is stopping, not hurt.
+                # A ring's worker died: that frame is lost, the daemon is not (_RingPool.died).
+                # A stop signal to the whole service ends the workers too: then the daemon is
+                # stopping, not hurt.
                 if self._stop.wait(0.5):
                     continue
-                log.error("a ring worker died on frame %s: %s; restarting them", pair.gray.seq, exc)
                 self._health.error("ring worker died", exc)
-                rings.restart()
+                what = rings.died(self._stop)
+                log.error("a ring worker died on frame %s (%s); %s", pair.gray.seq, exc, what)
+                self._beat("process")
                 self._health.settle()
                 continue
             except Exception as exc:  # a pipeline bug must not stop the daemon
@@ -442,6 +481,7 @@ class Daemon:
                 self._health.error("pipeline failure", exc)
                 self._health.settle()
                 continue
+            rings.located()
             self._publish(outlets.poses, pair, result)
             self._exposure_last = pair.gray.exposure
             if (

@@ -27,19 +27,23 @@ def test_accuracy_figures_follow_what_was_located(tmp_path: Path) -> None:
     assert blind["summary"]["targets (tilt <= 35)"]["refined"]["detected"] == 0
 
 
-def test_latency_figures_are_the_stages_measured() -> None:
-    report = latency.run(3, progress=False)
+@pytest.mark.parametrize("processes", [0, 1])
+def test_latency_figures_are_the_stages_measured(processes: int) -> None:
+    report = latency.run(3, progress=False, processes=processes)
     assert report["workers"] == 1  # the library's default; the CLI passes the daemon's
+    assert report["processes"] == processes
     assert set(report["scenes"]) == {"1 ring", "4 rings"}
     for stages in report["scenes"].values():
         assert {"enhance", "detect", "fit", "register", "total"} <= set(stages)
         for s in stages.values():
             assert 0 <= s["p50"] <= s["p95"] <= s["p99"] <= s["max"]
         # A stage's figure is its work summed over the rings, which run side by side on the pool
-        # and the calling thread: wall time covers it once per thread, at most.
-        threads = report["workers"] + 1
-        work = max(v["p50"] for k, v in stages.items() if k != "total")
-        assert stages["total"]["max"] * threads >= work
+        # (threads or processes) and the calling thread: each frame's wall time covers it once
+        # per stream at most, so each quantile does too.
+        streams = max(report["workers"], processes) + 1
+        for q in ("p50", "max"):
+            work = max(v[q] for k, v in stages.items() if k != "total")
+            assert stages["total"][q] * streams >= work
     # More rings, more fitting work.
     assert report["scenes"]["4 rings"]["fit"]["p50"] > report["scenes"]["1 ring"]["fit"]["p50"]
 

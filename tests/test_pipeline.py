@@ -111,6 +111,35 @@ def test_same_input_gives_the_same_bits_serial_threaded_or_in_worker_processes(
             assert _canon(locate_pair(g, d, i, executor=pool, ring_executor=rings)) == want
 
 
+def test_a_ring_reads_the_gray_images_only_inside_its_window(
+    scene: tuple[GrayFrame, DepthFrame, Intrinsics],
+) -> None:
+    """A ring's task carries the gray and after-gray images inside its window only and pastes
+    them into a blank frame; what lies outside the window must not matter, or the rings on
+    worker processes would differ from the rings inline. Filling the outside white instead of
+    black changes no bit."""
+    from ringlocd.pipeline import locate
+
+    gray, depth, intr = _capture("sim://?seed=5&rings=3&tilt_deg=30&motion_mm=0.4&clock=virtual")
+    assert depth.after is not None
+    first = _canon(locate_pair(gray, depth, intr))
+    blank = locate._canvas
+
+    def white(task: locate._RoiTask, image: np.ndarray) -> np.ndarray:
+        out = blank(task, image)
+        x, y, w, h = task.window
+        keep = out[y : y + h, x : x + w].copy()
+        out[:] = 255
+        out[y : y + h, x : x + w] = keep
+        return out
+
+    try:
+        locate._canvas = white  # type: ignore[assignment]
+        assert _canon(locate_pair(gray, depth, intr)) == first
+    finally:
+        locate._canvas = blank  # type: ignore[assignment]
+
+
 def test_all_zero_depth_rejects_every_ring_with_a_reason(
     scene: tuple[GrayFrame, DepthFrame, Intrinsics],
 ) -> None:

@@ -303,15 +303,17 @@ def _ring_workers(pid: int) -> list[int]:
     return workers
 
 
-def test_a_ring_worker_that_dies_costs_a_frame_not_the_daemon() -> None:
-    """A crash in a native library while refining a ring kills a worker process, not the
-    daemon: the frame is counted as a fault, the workers are started afresh, and the next
-    frames are located as before."""
-    d = DaemonProcess("sim://?seed=4&rings=2&clock=virtual")
+def test_a_ring_worker_that_dies_costs_a_frame_not_the_daemon(tmp_path: Path) -> None:
+    """With the rings on worker processes, a crash in a native library while refining one kills
+    a worker, not the daemon: the frame is counted as a fault, fresh workers start after the
+    back-off, and the next frames are located as before."""
+    cfg = tmp_path / "ringlocd.toml"
+    cfg.write_text("[pipeline]\nprocesses = 2\n\n[recovery]\nbackoff_initial_s = 0.2\n")
+    d = DaemonProcess("sim://?seed=4&rings=2&clock=virtual", extra=("--config", str(cfg)))
     try:
         d.wait_ready()
         workers = _ring_workers(d.proc.pid)
-        assert len(workers) == 2  # [pipeline] processes, the daemon's default
+        assert len(workers) == 2
         os.kill(workers[0], 9)
         hurt = _health_until(d, lambda h: h["faults"].get("ring worker died", 0) >= 1)[-1]
         after = hurt["frames"]["processed"]
