@@ -218,6 +218,17 @@ def test_despeckle_takes_the_dots_off_and_leaves_the_edges() -> None:
         assert abs(moved) < most
 
 
+def test_despeckle_takes_a_lone_speck_off_flat_skin_entirely() -> None:
+    """The reconstruction steps give back only what touches something that survived the
+    erosion: a lone projector dot narrower than the disc comes off flat skin to the last level."""
+    dot = np.zeros((60, 60))
+    dot[30, 30] = 1.0
+    blurred = cv2.GaussianBlur(dot, (0, 0), 0.6)
+    image = np.clip(np.rint(40.0 + 150.0 * blurred / blurred.max()), 0, 255).astype(np.uint8)
+    assert image.max() == 190  # the speck is there
+    assert np.array_equal(mask.despeckle(image), np.full((60, 60), 40, np.uint8))
+
+
 def test_despeckle_gives_back_what_the_opening_trims_off_a_narrow_annulus() -> None:
     """A ring far off and steeply tilted shows an annulus about as narrow as the opening's disc
     (7 px: 600 mm, 45 degrees), which the opening alone trims, darkening the ceramic and moving

@@ -79,9 +79,12 @@ def grow_box(box: Box, shape: tuple[int, int], grow: float = ROI_GROW) -> Box:
 # opening alone moved the rim out and the hole in across the tilt (+0.10 / -0.07 mm there without
 # dots or noise). So the opening is followed by a few steps of geodesic reconstruction under the
 # image (a truncated opening by reconstruction): 3x3 dilations, never above the image, give back
-# the shoulders the opening trimmed within one disc's width of what it kept, while a speck on
-# flat skin stays off, as nothing brighter that survived the erosion reaches it. Specks on an
-# edge's slope come partly back, as high as the slope where they touch it. Measured against the
+# the shoulders the opening trimmed within one disc's width of what it kept, while a lone speck
+# on flat skin stays off, as nothing brighter that survived the erosion reaches it. Specks that
+# touch a brighter region come partly back, as high as where they touch it: dense dots touching
+# each other, and most of the dots in a hole only a few discs across (on the synthetic dotted
+# ring of tests/test_stages.py the skin keeps 0.20 of the dots' lift, against 0.10 after the
+# opening alone, and the hole 0.57 against 0.10). Measured against the
 # opening alone, 24 scenes x 2 frames each, poses with the r95 gate lifted (published: r95 <= 0.5
 # mm; inside: also within it): `oneshot` (300-600 mm, 0-45 deg) error across the ray rms 0.168 ->
 # 0.142 mm, 121 -> 121 inside; `mixed` 0.276 -> 0.233 mm, 51 -> 56 inside; at 540-600 mm and
