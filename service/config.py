@@ -52,7 +52,7 @@ class DaemonConfig:
     workers: int = 2
     # Worker processes for the rings; 0 (the default) runs them on the threads above. Most
     # per-ring work is Python holding the GIL, so threads barely overlap it: on 2 cores, 4 rings
-    # took 90-118 ms p50 on 2 threads and 54-72 ms on 2 processes (bench latency, interleaved).
+    # took 90-131 ms p50 on 2 threads and 54-78 ms on 2 processes (bench latency, interleaved).
     # Each worker costs about a second at start and 236 MB (README, Configuration).
     processes: int = 0
     detector: str = DEFAULT_DETECTOR
