@@ -56,7 +56,7 @@ from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
 from ringlocd.modes import MODES, get_mode
 from ringlocd.pipeline import FrameResult, PipelineConfig, locate_pair
 from ringlocd.pipeline.detect import make_detector
-from ringlocd.pipeline.locate import ring_processes
+from ringlocd.pipeline.workers import ring_processes
 from ringlocd.schema import HEALTH_SCHEMA, LATENCY_SCHEMA, MODE_SCHEMA, key, poses_message
 from ringlocd.service.config import DaemonConfig
 from ringlocd.service.health import CameraView, Health

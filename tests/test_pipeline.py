@@ -17,7 +17,7 @@ from ringlocd.errors import BadFrame
 from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
 from ringlocd.pipeline import FrameResult, PipelineConfig, locate_frame, locate_pair
 from ringlocd.pipeline.detect import ClassicalDetector
-from ringlocd.pipeline.locate import ring_processes
+from ringlocd.pipeline.workers import ring_processes
 
 SCENE = "sim://?seed=21&rings=3&distractors=2&tilt_deg=20&clock=virtual"
 DISTRACTORS = "sim://?seed=22&rings=0&distractors=4&tilt_deg=10&clock=virtual"

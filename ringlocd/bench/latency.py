@@ -12,7 +12,7 @@ from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
 from ringlocd.pipeline import PipelineConfig, locate_pair
 from ringlocd.pipeline.detect import Detector
-from ringlocd.pipeline.locate import ring_processes
+from ringlocd.pipeline.workers import ring_processes
 from ringlocd.progress import Progress
 
 SCENES = {

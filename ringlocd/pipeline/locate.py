@@ -10,15 +10,9 @@ rings side by side; results are gathered in a fixed order, so threads change the
 
 from __future__ import annotations
 
-import faulthandler
-import multiprocessing
-import multiprocessing.process
-import os
-import signal
-import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import Executor, Future, ProcessPoolExecutor
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -27,7 +21,6 @@ import numpy as np
 from ringlocd.errors import BadFrame, ConfigError
 from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
 from ringlocd.modes import DisparityGrid, get_mode
-from ringlocd.pipeline import edges
 from ringlocd.pipeline.detect import (
     DETECT_SCALE,
     Detector,
@@ -41,10 +34,8 @@ from ringlocd.pipeline.gate import GateLimits
 from ringlocd.pipeline.mask import Blob, analyse_blob, label_mask, masked_depth, touches_border
 from ringlocd.pipeline.motion import context, roi_shift
 from ringlocd.pipeline.refine import refine_ring
-from ringlocd.pipeline.register import ring_template
 from ringlocd.pipeline.traditional import locate_traditional
 from ringlocd.pipeline.types import Box, Detection, FrameResult, Rejection, RingPose
-from ringlocd.pipeline.uncertainty import r95
 
 METHODS = ("refined", "traditional")
 STAGES = ("enhance", "detect", "mask", "cloud", "fit", "register", "gate")
@@ -222,57 +213,6 @@ def _one_roi(task: _RoiTask, clock: Callable[[], float]) -> tuple[RingPose | Rej
     return result, laps
 
 
-def ring_processes(processes: int) -> ProcessPoolExecutor:
-    """A pool of ``processes`` worker processes for the rings (``locate_frame``'s
-    ``ring_executor``), started before it is returned. Use it in a ``with`` block, or shut it
-    down.
-
-    They are spawned, not forked: a fork copies a process's threads' locks (Zenoh's, ONNX
-    Runtime's) in whatever state they were, and a spawned worker imports only the pipeline. As
-    with any spawned pool, the caller's main module is imported again in each worker, so a
-    script must keep its work under ``if __name__ == "__main__":``, and the ``clock`` given to
-    ``locate_frame`` must be picklable (``time.perf_counter`` is).
-    """
-    pool = ProcessPoolExecutor(
-        processes, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_start
-    )
-    try:
-        # Every submission with no idle worker starts one, which imports the pipeline and fills
-        # its caches (_worker_start) before it takes a task.
-        for f in [pool.submit(os.getpid) for _ in range(processes)]:
-            f.result()
-    except BaseException:
-        pool.shutdown(wait=False, cancel_futures=True)
-        raise
-    return pool
-
-
-def _worker_start() -> None:
-    """A ring worker's set-up: signals, a watch on its parent, crash stacks, warm caches.
-
-    Ctrl-C (SIGINT, sent to a terminal's whole process group) is left to the parent, which ends
-    the pool when it stops. SIGTERM ends the worker whatever its parent's disposition was: the
-    pool sends it to the survivors when one worker dies, and systemd's stop to every process. A
-    worker holds both ends of the pool's pipes, so it would not notice a parent that died
-    outright (SIGKILL, the OOM killer); a thread waits on the parent's sentinel and exits then.
-    """
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    faulthandler.enable()  # a native crash leaves its stack on stderr (the journal)
-    parent = multiprocessing.parent_process()
-    if parent is not None:
-        threading.Thread(target=_exit_with, args=(parent,), daemon=True).start()
-    # The first ring of each worker would otherwise fill these caches (about 150 ms).
-    edges.unblur_radii((20.0, 8.0), 1.0)
-    ring_template()
-    r95(np.eye(3))
-
-
-def _exit_with(parent: multiprocessing.process.BaseProcess) -> None:
-    parent.join()
-    os._exit(1)
-
-
 def _traditional(
     blob: Blob, depth: np.ndarray, intr: Intrinsics, clock: Callable[[], float]
 ) -> tuple[RingPose | Rejection, _Laps]:
@@ -343,7 +283,7 @@ def locate_frame(
 
     ``executor`` runs the enhanced image's detection beside the original's, and the rings side by
     side unless ``ring_executor`` is given. The rings' work is many small numpy calls that hold
-    the GIL, so threads barely overlap it; worker processes do (a ``ProcessPoolExecutor``: each
+    the GIL, so threads barely overlap it; worker processes do (``workers.ring_processes``: each
     ring is sent only what it reads, ``_RoiTask``). Either way the results are the same bits.
     """
     cfg = config or PipelineConfig()
