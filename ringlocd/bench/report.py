@@ -181,12 +181,13 @@ def _recall_rows(s: dict[str, Any]) -> list[str]:
 def latency_text(report: dict[str, Any]) -> str:
     """Per-stage p50/p95/p99 per scene."""
     lines = []
+    processes = report.get("processes", 0)
+    rings = f"{processes} processes" if processes else "the threads"
     for scene, stages in report["scenes"].items():
         lines.append(
             f"{scene} ({report['frames']} frames, {report['width']}x{report['height']}, "
             f"{report.get('detector', '?')} detector, {report.get('workers', 1)} thread(s), "
-            f"rings on {report.get('processes', 0) or 'the threads'}"
-            f"{' processes' if report.get('processes') else ''})"
+            f"rings on {rings})"
         )
         lines.append(f"  {'stage':<10} {'p50':>8} {'p95':>8} {'p99':>8} {'max':>8}   ms")
         for stage, q in stages.items():
