@@ -10,7 +10,7 @@ import pytest
 
 from ringlocd.frames import Intrinsics
 from ringlocd.geometry import RING
-from ringlocd.pipeline import edges, mask, refine
+from ringlocd.pipeline import edges, mask, motion, numeric, refine
 from ringlocd.pipeline.cloud import pixel_rays
 from ringlocd.pipeline.cone import fit_cone
 from ringlocd.pipeline.detect import Detection, nms
@@ -400,3 +400,35 @@ def test_icp_height_does_not_drift_toward_the_camera_in_noisy_depth(tilt_deg: fl
         top = pose[:3, 3] + RING.height_mm * pose[:3, 2]
         heights.append(float(truth[:3, 2] @ (top - truth[:3, 3])) - RING.height_mm)
     assert -0.2 < np.mean(heights) < 0.05, heights
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+@pytest.mark.parametrize("n", [1, 2, 7, 8, 191, 192])
+def test_the_pipelines_median_and_norms_give_numpys_bits(dtype: type, n: int) -> None:
+    rng = np.random.default_rng(n)
+    a = (rng.normal(size=n) * 10.0 ** rng.integers(-3, 4, size=n)).astype(dtype)
+    a[: n // 3] = a[0]  # ties, as rounded depth makes them
+    got, want = numeric.median(a), float(np.median(a))
+    assert type(got) is float and np.float64(got).tobytes() == np.float64(want).tobytes()
+    assert numeric.median(a.reshape(1, -1)) == want  # over all of it, as np.median's default
+    with_nan = a.copy()
+    with_nan[n // 2] = np.nan
+    with np.errstate(invalid="ignore"):
+        assert np.isnan(numeric.median(with_nan))
+    pts = rng.normal(size=(n, 3, 2)).astype(dtype)
+    for axis in (0, 1, 2):
+        for keep in (False, True):
+            want_n = np.linalg.norm(pts, axis=axis, keepdims=keep)
+            got_n = numeric.norms(pts, axis=axis, keepdims=keep)
+            assert got_n.dtype == want_n.dtype and got_n.tobytes() == want_n.tobytes()
+    assert numeric.median(np.arange(5, dtype=np.uint8)) == 2.0  # others go to numpy itself
+
+
+def test_the_motion_steps_condition_number_is_numpys() -> None:
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        g = rng.normal(size=(50, 2)) * [1.0, 10.0 ** rng.uniform(-5, 0)]
+        h = g.T @ g
+        assert motion._condition(h) == pytest.approx(np.linalg.cond(h), rel=1e-6)
+    assert motion._condition(np.zeros((2, 2))) == np.inf
+    assert motion._condition(np.array([[1.0, 1.0], [1.0, 1.0]])) > 1e8

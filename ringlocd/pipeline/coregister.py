@@ -21,6 +21,7 @@ import numpy as np
 from ringlocd.frames import Intrinsics
 from ringlocd.geometry import RING
 from ringlocd.pipeline.cloud import pixel_rays
+from ringlocd.pipeline.numeric import norms
 from ringlocd.pipeline.uncertainty import depth_inflation
 
 _LEVELS = np.linspace(RING.height_mm, 0.0, 13)  # heights (mm above the skin) the rays are cut at
@@ -53,7 +54,7 @@ def _model(
         t = (k - (RING.height_mm - h)) / rn
         x = rays * t[:, None]
         rel = x - top
-        radial = np.linalg.norm(rel - np.outer(rel @ normal, normal), axis=1)
+        radial = norms(rel - np.outer(rel @ normal, normal), axis=1)
         if i == 0:
             radial_top = radial
         inside = (radial >= RING.hole_radius_mm) & (radial <= RING.outer_radius_mm) & ~hit

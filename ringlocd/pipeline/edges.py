@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from ringlocd.pipeline.mask import Ellipse, despeckle
+from ringlocd.pipeline.numeric import median
 
 SAMPLES = 192  # points per ellipse
 STEP_PX = 0.25
@@ -55,7 +56,7 @@ def edge_points(
     inner = (k > 0) & (k < len(offs) - 1)
     k = np.clip(k, 1, len(offs) - 2)
     g1 = grad[rows, k]
-    strong = g1 > 0.35 * np.median(g1[inner]) if inner.any() else np.zeros_like(inner)
+    strong = g1 > 0.35 * median(g1[inner]) if inner.any() else np.zeros_like(inner)
     keep = inner & strong
     # The bump's first moment, not its peak: a shaded rounded edge or a defocus disc makes the
     # bump lopsided or flat-topped, and the moment stays where the step's area puts it, which is
@@ -63,7 +64,7 @@ def edge_points(
     moment, sigma = profile_moments(grad, k, STEP_PX)
     along = offs[0] + moment
     if keep.any():
-        along = apart_from_neighbours(offs, grad, along, float(np.median(sigma[keep])))
+        along = apart_from_neighbours(offs, grad, along, median(sigma[keep]))
     edges = pts + along[:, None] * normals
     return edges[keep], g1[keep], sigma[keep]
 
@@ -138,8 +139,9 @@ def _lobe_step(x: np.ndarray, g: np.ndarray, p: np.ndarray, lam: float) -> np.nd
         ],
         axis=2,
     )
-    jtj = np.einsum("rni,rn,rnj->rij", jac, w, jac)
-    jtr = np.einsum("rni,rn,rn->ri", jac, w, res)
+    jwt = (jac * w[:, :, None]).transpose(0, 2, 1)  # batched matmuls: einsum's loop was slow
+    jtj = jwt @ jac
+    jtr = (jwt @ res[:, :, None])[:, :, 0]
     damp = lam * np.einsum("rii->ri", jtj)[:, :, None] * np.eye(5)[None] + 1e-12 * np.eye(5)[None]
     try:
         return np.asarray(np.linalg.solve(jtj + damp, jtr[:, :, None])[:, :, 0])
@@ -159,7 +161,7 @@ def side_levels(
         vals = cv2.remap(
             patch, at[:, :1], at[:, 1:], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
         )
-        sides.append(float(np.median(vals)))
+        sides.append(median(vals))
     return sides[0], sides[1]
 
 

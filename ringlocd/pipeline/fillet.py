@@ -40,6 +40,7 @@ from __future__ import annotations
 import numpy as np
 
 from ringlocd.geometry import RING
+from ringlocd.pipeline.numeric import norms
 
 # What the model leaves out (the module docstring), as a share of the mid-range correction.
 MODEL_ERROR_SHARE = 0.25
@@ -67,7 +68,7 @@ def point_shifts(
     ``toward`` is the unit in-plane direction toward the camera and ``tan_theta`` the tilt's
     tangent. The rim's void lies outward, the hole's inward.
     """
-    radial = points / np.maximum(np.linalg.norm(points, axis=1, keepdims=True), 1e-9)
+    radial = points / np.maximum(norms(points, axis=1, keepdims=True), 1e-9)
     cos_phi = radial @ toward
     outward = 1.0 if rim else -1.0
     k = outward * tan_theta * cos_phi

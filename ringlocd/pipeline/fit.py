@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ringlocd.pipeline.numeric import median, norms
+
 TUKEY_C = 4.685  # biweight constant: 95 % efficiency under Gaussian noise
 
 
@@ -39,7 +41,7 @@ class Plane:
 
 def mad_scale(r: np.ndarray) -> float:
     """The robust sigma of ``r``: 1.4826 times its median absolute deviation."""
-    return float(1.4826 * np.median(np.abs(r - np.median(r))))
+    return 1.4826 * median(np.abs(r - median(r)))
 
 
 def fit_plane(points: np.ndarray, iterations: int = 4, floor_mm: float = 0.5) -> Plane:
@@ -148,7 +150,7 @@ def _jacobian(pts: np.ndarray, c: np.ndarray, k: int, n_sets: int) -> tuple[np.n
     """The rows of set ``k``'s point-to-circle residuals |p - c| - r_k with respect to (cx, cy,
     one radius per set), and the distances |p - c|."""
     diff = pts - c
-    dist = np.maximum(np.linalg.norm(diff, axis=1), 1e-9)
+    dist = np.maximum(norms(diff, axis=1), 1e-9)
     block = np.zeros((len(pts), 2 + n_sets))
     block[:, 0:2] = -diff / dist[:, None]
     block[:, 2 + k] = -1.0
@@ -173,7 +175,7 @@ def _geometric(
 
 
 def _residuals(sets: list[np.ndarray], c: np.ndarray, radii: list[float]) -> list[np.ndarray]:
-    return [np.linalg.norm(p - c, axis=1) - r for p, r in zip(sets, radii, strict=True)]
+    return [norms(p - c, axis=1) - r for p, r in zip(sets, radii, strict=True)]
 
 
 def _covariance(sets: list[np.ndarray], c: np.ndarray, radii: list[float]) -> np.ndarray:
@@ -191,7 +193,7 @@ def near_circles(sets: list[np.ndarray], c: np.ndarray, radii: list[float]) -> l
     residual: what the second pass of ``fit_concentric`` keeps."""
     out = []
     for r in _residuals(sets, c, radii):
-        out.append(np.abs(r - np.median(r)) <= max(3.0 * mad_scale(r), 0.05))
+        out.append(np.abs(r - median(r)) <= max(3.0 * mad_scale(r), 0.05))
     return out
 
 
@@ -241,7 +243,7 @@ def robust_mean(values: np.ndarray, iterations: int = 4, floor: float = 0.5) -> 
     """
     if len(values) == 0:
         raise ValueError("no values")
-    m = float(np.median(values))
+    m = median(values)
     cutoff = TUKEY_C * max(mad_scale(values), floor)
     for _ in range(iterations):
         u = (values - m) / cutoff

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ringlocd.pipeline.numeric import norms
 from ringlocd.pipeline.types import Box, Detection
 
 ROI_GROW = 0.45  # each side of the detector's box grows by this fraction, to include the skin
@@ -49,7 +50,7 @@ class Ellipse:
         rot = np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
         local = np.column_stack([self.a * np.cos(s), self.b * np.sin(s)])
         normal = np.column_stack([self.b * np.cos(s), self.a * np.sin(s)])
-        normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+        normal /= norms(normal, axis=1, keepdims=True)
         return local @ rot.T + [self.cx, self.cy], normal @ rot.T
 
 

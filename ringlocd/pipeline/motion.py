@@ -58,10 +58,20 @@ def roi_shift(before: np.ndarray, after: np.ndarray, roi: Box) -> tuple[float, f
         gy, gx = np.gradient(bw)
         gx, gy, e = gx[inner], gy[inner], (bw - a)[inner]
         hess = np.array([[np.sum(gx * gx), np.sum(gx * gy)], [np.sum(gx * gy), np.sum(gy * gy)]])
-        if np.linalg.cond(hess) > 1e8:
+        if _condition(hess) > 1e8:
             break  # no texture to see a shift in
         step = -np.linalg.solve(hess, [np.sum(gx * e), np.sum(gy * e)])
         d = d + step
         if np.hypot(*step) < 1e-3:
             break
     return float(d[0]), float(d[1])
+
+
+def _condition(h: np.ndarray) -> float:
+    """The condition number of the symmetric 2x2 matrix ``h`` (a sum of outer products, so its
+    eigenvalues are its singular values), in closed form: np.linalg.cond's SVD cost a tenth of
+    the shift's time."""
+    half_trace = 0.5 * (h[0, 0] + h[1, 1])
+    spread = float(np.hypot(0.5 * (h[0, 0] - h[1, 1]), h[0, 1]))
+    low = half_trace - spread
+    return float("inf") if low <= 0 else float((half_trace + spread) / low)

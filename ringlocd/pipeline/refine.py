@@ -49,6 +49,7 @@ from ringlocd.pipeline.fit import (
 )
 from ringlocd.pipeline.gate import GateLimits, check_height, check_radii, check_registration
 from ringlocd.pipeline.mask import Blob, Ellipse
+from ringlocd.pipeline.numeric import norms
 from ringlocd.pipeline.register import pose_matrix, register
 from ringlocd.pipeline.types import Quality, Rejection, RingPose
 from ringlocd.pipeline.uncertainty import (
@@ -154,7 +155,7 @@ def _hidden_wall(
     if shift <= WALL_TOLERANCE_MM:
         return np.ones(len(plane_pts), dtype=bool)
     radial = plane_pts - centre
-    radial /= np.maximum(np.linalg.norm(radial, axis=1, keepdims=True), 1e-9)
+    radial /= np.maximum(norms(radial, axis=1, keepdims=True), 1e-9)
     d = radial @ (in_plane / sin_t)
     r = shift * d + np.sqrt(np.maximum(radius**2 - shift**2 * (1 - d * d), 0.0))
     off = (r - radius) if rim else (radius - r)
@@ -212,7 +213,7 @@ def _fillet_corrected(sets: list[np.ndarray], shifts: list[np.ndarray]) -> Circl
     model's error (fillet.py)."""
     mid, sigma = fillet.correction_mm()
     undone = [
-        pts - mid * g[:, None] * pts / np.maximum(np.linalg.norm(pts, axis=1, keepdims=True), 1e-9)
+        pts - mid * g[:, None] * pts / np.maximum(norms(pts, axis=1, keepdims=True), 1e-9)
         for pts, g in zip(sets, shifts, strict=True)
     ]
     try:
@@ -247,7 +248,7 @@ def _cone(
 def _radial(pts: np.ndarray, plane: Plane, centre: np.ndarray) -> np.ndarray:
     """Distance of each point from the axis through ``centre`` along the plane's normal."""
     rel = pts - centre
-    return np.asarray(np.linalg.norm(rel - np.outer(rel @ plane.normal, plane.normal), axis=1))
+    return norms(rel - np.outer(rel @ plane.normal, plane.normal), axis=1)
 
 
 def _height(
