@@ -124,10 +124,17 @@ def _lobe_step(x: np.ndarray, g: np.ndarray, p: np.ndarray, lam: float) -> np.nd
     """One damped Gauss-Newton step of the two-lobe fit (parameters A1, x0, A2, x1, sigma per
     row), over the samples within 3 sigma of either lobe."""
     a1, x0, a2, x1, s = (p[:, i : i + 1] for i in range(5))
+    lo, hi = np.minimum(x0, x1) - 3 * s, np.maximum(x0, x1) + 3 * s
+    inside = (x >= lo) & (x <= hi)
+    # Only the samples inside some row's window count; the rest (two thirds of a long search)
+    # would add zeros, so they are cut off before the work instead of weighted out after it.
+    cols = np.flatnonzero(inside.any(axis=0))
+    if cols.size == 0:
+        return np.zeros_like(p)
+    cut = slice(cols[0], cols[-1] + 1)
+    x, g, w = x[:, cut], g[:, cut], inside[:, cut].astype(float)
     e1 = np.exp(-0.5 * ((x - x0) / s) ** 2)
     e2 = np.exp(-0.5 * ((x - x1) / s) ** 2)
-    lo, hi = np.minimum(x0, x1) - 3 * s, np.maximum(x0, x1) + 3 * s
-    w = ((x >= lo) & (x <= hi)).astype(float)
     res = g - (a1 * e1 - a2 * e2)
     jac = np.stack(
         [

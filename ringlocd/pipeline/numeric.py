@@ -35,4 +35,4 @@ def median(a: np.ndarray) -> float:
 def norms(x: np.ndarray, axis: int = -1, keepdims: bool = False) -> np.ndarray:
     """``np.linalg.norm(x, axis=axis, keepdims=keepdims)`` of a real float array, bit for bit:
     the square root of the sum of squares along ``axis``, summed as numpy sums them."""
-    return np.asarray(np.sqrt(np.add.reduce(x * x, axis=axis, keepdims=keepdims)))
+    return np.asarray(np.sqrt((x * x).sum(axis=axis, keepdims=keepdims)))
