@@ -112,7 +112,14 @@ class _RingPool:
         self._closed = False
 
     def __enter__(self) -> _RingPool:
-        self.executor = ring_processes(self.processes) if self.processes else None
+        if not self.processes:
+            return self
+        try:
+            self.executor = ring_processes(self.processes)
+        except Exception as exc:  # noqa: BLE001 - whatever kept them from starting: go on
+            # A stop during the start (systemd's SIGTERM reaches the starting workers too) ends
+            # the run in order; anything else leaves the rings on the threads, as died() does.
+            log.warning("ring workers did not start (%s): the rings run on the threads", exc)
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -329,6 +330,34 @@ def test_a_ring_worker_that_dies_costs_a_frame_not_the_daemon(tmp_path: Path) ->
         assert code == 0, err[-2000:]
         assert "a ring worker died on frame" in err
         assert not [w for w in fresh if Path(f"/proc/{w}").exists()]  # stopped with the daemon
+    finally:
+        if d.proc.poll() is None:
+            d.proc.kill()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "systemd-stop"])
+def test_a_stop_while_the_ring_workers_start_ends_the_daemon_cleanly(
+    tmp_path: Path, sig: signal.Signals
+) -> None:
+    """Ctrl-C reaches the terminal's whole process group and systemd's stop every process of the
+    unit, so workers still importing the pipeline get it too. The daemon still exits 0, with no
+    traceback from it or its workers, and leaves no worker behind."""
+    cfg = tmp_path / "ringlocd.toml"
+    cfg.write_text("[pipeline]\nprocesses = 2\n")
+    d = DaemonProcess("sim://?seed=4&rings=2&clock=virtual", extra=("--config", str(cfg)))
+    try:
+        deadline = time.monotonic() + 60
+        workers: list[int] = []
+        while len(workers) < 2 and time.monotonic() < deadline and d.proc.poll() is None:
+            workers = _ring_workers(d.proc.pid)
+            time.sleep(0.01)
+        assert len(workers) == 2, "the workers did not appear"
+        for pid in [d.proc.pid, *workers]:  # as the process group or the unit's cgroup gets it
+            os.kill(pid, sig)
+        _, err = d.proc.communicate(timeout=30)
+        assert d.proc.returncode == 0, err[-2000:]
+        assert "Traceback" not in err, err[-2000:]
+        assert not [w for w in workers if Path(f"/proc/{w}").exists()]
     finally:
         if d.proc.poll() is None:
             d.proc.kill()

@@ -22,6 +22,8 @@ from ringlocd.pipeline import edges
 from ringlocd.pipeline.register import ring_template
 from ringlocd.pipeline.uncertainty import r95
 
+_START_BLOCKED = {signal.SIGINT, signal.SIGTERM}  # held off a starting worker (ring_processes)
+
 
 def ring_processes(processes: int) -> ProcessPoolExecutor:
     """A pool of ``processes`` worker processes for the rings (``locate_frame``'s
@@ -39,8 +41,17 @@ def ring_processes(processes: int) -> ProcessPoolExecutor:
     )
     try:
         # Every submission with no idle worker starts one, which imports the pipeline and fills
-        # its caches (_worker_start) before it takes a task.
-        for f in [pool.submit(os.getpid) for _ in range(processes)]:
+        # its caches (_worker_start) before it takes a task. The workers are started with
+        # SIGINT and SIGTERM blocked, as a child inherits its parent's mask: a Ctrl-C (sent to
+        # the terminal's whole process group) or systemd's stop (sent to every process) during
+        # their second of imports would otherwise kill them with a traceback each, and break
+        # the pool before it was handed out. _worker_start then decides what each signal does.
+        starting = signal.pthread_sigmask(signal.SIG_BLOCK, _START_BLOCKED)
+        try:
+            futures = [pool.submit(os.getpid) for _ in range(processes)]
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, starting)
+        for f in futures:
             f.result()
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
@@ -57,8 +68,10 @@ def _worker_start() -> None:
     worker holds both ends of the pool's pipes, so it would not notice a parent that died
     outright (SIGKILL, the OOM killer); a thread waits on the parent's sentinel and exits then.
     """
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C pending since the start is dropped
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    # A SIGTERM that came during the start ends the worker here, as it would have then.
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
     faulthandler.enable()  # a native crash leaves its stack on stderr (the journal)
     parent = multiprocessing.parent_process()
     if parent is not None:
