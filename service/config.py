@@ -52,8 +52,9 @@ class DaemonConfig:
     workers: int = 2
     # Worker processes for the rings; 0 (the default) runs them on the threads above. Most
     # per-ring work is Python holding the GIL, so threads barely overlap it: on 2 cores, 4 rings
-    # took 90-131 ms p50 on 2 threads and 54-78 ms on 2 processes (bench latency, interleaved).
-    # Each worker costs about a second at start and 236 MB (README, Configuration).
+    # took 67-103 ms p50 on 2 threads and 44-63 ms on 2 processes (bench latency, interleaved).
+    # Each worker costs about a second at start and about 120 MB of its own (README,
+    # Configuration): two fit in the unit's MemoryMax=1G.
     processes: int = 0
     detector: str = DEFAULT_DETECTOR
     model: str = ""  # an ONNX file for the onnx detector; empty: the model shipped in the package
