@@ -54,7 +54,7 @@ class DaemonConfig:
     # per-ring work is Python holding the GIL, so threads barely overlap it: on 2 cores, 4 rings
     # took 67-103 ms p50 on 2 threads and 44-63 ms on 2 processes (bench latency, interleaved).
     # Each worker costs about a second at start and about 120 MB of its own (README,
-    # Configuration): two fit in the unit's MemoryMax=1G.
+    # Configuration): two fit in the unit's MemoryMax=1G on the simulated camera (761 MB PSS).
     processes: int = 0
     detector: str = DEFAULT_DETECTOR
     model: str = ""  # an ONNX file for the onnx detector; empty: the model shipped in the package

@@ -103,23 +103,33 @@ class _RingPool:
 
     GIVE_UP = 3
 
-    def __init__(self, processes: int, backoff_initial_s: float, backoff_max_s: float) -> None:
+    def __init__(
+        self,
+        processes: int,
+        backoff_initial_s: float,
+        backoff_max_s: float,
+        stop: threading.Event,
+    ) -> None:
         self.processes = processes
         self.backoff = (backoff_initial_s, backoff_max_s)
+        self._stop = stop
         self.executor: ProcessPoolExecutor | None = None
+        self.start_error: Exception | None = None  # why the first workers did not start, if so
         self.deaths = 0  # in a row: since the last frame that was located
         self._lock = threading.Lock()  # the stop's __exit__ against a restart in progress
         self._closed = False
 
     def __enter__(self) -> _RingPool:
-        if not self.processes:
+        if not self.processes or self._stop.is_set():
             return self
         try:
             self.executor = ring_processes(self.processes)
         except Exception as exc:  # noqa: BLE001 - whatever kept them from starting: go on
             # A stop during the start (systemd's SIGTERM reaches the starting workers too) ends
-            # the run in order; anything else leaves the rings on the threads, as died() does.
-            log.warning("ring workers did not start (%s): the rings run on the threads", exc)
+            # the run in order. Anything else (a broken install, TasksMax, memory) leaves the
+            # rings on the threads, as died() does, and the caller counts it as a fault.
+            if not self._stop.is_set():
+                self.start_error = exc
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -267,8 +277,16 @@ class Daemon:
                 ThreadPoolExecutor(self.cfg.workers, thread_name_prefix="pipeline")
             )
             rings = stack.enter_context(
-                _RingPool(self.cfg.processes, self.cfg.backoff_initial_s, self.cfg.backoff_max_s)
+                _RingPool(
+                    self.cfg.processes,
+                    self.cfg.backoff_initial_s,
+                    self.cfg.backoff_max_s,
+                    self._stop,
+                )
             )
+            if rings.start_error is not None:
+                self._health.error("ring workers did not start", rings.start_error)
+                log.error("the rings run on the threads: %d workers did not start", rings.processes)
             log.info(
                 "ringlocd %s: camera %s (%s) on %s, mode %s, listening on %s",
                 __version__,

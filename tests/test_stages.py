@@ -402,33 +402,51 @@ def test_icp_height_does_not_drift_toward_the_camera_in_noisy_depth(tilt_deg: fl
     assert -0.2 < np.mean(heights) < 0.05, heights
 
 
+def _same_bits(got: object, want: object) -> bool:
+    return bool(np.asarray(got).dtype == np.asarray(want).dtype) and (
+        np.asarray(got).tobytes() == np.asarray(want).tobytes()
+    )
+
+
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
 @pytest.mark.parametrize("n", [1, 2, 7, 8, 191, 192])
 def test_the_pipelines_median_and_norms_give_numpys_bits(dtype: type, n: int) -> None:
     rng = np.random.default_rng(n)
     a = (rng.normal(size=n) * 10.0 ** rng.integers(-3, 4, size=n)).astype(dtype)
     a[: n // 3] = a[0]  # ties, as rounded depth makes them
-    got, want = numeric.median(a), float(np.median(a))
-    assert type(got) is float and np.float64(got).tobytes() == np.float64(want).tobytes()
-    assert numeric.median(a.reshape(1, -1)) == want  # over all of it, as np.median's default
+    assert _same_bits(numeric.median(a), np.median(a))
+    assert _same_bits(numeric.median(a.reshape(1, -1)), np.median(a))  # over all of it
+    zeros = np.full(n, -0.0, dtype)  # numpy's mean sums from +0.0: a middle of -0.0 gives +0.0
+    zeros[: n // 2] = 1.0
+    assert _same_bits(numeric.median(zeros), np.median(zeros))
     with_nan = a.copy()
-    with_nan[n // 2] = np.nan
+    with_nan[n // 2] = -np.nan  # numpy gives the array's own NaN back, sign and all
     with np.errstate(invalid="ignore"):
-        assert np.isnan(numeric.median(with_nan))
+        assert _same_bits(numeric.median(with_nan), np.median(with_nan))
     pts = rng.normal(size=(n, 3, 2)).astype(dtype)
     for axis in (0, 1, 2):
         for keep in (False, True):
-            want_n = np.linalg.norm(pts, axis=axis, keepdims=keep)
-            got_n = numeric.norms(pts, axis=axis, keepdims=keep)
-            assert got_n.dtype == want_n.dtype and got_n.tobytes() == want_n.tobytes()
-    assert numeric.median(np.arange(5, dtype=np.uint8)) == 2.0  # others go to numpy itself
+            want = np.linalg.norm(pts, axis=axis, keepdims=keep)
+            assert _same_bits(numeric.norms(pts, axis=axis, keepdims=keep), want)
 
 
-def test_the_motion_steps_condition_number_is_numpys() -> None:
+def test_the_pipelines_median_leaves_other_input_to_numpy() -> None:
+    halves = np.array([60000.0, 60000.0], np.float16)  # numpy's mean sums float16 in float32
+    for a in (np.arange(5, dtype=np.uint8), halves, np.array(3.5)):
+        assert _same_bits(numeric.median(a), np.median(a))
+    with pytest.warns(RuntimeWarning):
+        assert np.isnan(numeric.median(np.zeros(0)))
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_the_motion_steps_condition_number_is_numpys(dtype: type) -> None:
     rng = np.random.default_rng(3)
     for _ in range(200):
-        g = rng.normal(size=(50, 2)) * [1.0, 10.0 ** rng.uniform(-5, 0)]
-        h = g.T @ g
-        assert motion._condition(h) == pytest.approx(np.linalg.cond(h), rel=1e-6)
+        g = rng.normal(size=(50, 2)) * [1.0, 10.0 ** rng.uniform(-3.5, 0)]  # up to about 1e7
+        h = (g.T @ g).astype(dtype)  # the step's sums are float32, as the images are
+        want = np.linalg.cond(h.astype(np.float64))
+        assert motion._condition(h) == pytest.approx(want, rel=1e-6)
     assert motion._condition(np.zeros((2, 2))) == np.inf
-    assert motion._condition(np.array([[1.0, 1.0], [1.0, 1.0]])) > 1e8
+    assert motion._condition(np.array([[1.0, 1.0], [1.0, 1.0]])) == np.inf
+    assert motion._condition(np.array([[np.nan, 0.0], [0.0, 1.0]])) == np.inf
+    assert motion._condition(np.array([[np.inf, 0.0], [0.0, 1.0]])) == np.inf

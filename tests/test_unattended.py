@@ -356,8 +356,29 @@ def test_a_stop_while_the_ring_workers_start_ends_the_daemon_cleanly(
             os.kill(pid, sig)
         _, err = d.proc.communicate(timeout=30)
         assert d.proc.returncode == 0, err[-2000:]
+        assert "did not start" not in err  # a stop, not a fault
         assert "Traceback" not in err, err[-2000:]
         assert not [w for w in workers if Path(f"/proc/{w}").exists()]
+    finally:
+        if d.proc.poll() is None:
+            d.proc.kill()
+
+
+def test_ring_workers_that_cannot_start_leave_the_rings_on_the_threads() -> None:
+    """A broken install, TasksMax or memory can keep the workers from starting: the daemon
+    counts it as a fault, says so in its log, and locates the rings on its threads."""
+    d = DaemonProcess("", module="tests.faulty_pipeline_daemon", extra=("--workers-fail",))
+    try:
+        d.wait_ready(timeout=90)
+        h = _health_until(d, lambda h: h["frames"]["processed"] >= 2 and h["state"] == "ok")[-1]
+        assert h["faults"] == {"ring workers did not start": 1}
+        (msg,) = _poses(d.port, "ringloc/cam0/poses", 1)
+        assert len(msg["markers"]) == 2  # type: ignore[arg-type]
+        assert not _ring_workers(d.proc.pid)
+        code, _, err = d.terminate()
+        assert code == 0, err[-2000:]
+        assert "injected: 2 ring workers cannot start" in err
+        assert "the rings run on the threads" in err
     finally:
         if d.proc.poll() is None:
             d.proc.kill()

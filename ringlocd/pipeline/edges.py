@@ -64,7 +64,7 @@ def edge_points(
     moment, sigma = profile_moments(grad, k, STEP_PX)
     along = offs[0] + moment
     if keep.any():
-        along = apart_from_neighbours(offs, grad, along, median(sigma[keep]))
+        along = apart_from_neighbours(offs, grad, along, float(median(sigma[keep])))
     edges = pts + along[:, None] * normals
     return edges[keep], g1[keep], sigma[keep]
 
@@ -168,7 +168,7 @@ def side_levels(
         vals = cv2.remap(
             patch, at[:, :1], at[:, 1:], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE
         )
-        sides.append(median(vals))
+        sides.append(float(median(vals)))
     return sides[0], sides[1]
 
 

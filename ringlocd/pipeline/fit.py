@@ -41,7 +41,7 @@ class Plane:
 
 def mad_scale(r: np.ndarray) -> float:
     """The robust sigma of ``r``: 1.4826 times its median absolute deviation."""
-    return 1.4826 * median(np.abs(r - median(r)))
+    return float(1.4826 * median(np.abs(r - median(r))))
 
 
 def fit_plane(points: np.ndarray, iterations: int = 4, floor_mm: float = 0.5) -> Plane:
@@ -243,7 +243,7 @@ def robust_mean(values: np.ndarray, iterations: int = 4, floor: float = 0.5) -> 
     """
     if len(values) == 0:
         raise ValueError("no values")
-    m = median(values)
+    m = float(median(values))
     cutoff = TUKEY_C * max(mad_scale(values), floor)
     for _ in range(iterations):
         u = (values - m) / cutoff

@@ -70,8 +70,13 @@ def roi_shift(before: np.ndarray, after: np.ndarray, roi: Box) -> tuple[float, f
 def _condition(h: np.ndarray) -> float:
     """The condition number of the symmetric 2x2 matrix ``h`` (a sum of outer products, so its
     eigenvalues are its singular values), in closed form: np.linalg.cond's SVD cost a tenth of
-    the shift's time."""
-    half_trace = 0.5 * (h[0, 0] + h[1, 1])
-    spread = float(np.hypot(0.5 * (h[0, 0] - h[1, 1]), h[0, 1]))
+    the shift's time. In float64, whatever ``h`` is: the small eigenvalue is a difference that
+    float32 (the images' sums) would lose near the limit. Infinite where ``h`` is singular or
+    not finite."""
+    a, b, d = float(h[0, 0]), float(h[0, 1]), float(h[1, 1])
+    half_trace = 0.5 * (a + d)
+    spread = float(np.hypot(0.5 * (a - d), b))
     low = half_trace - spread
-    return float("inf") if low <= 0 else float((half_trace + spread) / low)
+    if not (low > 0 and np.isfinite(half_trace + spread)):
+        return float("inf")
+    return (half_trace + spread) / low

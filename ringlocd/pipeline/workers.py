@@ -46,11 +46,15 @@ def ring_processes(processes: int) -> ProcessPoolExecutor:
         # the terminal's whole process group) or systemd's stop (sent to every process) during
         # their second of imports would otherwise kill them with a traceback each, and break
         # the pool before it was handed out. _worker_start then decides what each signal does.
-        starting = signal.pthread_sigmask(signal.SIG_BLOCK, _START_BLOCKED)
+        # All of them are spawned here, within the mask, as no worker is idle before its
+        # second of imports is over (the pool's own thread, started here too, keeps the mask).
+        starting = None
         try:
+            starting = signal.pthread_sigmask(signal.SIG_BLOCK, _START_BLOCKED)
             futures = [pool.submit(os.getpid) for _ in range(processes)]
         finally:
-            signal.pthread_sigmask(signal.SIG_SETMASK, starting)
+            if starting is not None:
+                signal.pthread_sigmask(signal.SIG_SETMASK, starting)
         for f in futures:
             f.result()
     except BaseException:
