@@ -126,7 +126,7 @@ def _lobe_step(x: np.ndarray, g: np.ndarray, p: np.ndarray, lam: float) -> np.nd
     a1, x0, a2, x1, s = (p[:, i : i + 1] for i in range(5))
     lo, hi = np.minimum(x0, x1) - 3 * s, np.maximum(x0, x1) + 3 * s
     inside = (x >= lo) & (x <= hi)
-    # Only the samples inside some row's window count; the rest (two thirds of a long search)
+    # Only the samples inside some row's window count; the rest (much of a long search)
     # would add zeros, so they are cut off before the work instead of weighted out after it.
     cols = np.flatnonzero(inside.any(axis=0))
     if cols.size == 0:
