@@ -143,7 +143,7 @@ class _RingPool:
         """A frame went through: the deaths before it were not in a row."""
         self.deaths = 0
 
-    def died(self, stop: threading.Event) -> str:
+    def died(self) -> str:
         """Replace the broken pool (or give up on workers); return what was done, for the log."""
         self.deaths += 1
         with self._lock:
@@ -153,7 +153,7 @@ class _RingPool:
         if self.deaths >= self.GIVE_UP:
             return f"{self.deaths} in a row: the rings run on the threads from now on"
         wait = min(self.backoff[0] * 2 ** (self.deaths - 1), self.backoff[1])
-        if stop.wait(wait):
+        if self._stop.wait(wait):
             return "stopping"
         try:
             fresh = ring_processes(self.processes)
@@ -496,7 +496,7 @@ class Daemon:
                 if self._stop.wait(0.5):
                     continue
                 self._health.error("ring worker died", exc)
-                what = rings.died(self._stop)
+                what = rings.died()
                 log.error("a ring worker died on frame %s (%s); %s", pair.gray.seq, exc, what)
                 self._beat("process")
                 self._health.settle()
