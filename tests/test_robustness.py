@@ -87,6 +87,21 @@ def test_blur_misalignment_and_motion_act_where_they_should() -> None:
     assert intr.registration_px == pytest.approx(1 / np.sqrt(2))  # type: ignore[attr-defined]
 
 
+def test_the_projectors_dots_are_axes_that_show_in_oneshot_alone() -> None:
+    """The dots' size and density change oneshot's gray image and nothing else, and the bench
+    sweeps them in oneshot, where they show."""
+    dots = "&dot_sigma_px=1.8&dot_density=0.015"
+    g0, d0, _ = _pair(SCENE, "oneshot")
+    g1, d1, _ = _pair(SCENE + dots, "oneshot")
+    assert np.array_equal(d0.depth, d1.depth) and not np.array_equal(g0.image, g1.image)
+    s0, _, _ = _pair(SCENE)
+    s1, _, _ = _pair(SCENE + dots)
+    assert np.array_equal(s0.image, s1.image)
+    url, mode, _ = robustness.scene_url(robustness.Cell("dot_density", 0.015), 0)
+    assert mode == "oneshot" and "dot_density=0.015" in url
+    assert robustness.scene_url(robustness.Cell("psf_px", 0.5), 0)[1] == "static_balance"
+
+
 # --- blur-proof radii ---------------------------------------------------------------------------
 def _blurred_disc(radius: float, sigma: float, bright_inside: bool) -> np.ndarray:
     h, c = 160, 80.3

@@ -25,6 +25,7 @@ Depth
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -137,7 +138,7 @@ class Renderer:
         h, w = intrinsics.shape
         u, v = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
         self._dirs = self._directions(u, v)
-        self._speckle = _speckle_pattern()
+        self._speckle = _speckle_pattern(self.imaging.dot_sigma_px, self.imaging.dot_density)
         self._cache: tuple[tuple[float, float, float], Hits] | None = None
 
     # --- rays ----------------------------------------------------------------------------------
@@ -392,12 +393,17 @@ def _expose(
     return np.clip(np.rint(dn), 0, 255).astype(np.uint8)
 
 
-def _speckle_pattern(seed: int = 7) -> np.ndarray:
-    """The projector's fixed dot pattern (one per device): sparse dots about 2 px across."""
+@lru_cache(maxsize=4)
+def _speckle_pattern(sigma_px: float, density: float, seed: int = 7) -> np.ndarray:
+    """The projector's fixed dot pattern (one per device): ``density`` dots per pixel of
+    Gaussian ``sigma_px`` (variation.py: nominal, about 2 px across and one per 16 px). Shared
+    by every renderer with the same pattern, so read-only."""
     rng = np.random.default_rng(seed)
     h, w = 1100, 1500
     impulses = np.zeros((h, w), np.float32)
-    n = h * w // 16
+    n = round(h * w * density)
     impulses[rng.integers(0, h, n), rng.integers(0, w, n)] = 1.0
-    dots = cv2.GaussianBlur(impulses, (0, 0), 0.7)
-    return np.asarray(dots / dots.max(), dtype=np.float32)
+    dots = cv2.GaussianBlur(impulses, (0, 0), sigma_px)
+    out = np.asarray(dots / dots.max(), dtype=np.float32)
+    out.setflags(write=False)
+    return out

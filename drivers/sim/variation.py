@@ -67,6 +67,15 @@ class ImagingParams:
     # A real device whose registration was never measured states 0.3 (frames.Intrinsics).
     stated_registration_px: float = field(default=-1.0, metadata={"range": (-1.0, 2.0)})
     motion_mm: float = field(default=0.0, metadata={"range": (-5.0, 5.0)})
+    # The projector's dots, which only oneshot's gray image shows (its depth step has them in
+    # every mode, but our depth model does not render them): one dot's Gaussian sigma and how
+    # many dots per pixel, both on the projector's grid (close to the camera's at any distance).
+    # Nominal: about 2 px across, one per 16 px. The OAK-D Pro's own pattern has not been
+    # measured here, so the bench sweeps both toward larger and sparser dots.
+    dot_sigma_px: float = field(default=0.7, metadata={"range": (0.4, 3.0), "shows_in": "oneshot"})
+    dot_density: float = field(
+        default=0.0625, metadata={"range": (0.005, 0.15), "shows_in": "oneshot"}
+    )
 
 
 # The bench's sweep: per axis, levels from nominal to the end of the issue's range.
@@ -89,7 +98,16 @@ AXES: dict[str, tuple[Any, ...]] = {
     "misalign_px": (0.0, 0.5, 1.0),
     "stated_registration_px": (0.3, 0.6),
     "motion_mm": (0.0, 1.0, 2.0),
+    "dot_sigma_px": (0.7, 1.2, 1.8),
+    "dot_density": (0.0625, 0.03, 0.015),
 }
+
+
+def shows_in(axis: str) -> str | None:
+    """The one quality mode whose images an axis changes (None: every mode's): the bench sweeps
+    such an axis in that mode."""
+    meta = ImagingParams.__dataclass_fields__[axis].metadata
+    return meta.get("shows_in")
 
 
 def draw(rng: np.random.Generator) -> dict[str, Any]:
@@ -113,6 +131,8 @@ def draw(rng: np.random.Generator) -> dict[str, Any]:
         "clusters": round(float(rng.uniform(0.0, 1.0)), 3),
         "misalign_px": round(float(rng.uniform(0.0, 1.0)), 3),
         "motion_mm": round(float(rng.uniform(-2.0, 2.0)), 3),
+        "dot_sigma_px": round(float(rng.uniform(0.5, 2.0)), 3),
+        "dot_density": round(float(np.exp(rng.uniform(np.log(0.012), np.log(0.08)))), 4),
     }
 
 

@@ -1,6 +1,7 @@
 """``ringlocd bench robustness``: the pipeline across the space of plausible images (issue 11).
 
-One cell per level of every variation axis (drivers/sim/variation.py, ``AXES``), one per quality
+One cell per level of every variation axis (drivers/sim/variation.py, ``AXES``; in
+``static_balance``, but in oneshot for the projector's dots, which only it shows), one per quality
 mode family, a nominal cell and a "mixed" cell with every axis drawn at random per scene. Every
 cell holds ``scenes`` static scenes at random distance (300-600 mm) and tilt (0-45 deg), with three
 rings and a look-alike (sticker or electrode), each captured ``frames`` times. Per cell: recall,
@@ -35,7 +36,7 @@ import numpy as np
 from ringlocd.bench.matching import match, repeatability, share_interval
 from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
-from ringlocd.drivers.sim.variation import AXES, draw
+from ringlocd.drivers.sim.variation import AXES, draw, shows_in
 from ringlocd.exposure import next_exposure
 from ringlocd.pipeline import locate_pair
 from ringlocd.progress import Progress
@@ -97,6 +98,7 @@ def scene_url(cell: Cell, k: int) -> tuple[str, str, float]:
         mode = str(cell.level)
     elif cell.axis != "nominal":
         params[cell.axis] = cell.level
+        mode = shows_in(cell.axis) or mode  # the projector's dots show only in oneshot
     return "sim://?" + urlencode(params), mode, distance
 
 
