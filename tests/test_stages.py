@@ -185,9 +185,10 @@ def _dotted_ring(dots: bool, rim: float = 24.0, hole: float = 10.0) -> np.ndarra
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 
-def _edge_radius(img: np.ndarray, r: float, polarity: int, speckle: bool, half: float) -> float:
-    """The mean radius of the edge points found around the synthetic ring's circle of ``r``."""
-    patch = edges.prepare(img, (40, 40, 120, 120), speckle=speckle)
+def _edge_radius(img: np.ndarray, r: float, polarity: int, disc: int | None, half: float) -> float:
+    """The mean radius of the edge points found around the synthetic ring's circle of ``r``,
+    the dots taken off with a ``disc`` px opening (None: not at all)."""
+    patch = edges.prepare(img, (40, 40, 120, 120), disc)
     pts, _, _ = edges.edge_points(
         patch, (40, 40), mask.Ellipse(100.3, 99.8, r, r, 0), polarity, half
     )
@@ -202,9 +203,11 @@ def test_despeckle_takes_the_dots_off_and_leaves_the_edges() -> None:
     clean, dotted = _dotted_ring(False), _dotted_ring(True)
     lift = dotted.astype(float) - clean
     assert lift[(rr > 30) & (rr < 60)].mean() > 8.0  # the trap is real: dots brighten the skin
-    left = mask.despeckle(dotted).astype(float) - clean
+    disc = mask.despeckle_disc_px(24.0 - 10.0)  # the annulus: as wide as it, up to the most
+    assert disc == mask.DESPECKLE_MAX_PX
+    left = mask.despeckle(dotted, disc).astype(float) - clean
     # Skin and ceramic keep under a quarter of the dots' lift. The hole keeps more: it is only a
-    # few discs across, and specks that touch its slope come partly back (mask.DESPECKLE_PX).
+    # few discs across, and specks that touch its slope come partly back (mask.py).
     for band, share in (
         ((rr > 30) & (rr < 60), 0.25),
         ((rr > 13) & (rr < 21), 0.25),
@@ -212,8 +215,8 @@ def test_despeckle_takes_the_dots_off_and_leaves_the_edges() -> None:
     ):
         assert abs(left[band].mean()) < share * lift[band].mean()
     for r, polarity, most in ((24, -1, 0.15), (10, +1, 0.25)):
-        moved = _edge_radius(dotted, r, polarity, True, 4) - _edge_radius(
-            clean, r, polarity, False, 4
+        moved = _edge_radius(dotted, r, polarity, disc, 4) - _edge_radius(
+            clean, r, polarity, None, 4
         )
         assert abs(moved) < most
 
@@ -236,21 +239,23 @@ def test_despeckle_gives_back_what_the_opening_trims_off_a_narrow_annulus() -> N
     yy, xx = np.mgrid[0:200, 0:200]
     rr = np.hypot(xx - 100.3, yy - 99.8)
     clean, dotted = _dotted_ring(False, 12.0, 5.0), _dotted_ring(True, 12.0, 5.0)
-    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (mask.DESPECKLE_PX, mask.DESPECKLE_PX))
+    px = mask.despeckle_disc_px(12.0 - 5.0)  # no wider than the annulus
+    assert px == 7
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (px, px))
     ceramic = (rr > 7) & (rr < 10)
     opened = cv2.morphologyEx(dotted, cv2.MORPH_OPEN, disc).astype(float) - clean
-    kept = mask.despeckle(dotted).astype(float) - clean
+    kept = mask.despeckle(dotted, px).astype(float) - clean
     assert opened[ceramic].mean() < -10.0  # the trap is real
     assert kept[ceramic].mean() > opened[ceramic].mean() + 3.0
 
     def moved(img: np.ndarray) -> float:
-        rim = _edge_radius(img, 12, -1, True, 3) - _edge_radius(clean, 12, -1, False, 3)
-        hole = _edge_radius(img, 5, +1, True, 3) - _edge_radius(clean, 5, +1, False, 3)
+        rim = _edge_radius(img, 12, -1, px, 3) - _edge_radius(clean, 12, -1, None, 3)
+        hole = _edge_radius(img, 5, +1, px, 3) - _edge_radius(clean, 5, +1, None, 3)
         return rim - hole
 
     plain = edges.despeckle
     try:
-        edges.despeckle = lambda w: cv2.morphologyEx(np.asarray(w), cv2.MORPH_OPEN, disc)
+        edges.despeckle = lambda w, _px: cv2.morphologyEx(np.asarray(w), cv2.MORPH_OPEN, disc)
         trimmed = moved(dotted)
     finally:
         edges.despeckle = plain

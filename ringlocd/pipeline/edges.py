@@ -22,12 +22,15 @@ STEP_PX = 0.25
 PRE_BLUR_PX = 1.0  # sigma: stabilises the derivative without moving a straight edge
 
 
-def prepare(gray: np.ndarray, window: tuple[int, int, int, int], speckle: bool) -> np.ndarray:
-    """Float copy of the window, the projector's dots taken off first in oneshot, then blurred."""
+def prepare(
+    gray: np.ndarray, window: tuple[int, int, int, int], despeckle_px: int | None
+) -> np.ndarray:
+    """Float copy of the window, blurred; in oneshot (``despeckle_px``: the disc, mask.py's
+    despeckle_disc_px) the projector's dots are taken off first."""
     x, y, w, h = window
     patch = gray[y : y + h, x : x + w]
-    if speckle:
-        patch = despeckle(patch)
+    if despeckle_px is not None:
+        patch = despeckle(patch, despeckle_px)
     return cv2.GaussianBlur(patch.astype(np.float32), (0, 0), PRE_BLUR_PX)
 
 

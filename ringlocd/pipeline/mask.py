@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ringlocd.geometry import RING
 from ringlocd.pipeline.numeric import norms
 from ringlocd.pipeline.types import Box, Detection
 
@@ -63,6 +64,14 @@ class Blob:
     hole: Ellipse | None
     contour: np.ndarray  # (n, 1, 2) int32, full-image coordinates
 
+    @property
+    def annulus_px(self) -> float:
+        """The annulus's narrowest width (px): the outline's minor semi-axis less the hole's
+        (0 without a hole)."""
+        if self.hole is None:
+            return 0.0
+        return min(self.outer.a, self.outer.b) - min(self.hole.a, self.hole.b)
+
 
 def grow_box(box: Box, shape: tuple[int, int], grow: float = ROI_GROW) -> Box:
     """``box`` grown by ``grow`` of its size on each side, clipped to the image."""
@@ -85,28 +94,56 @@ def grow_box(box: Box, shape: tuple[int, int], grow: float = ROI_GROW) -> Box:
 # touch a brighter region come partly back, as high as where they touch it: dense dots touching
 # each other, and most of the dots in a hole only a few discs across (on the synthetic dotted
 # ring of tests/test_stages.py the skin keeps 0.20 of the dots' lift, against 0.10 after the
-# opening alone, and the hole 0.57 against 0.10). Measured against the
-# opening alone, 24 scenes x 2 frames each, poses with the r95 gate lifted (published: r95 <= 0.5
-# mm; inside: also within it): `oneshot` (300-600 mm, 0-45 deg) error across the ray rms 0.168 ->
-# 0.142 mm, 121 -> 121 inside; `mixed` 0.276 -> 0.233 mm, 51 -> 56 inside; at 540-600 mm and
-# 38-45 deg 0.188 -> 0.159 mm, 24 -> 29 inside. A 7 px disc, with or without the steps, trimmed
-# narrow annuli more than it gained; a full reconstruction (until nothing changes) costs 20 times
-# as much. A disc shrunk to 3 px left dots behind (oneshot error p95 0.35 -> 0.39 mm). A median
-# filter, used before, took the middle of dot and flood light where the dots are dense, so it
-# lifted the dark side of an edge more than the bright side and moved the edge (oneshot poses
-# 0.09 mm too near the camera on the simulator, 22 % of them outside their own r95).
-DESPECKLE_PX = 5
-_RECONSTRUCT_STEPS = DESPECKLE_PX  # one disc's width of 3x3 steps
+# opening alone, and the hole 0.57 against 0.10). Measured against the opening alone (5 px), 24
+# scenes x 2 frames each, poses with the r95 gate lifted (published: r95 <= 0.5 mm; inside: also
+# within it): `oneshot` (300-600 mm, 0-45 deg) error across the ray rms 0.168 -> 0.142 mm, 121 ->
+# 121 inside; `mixed` 0.276 -> 0.233 mm, 51 -> 56 inside. A full reconstruction (until nothing
+# changes) costs 20 times as much. A disc of 3 px left dots behind (oneshot error p95 0.35 -> 0.39
+# mm). A median filter, used before, took the middle of dot and flood light where the dots are
+# dense, so it lifted the dark side of an edge more than the bright side and moved the edge
+# (oneshot poses 0.09 mm too near the camera on the simulator, 22 % of them outside their r95).
+#
+# The disc's width. The optics blur the dots into one another, and a disc little wider than a dot
+# still finds their overlaps brighter than the flood between them, so the opened image keeps a
+# texture at the dots' pitch, which moves every edge point a little. A wider disc reaches the floor
+# between the dots more often: on 60 oneshot scenes (one capture each, gate lifted), with three
+# dot patterns (the simulator's nominal one, about 2 px across at one per 16 px; 1.2 px sigma at
+# one per 33 px; 1.8 px at one per 67 px: drivers/sim/variation.py, dot_sigma_px and
+# dot_density), discs of 5, 7, 9 and 11 px left an error across the ray of rms 0.154 / 0.148 /
+# 0.138 / 0.145 mm, 0.144 / 0.138 / 0.132 / 0.132 and 0.173 / 0.158 / 0.150 / 0.150, and an error
+# p95 of 0.43 / 0.37 / 0.36 / 0.42 mm, 0.37 / 0.34 / 0.32 / 0.33 and 0.42 / 0.37 / 0.34 / 0.38.
+# Nine wins on every pattern. But a disc wider than the annulus takes the ring off wherever it is
+# narrower, and the steps give back only shoulders near what survived; so the disc is no wider
+# than the annulus at its narrowest (despeckle_disc_px: 7 px at 600 mm and 45 deg), which left the
+# figures above as they were (0.138 mm and 0.36 mm on the nominal dots, 0.152 and 0.34 on the
+# largest). The pattern of the OAK-D Pro's own projector has not been measured here.
+DESPECKLE_MIN_PX = 5  # wider than one dot (1-3 px)
+DESPECKLE_MAX_PX = 9
 
 
-def despeckle(window: np.ndarray) -> np.ndarray:
-    """``window`` without the projector's dots: a grey opening, then reconstruction under the
-    window (see DESPECKLE_PX)."""
-    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (DESPECKLE_PX, DESPECKLE_PX))
+def despeckle_disc_px(annulus_px: float) -> int:
+    """The opening's disc (odd, px) for a ring whose annulus is ``annulus_px`` wide at its
+    narrowest: as wide as that, within DESPECKLE_MIN_PX..DESPECKLE_MAX_PX (see above)."""
+    k = int(np.floor(annulus_px))
+    k -= 1 - k % 2  # the odd width at or below it
+    return max(DESPECKLE_MIN_PX, min(DESPECKLE_MAX_PX, k))
+
+
+def box_annulus_px(box: Box) -> float:
+    """The annulus's narrowest width (px) that a detector box around the ring's outline implies:
+    the box's shorter side spans the foreshortened outer diameter."""
+    share = (RING.outer_radius_mm - RING.hole_radius_mm) / (2.0 * RING.outer_radius_mm)
+    return min(box[2], box[3]) * share
+
+
+def despeckle(window: np.ndarray, disc_px: int = DESPECKLE_MIN_PX) -> np.ndarray:
+    """``window`` without the projector's dots: a grey opening with a ``disc_px`` disc, then as
+    many 3x3 steps of reconstruction under the window (see above; ``despeckle_disc_px``)."""
+    disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (disc_px, disc_px))
     image = np.asarray(window)
     out = np.asarray(cv2.morphologyEx(image, cv2.MORPH_OPEN, disc))
     step = np.ones((3, 3), np.uint8)
-    for _ in range(_RECONSTRUCT_STEPS):
+    for _ in range(disc_px):  # one disc's width of steps
         out = np.minimum(cv2.dilate(out, step), image)
     return out
 
@@ -176,7 +213,7 @@ def analyse_blob(gray: np.ndarray, det: Detection, speckle: bool = False) -> Blo
         return f"blob analysis found no ring contour: the ROI is {w}x{h} px"
     window = gray[y : y + h, x : x + w]
     if speckle:
-        window = despeckle(window)
+        window = despeckle(window, despeckle_disc_px(box_annulus_px(det.box)))
     patch = cv2.GaussianBlur(cv2.equalizeHist(window), (5, 5), 0)
     # Binarise between the white ring and what its centre shows (the skin through the hole, or
     # an electrode's snap): a global Otsu split would often fall between the black surround and

@@ -48,7 +48,7 @@ from ringlocd.pipeline.fit import (
     robust_mean,
 )
 from ringlocd.pipeline.gate import GateLimits, check_height, check_radii, check_registration
-from ringlocd.pipeline.mask import Blob, Ellipse
+from ringlocd.pipeline.mask import Blob, Ellipse, despeckle_disc_px
 from ringlocd.pipeline.numeric import norms
 from ringlocd.pipeline.register import pose_matrix, register
 from ringlocd.pipeline.types import Quality, Rejection, RingPose
@@ -105,7 +105,7 @@ class _Edges:
 
 def _find_edges(gray: np.ndarray, blob: Blob, speckle: bool) -> _Edges:
     assert blob.hole is not None
-    patch = edges.prepare(gray, blob.roi, speckle)
+    patch = edges.prepare(gray, blob.roi, despeckle_disc_px(blob.annulus_px) if speckle else None)
     origin = (blob.roi[0], blob.roi[1])
     # Wide enough that a 2.5 px PSF's gradient fits whole (+-1.8 sigma), for the blur estimate
     # and the edge's moment; the hole's reaches half its radius at most (a 3 px limit cut
