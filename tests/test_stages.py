@@ -229,7 +229,20 @@ def test_despeckle_takes_a_lone_speck_off_flat_skin_entirely() -> None:
     blurred = cv2.GaussianBlur(dot, (0, 0), 0.6)
     image = np.clip(np.rint(40.0 + 150.0 * blurred / blurred.max()), 0, 255).astype(np.uint8)
     assert image.max() == 190  # the speck is there
-    assert np.array_equal(mask.despeckle(image), np.full((60, 60), 40, np.uint8))
+    assert np.array_equal(
+        mask.despeckle(image, mask.DESPECKLE_MIN_PX), np.full((60, 60), 40, np.uint8)
+    )
+
+
+def test_the_dots_opening_is_as_wide_as_the_annulus_within_its_bounds() -> None:
+    """The edge stage's disc follows the blob's narrowest annulus width, odd and within 5-9 px,
+    and the smallest where the width is no number."""
+    widths = (-3.0, 4.9, 7.0, 8.99, 9.0, 13.0, float("nan"))
+    assert [mask.despeckle_disc_px(w) for w in widths] == [5, 5, 7, 7, 9, 9, 5]
+    outline, hole = mask.Ellipse(50, 50, 20, 14, 30), mask.Ellipse(50, 50, 8, 6, 30)
+    contour = np.zeros((5, 1, 2), np.int32)
+    assert mask.Blob((0, 0, 100, 100), outline, hole, contour).annulus_px == 8.0
+    assert mask.Blob((0, 0, 100, 100), outline, None, contour).annulus_px == 0.0
 
 
 def test_despeckle_gives_back_what_the_opening_trims_off_a_narrow_annulus() -> None:

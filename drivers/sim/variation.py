@@ -17,6 +17,7 @@ The effects are applied where the physics puts them:
 - sensor: exposure, response gamma, noise gain;
 - depth: noise gain, stereo edge fattening, clustered dropouts, misregistration to the gray grid,
   and motion of the body between the gray and the depth step (camera.py).
+- the projector's dots (render.py), in oneshot's gray image only: their size and density.
 
 Everything here is a pure function of its inputs and the generator it is handed.
 """

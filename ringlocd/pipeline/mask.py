@@ -13,7 +13,6 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ringlocd.geometry import RING
 from ringlocd.pipeline.numeric import norms
 from ringlocd.pipeline.types import Box, Detection
 
@@ -66,8 +65,8 @@ class Blob:
 
     @property
     def annulus_px(self) -> float:
-        """The annulus's narrowest width (px): the outline's minor semi-axis less the hole's
-        (0 without a hole)."""
+        """The bright annulus's narrowest width (px), lit walls included: the outline's minor
+        semi-axis less the hole's (0 without a hole)."""
         if self.hole is None:
             return 0.0
         return min(self.outer.a, self.outer.b) - min(self.hole.a, self.hole.b)
@@ -105,38 +104,30 @@ def grow_box(box: Box, shape: tuple[int, int], grow: float = ROI_GROW) -> Box:
 #
 # The disc's width. The optics blur the dots into one another, and a disc little wider than a dot
 # still finds their overlaps brighter than the flood between them, so the opened image keeps a
-# texture at the dots' pitch, which moves every edge point a little. A wider disc reaches the floor
-# between the dots more often: on 60 oneshot scenes (one capture each, gate lifted), with three
-# dot patterns (the simulator's nominal one, about 2 px across at one per 16 px; 1.2 px sigma at
-# one per 33 px; 1.8 px at one per 67 px: drivers/sim/variation.py, dot_sigma_px and
-# dot_density), discs of 5, 7, 9 and 11 px left an error across the ray of rms 0.154 / 0.148 /
-# 0.138 / 0.145 mm, 0.144 / 0.138 / 0.132 / 0.132 and 0.173 / 0.158 / 0.150 / 0.150, and an error
-# p95 of 0.43 / 0.37 / 0.36 / 0.42 mm, 0.37 / 0.34 / 0.32 / 0.33 and 0.42 / 0.37 / 0.34 / 0.38.
-# Nine wins on every pattern. But a disc wider than the annulus takes the ring off wherever it is
-# narrower, and the steps give back only shoulders near what survived; so the disc is no wider
-# than the annulus at its narrowest (despeckle_disc_px: 7 px at 600 mm and 45 deg), which left the
-# figures above as they were (0.138 mm and 0.36 mm on the nominal dots, 0.152 and 0.34 on the
-# largest). The pattern of the OAK-D Pro's own projector has not been measured here.
-DESPECKLE_MIN_PX = 5  # wider than one dot (1-3 px)
+# texture at the dots' pitch that moves every edge point a little; a wider disc reaches the floor
+# between the dots more often. For the edge stage, where that texture moves the pose, the disc is
+# as wide as the ring's bright annulus at its narrowest (the blob's: top face and lit walls), so
+# the opening cannot take the ring off there, and at most DESPECKLE_MAX_PX, the best of 5-11 px on
+# three dot patterns (README, "Robustness across imaging", the dots' step). The mask stage only
+# seeks the contour, and a detector's box cannot tell the annulus's narrowest width (an
+# axis-aligned box round a turned ellipse is wider than its minor axis), so it keeps the
+# smallest disc, which is wider than the simulator's nominal dots (about 2 px).
+DESPECKLE_MIN_PX = 5
 DESPECKLE_MAX_PX = 9
 
 
 def despeckle_disc_px(annulus_px: float) -> int:
-    """The opening's disc (odd, px) for a ring whose annulus is ``annulus_px`` wide at its
-    narrowest: as wide as that, within DESPECKLE_MIN_PX..DESPECKLE_MAX_PX (see above)."""
+    """The opening's disc (odd, px) for a ring whose bright annulus is ``annulus_px`` wide at its
+    narrowest: as wide as that, within DESPECKLE_MIN_PX..DESPECKLE_MAX_PX (see above); the
+    smallest where the width is not a finite number."""
+    if not np.isfinite(annulus_px):
+        return DESPECKLE_MIN_PX
     k = int(np.floor(annulus_px))
     k -= 1 - k % 2  # the odd width at or below it
     return max(DESPECKLE_MIN_PX, min(DESPECKLE_MAX_PX, k))
 
 
-def box_annulus_px(box: Box) -> float:
-    """The annulus's narrowest width (px) that a detector box around the ring's outline implies:
-    the box's shorter side spans the foreshortened outer diameter."""
-    share = (RING.outer_radius_mm - RING.hole_radius_mm) / (2.0 * RING.outer_radius_mm)
-    return min(box[2], box[3]) * share
-
-
-def despeckle(window: np.ndarray, disc_px: int = DESPECKLE_MIN_PX) -> np.ndarray:
+def despeckle(window: np.ndarray, disc_px: int) -> np.ndarray:
     """``window`` without the projector's dots: a grey opening with a ``disc_px`` disc, then as
     many 3x3 steps of reconstruction under the window (see above; ``despeckle_disc_px``)."""
     disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (disc_px, disc_px))
@@ -213,7 +204,7 @@ def analyse_blob(gray: np.ndarray, det: Detection, speckle: bool = False) -> Blo
         return f"blob analysis found no ring contour: the ROI is {w}x{h} px"
     window = gray[y : y + h, x : x + w]
     if speckle:
-        window = despeckle(window, despeckle_disc_px(box_annulus_px(det.box)))
+        window = despeckle(window, DESPECKLE_MIN_PX)
     patch = cv2.GaussianBlur(cv2.equalizeHist(window), (5, 5), 0)
     # Binarise between the white ring and what its centre shows (the skin through the hole, or
     # an electrode's snap): a global Otsu split would often fall between the black surround and

@@ -42,7 +42,8 @@ RECIPE = (
     "Imaging: 1 scene in 4 nominal, the others one random point of the simulator's variation "
     "layer (drivers/sim/variation.py draw(): PSF 0.5-2.5 px Gaussian or disc, focus 300-700 mm, "
     "hot spot, vignetting, exposure x0.25-x2, gamma 0.7-1.4, noise x0.5-x3, glaze, fillet, "
-    "surround width and reflectance, skin texture)."
+    "surround width and reflectance, skin texture, and in oneshot the projector's dots: "
+    "sigma 0.5-2 px, one per 12-83 px)."
 )
 
 
