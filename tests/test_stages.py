@@ -234,6 +234,32 @@ def test_despeckle_takes_a_lone_speck_off_flat_skin_entirely() -> None:
     )
 
 
+def test_the_mask_stage_runs_again_with_the_disc_its_first_blob_allows() -> None:
+    """The mask stage starts with the smallest disc (a box cannot tell the annulus's width) and
+    runs again with the one the blob it found allows: 9 px on a wide annulus, 7 px on a narrow
+    one, and keeps that blob, hole and all."""
+    used: list[int] = []
+    plain = mask.despeckle
+
+    def spy(window: np.ndarray, disc_px: int) -> np.ndarray:
+        used.append(disc_px)
+        return plain(window, disc_px)
+
+    cases = (((24.0, 10.0), (76, 76, 49, 49), [5, 9]), ((12.0, 5.0), (88, 88, 25, 25), [5, 7]))
+    try:
+        mask.despeckle = spy
+        for (rim, hole), box, discs in cases:
+            used.clear()
+            blob = mask.analyse_blob(
+                _dotted_ring(True, rim, hole), Detection(box, 0.9, "original"), speckle=True
+            )
+            assert isinstance(blob, mask.Blob) and blob.hole is not None
+            assert used == discs
+            assert abs(blob.outer.cx - 100.3) < 0.5 and abs(blob.outer.cy - 99.8) < 0.5
+    finally:
+        mask.despeckle = plain
+
+
 def test_the_dots_opening_is_as_wide_as_the_annulus_within_its_bounds() -> None:
     """The edge stage's disc follows the blob's narrowest annulus width, odd and within 5-9 px,
     and the smallest where the width is no number."""

@@ -108,10 +108,11 @@ def grow_box(box: Box, shape: tuple[int, int], grow: float = ROI_GROW) -> Box:
 # between the dots more often. For the edge stage, where that texture moves the pose, the disc is
 # as wide as the ring's bright annulus at its narrowest (the blob's: top face and lit walls), so
 # the opening cannot take the ring off there, and at most DESPECKLE_MAX_PX, the best of 5-11 px on
-# three dot patterns (README, "Robustness across imaging", the dots' step). The mask stage only
-# seeks the contour, and a detector's box cannot tell the annulus's narrowest width (an
-# axis-aligned box round a turned ellipse is wider than its minor axis), so it keeps the
-# smallest disc, which is wider than the simulator's nominal dots (about 2 px).
+# three dot patterns (README, "Robustness across imaging", the dots' step). The mask stage has
+# only the detector's box at first, which cannot tell the annulus's narrowest width (an
+# axis-aligned box round a turned ellipse is wider than its minor axis), so it starts with the
+# smallest disc, wider than the simulator's nominal dots (about 2 px), and runs again with the
+# disc the blob it found allows.
 DESPECKLE_MIN_PX = 5
 DESPECKLE_MAX_PX = 9
 
@@ -196,15 +197,28 @@ def analyse_blob(gray: np.ndarray, det: Detection, speckle: bool = False) -> Blo
     skin that still fitted the box, and the edge search then missed the hole.
 
     ``speckle``: the gray image carries the projector's dots (oneshot), which ``despeckle``
-    removes first, as the edge stage does.
+    removes first with the smallest disc; where the blob found shows an annulus wide enough for
+    a wider one (``despeckle_disc_px``, as the edge stage uses), the analysis is run again on
+    the window despeckled with it, and its blob is kept if it has a hole.
     """
     roi = grow_box(det.box, gray.shape)
     x, y, w, h = roi
     if w < 8 or h < 8:
         return f"blob analysis found no ring contour: the ROI is {w}x{h} px"
     window = gray[y : y + h, x : x + w]
-    if speckle:
-        window = despeckle(window, DESPECKLE_MIN_PX)
+    if not speckle:
+        return _blob_in(window, roi, det, gray)
+    found = _blob_in(despeckle(window, DESPECKLE_MIN_PX), roi, det, gray)
+    disc = despeckle_disc_px(found.annulus_px) if isinstance(found, Blob) else DESPECKLE_MIN_PX
+    if disc == DESPECKLE_MIN_PX:
+        return found
+    again = _blob_in(despeckle(window, disc), roi, det, gray)
+    return again if isinstance(again, Blob) and again.hole is not None else found
+
+
+def _blob_in(window: np.ndarray, roi: Box, det: Detection, gray: np.ndarray) -> Blob | str:
+    """``analyse_blob`` on the ROI's ``window`` (its dots already off, where it had any)."""
+    x, y = roi[0], roi[1]
     patch = cv2.GaussianBlur(cv2.equalizeHist(window), (5, 5), 0)
     # Binarise between the white ring and what its centre shows (the skin through the hole, or
     # an electrode's snap): a global Otsu split would often fall between the black surround and
