@@ -62,11 +62,18 @@ def test_systemd_sees_ready_then_watchdog_then_silence_when_the_loop_stalls(tmp_
         env=env,
     )
     got: list[tuple[float, str]] = []
+    quiet_s = 5.0  # two watchdog periods and a margin: long enough for systemd to act
     try:
         t0 = time.monotonic()
-        while time.monotonic() - t0 < 14:
+        # Listen until the pings have stopped for quiet_s, however long the daemon took to start
+        # (its imports take 2-4 s on a busy 2-core machine, which moves the stall), or give up.
+        while (now := time.monotonic() - t0) < 40:
+            pings = [t for t, m in got if m == "WATCHDOG=1"]
+            if pings and now - pings[-1] > quiet_s:
+                break
             with contextlib.suppress(TimeoutError):  # nothing this 0.2 s
                 got.append((time.monotonic() - t0, sock.recv(4096).decode()))
+        end = time.monotonic() - t0
         with client(port) as s:
             health, _ = get_json(s, "ringloc/cam0/health")
     finally:
@@ -83,7 +90,7 @@ def test_systemd_sees_ready_then_watchdog_then_silence_when_the_loop_stalls(tmp_
     # Sent every half period (1 s) while the loops run; the claim systemd acts on is one ping
     # within every period (2 s), which a busy 2-core machine must still meet.
     assert np.all(gaps < 2.0), gaps
-    assert dogs[-1] < 14 - 4.0  # then nothing: the stalled loop gets the service restarted
+    assert end - dogs[-1] > quiet_s  # then nothing: the stalled loop gets the service restarted
     assert health is not None and health["state"] == "degraded"
     assert "acquire loop stalled" in health["reason"]
     assert "watchdog withheld" in err
