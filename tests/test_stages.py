@@ -166,7 +166,28 @@ def test_a_clipped_ring_is_refused_with_the_exposure_named() -> None:
     why = mask.analyse_blob(clipped, det)
     assert isinstance(why, str) and "clipped" in why and "exposure too high" in why
     why = mask.analyse_blob(np.full((200, 200), 90, np.uint8), det)  # a flat box: no contrast
-    assert isinstance(why, str) and "under 20 levels" in why
+    assert isinstance(why, str) and "stands 0 DN out of its centre" in why
+    noisy = np.random.default_rng(1).normal(90.0, 4.0, (200, 200)).clip(0, 255).astype(np.uint8)
+    why = mask.analyse_blob(noisy, det)  # flat skin and noise: the noise is named
+    assert isinstance(why, str) and "pixel noise (4." in why
+
+
+def test_a_dim_ring_on_textured_skin_stands_out_of_its_noise_whatever_its_box() -> None:
+    """A ring 22 DN above the skin through its hole, on textured skin at 541 mm (the
+    robustness bench's `texture=1.0` scene that lost it): how many grey levels it stands out
+    after equalising depends on what else its box holds (19 with a box 2 px larger, where a
+    fixed 20 refused it), but its contrast against the pixel noise, about 7, does not."""
+    from ringlocd.bench.robustness import Cell, scene_url
+    from ringlocd.clock import VirtualClock
+    from ringlocd.drivers import camera_for_url
+
+    url, mode, _ = scene_url(Cell("texture", 1.0), 0)
+    with camera_for_url(url, clock=VirtualClock()) as cam:
+        gray, _ = cam.acquire(mode)
+    for box in ((518, 378, 42, 40), (516, 376, 44, 44)):  # the two detectors' boxes on it
+        blob = mask.analyse_blob(gray.image, Detection(box, 0.8, "original"))
+        assert isinstance(blob, mask.Blob) and blob.hole is not None, blob
+        assert np.hypot(blob.outer.cx - 538.0, blob.outer.cy - 397.0) < 3.0
 
 
 def _dotted_ring(dots: bool, rim: float = 24.0, hole: float = 10.0) -> np.ndarray:

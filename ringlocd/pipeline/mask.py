@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ringlocd.pipeline.fit import mad_scale
 from ringlocd.pipeline.numeric import norms
 from ringlocd.pipeline.types import Box, Detection
 
@@ -227,10 +228,14 @@ def _blob_in(window: np.ndarray, roi: Box, det: Detection, gray: np.ndarray) -> 
     inner = patch[by - y : by - y + bh, bx - x : bx - x + bw]
     cu, cv_ = round(det.centre[0]) - x, round(det.centre[1]) - y
     r = max(1, min(bw, bh) // 12)
-    centre_level = float(np.median(patch[cv_ - r : cv_ + r + 1, cu - r : cu + r + 1]))
+    centre = (slice(cv_ - r, cv_ + r + 1), slice(cu - r, cu + r + 1))
+    box = (slice(by - y, by - y + bh), slice(bx - x, bx - x + bw))
+    centre_level = float(np.median(patch[centre]))
     white = float(np.percentile(inner, 90))
-    if white - centre_level < 20:
-        return _no_contrast(gray, det.box)
+    contrast = float(np.percentile(window[box], 90)) - float(np.median(window[centre]))
+    noise = pixel_noise(window)
+    if contrast < max(CONTRAST_SIGMAS * noise, 1.0):
+        return _no_contrast(gray, det.box, contrast, noise)
     candidates: list[tuple[Blob, float]] = []
     with_hole: Blob | None = None
     first: Blob | None = None
@@ -253,12 +258,25 @@ def _blob_in(window: np.ndarray, roi: Box, det: Detection, gray: np.ndarray) -> 
 
 
 CLIPPED_DN = 254  # 8-bit values at or above this are taken as clipped
+# The ring must stand out of its centre (the box's brightest tenth against the centre's median,
+# in DN) by more than the window's pixel noise before any level can part them. A fixed 20 grey
+# levels of the equalised window had refused a ring on textured skin at 541 mm that stood 22 DN
+# out over noise of about 3 DN (19 levels: how many the equalising gives depends on what else
+# the box holds, so a 2 px larger box lost it). Clipped, dark or flat windows stand about 0 out.
+CONTRAST_SIGMAS = 3.0
 
 
-def _no_contrast(gray: np.ndarray, box: Box) -> str:
-    """Why the ring does not stand out of its centre: clipped (the ceramic and the skin seen
-    through the hole both at full scale, so no level parts them), or no contrast at all (too
-    little light, or nothing but flat skin in the box)."""
+def pixel_noise(window: np.ndarray) -> float:
+    """The window's pixel noise (DN): the robust sigma of neighbour differences along rows over
+    the square root of 2. Edges and texture are few of the pairs, so the median ignores them."""
+    d = np.diff(window.astype(np.float64), axis=1)
+    return mad_scale(d.ravel()) / np.sqrt(2.0) if d.size else 0.0
+
+
+def _no_contrast(gray: np.ndarray, box: Box, contrast: float, noise: float) -> str:
+    """Why the ring does not stand out of its centre by ``contrast`` DN against the window's
+    ``noise``: clipped (the ceramic and the skin seen through the hole both at full scale, so no
+    level parts them), or no contrast at all (too little light, or nothing but flat skin)."""
     x, y, w, h = box
     inner = gray[y : y + h, x : x + w]
     clipped = float(np.mean(inner >= CLIPPED_DN))
@@ -268,8 +286,8 @@ def _no_contrast(gray: np.ndarray, box: Box) -> str:
             f"{CLIPPED_DN}+ DN (exposure too high for this ring)"
         )
     return (
-        "blob analysis found no ring contour: the ring stands under 20 levels out of its "
-        "centre after equalising"
+        f"blob analysis found no ring contour: the ring stands {contrast:.0f} DN out of its "
+        f"centre, under {CONTRAST_SIGMAS:.0f} x the pixel noise ({noise:.1f} DN)"
     )
 
 
