@@ -225,13 +225,12 @@ def _blob_in(window: np.ndarray, roi: Box, det: Detection, gray: np.ndarray) -> 
     # an electrode's snap): a global Otsu split would often fall between the black surround and
     # the skin instead, merging ring and skin into one blob without a hole.
     bx, by, bw, bh = det.box
-    inner = patch[by - y : by - y + bh, bx - x : bx - x + bw]
+    box = (slice(by - y, by - y + bh), slice(bx - x, bx - x + bw))
     cu, cv_ = round(det.centre[0]) - x, round(det.centre[1]) - y
     r = max(1, min(bw, bh) // 12)
     centre = (slice(cv_ - r, cv_ + r + 1), slice(cu - r, cu + r + 1))
-    box = (slice(by - y, by - y + bh), slice(bx - x, bx - x + bw))
     centre_level = float(np.median(patch[centre]))
-    white = float(np.percentile(inner, 90))
+    white = float(np.percentile(patch[box], 90))
     contrast = float(np.percentile(window[box], 90)) - float(np.median(window[centre]))
     noise = pixel_noise(window)
     if contrast < max(CONTRAST_SIGMAS * noise, 1.0):
