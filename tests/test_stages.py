@@ -183,11 +183,18 @@ def test_a_dim_ring_on_textured_skin_stands_out_of_its_noise_whatever_its_box() 
 
     url, mode, _ = scene_url(Cell("texture", 1.0), 0)
     with camera_for_url(url, clock=VirtualClock()) as cam:
-        gray, _ = cam.acquire(mode)
+        gray, depth = cam.acquire(mode)
+        intr = cam.intrinsics
+    assert depth.truth is not None
+    projected = [
+        (intr.fx * x / z + intr.cx, intr.fy * y / z + intr.cy)
+        for x, y, z in (m.entry_point_mm for m in depth.truth.markers)
+    ]
     for box in ((518, 378, 42, 40), (516, 376, 44, 44)):  # the two detectors' boxes on it
         blob = mask.analyse_blob(gray.image, Detection(box, 0.8, "original"))
         assert isinstance(blob, mask.Blob) and blob.hole is not None, blob
-        assert np.hypot(blob.outer.cx - 538.0, blob.outer.cy - 397.0) < 3.0
+        # Its outline's centre is the ring's (the entry point is 3 mm below it: ~2 px here).
+        assert min(np.hypot(blob.outer.cx - u, blob.outer.cy - v) for u, v in projected) < 3.0
 
 
 def _dotted_ring(dots: bool, rim: float = 24.0, hole: float = 10.0) -> np.ndarray:
