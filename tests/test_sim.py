@@ -201,3 +201,58 @@ def test_matte_surround_is_mostly_invalid_and_skin_mostly_valid() -> None:
     skin = (r_px > g.SURROUND_OUTER_RADIUS_MM + 10) & (r_px < g.SURROUND_OUTER_RADIUS_MM + 40)
     assert (depth[surround] > 0).mean() < 0.3
     assert 0.95 < (depth[skin] > 0).mean() < 0.995  # about 1 % random dropouts
+
+
+# --- stereo=matched: depth from a block matcher run on the rendered IR pair --------------------
+def _depth_mm(url: str, mode: str = "static_balance") -> tuple[np.ndarray, Truth]:
+    _, depth, truth = _pair(url, mode)
+    return depth * INTRINSICS.mm_per_unit(), truth
+
+
+def _ring_window(truth: Truth, radius_mm: float) -> tuple[slice, slice]:
+    """The square of pixels within ``radius_mm`` of the first ring's centre, at its distance."""
+    c = np.array(truth.markers[0].entry_point_mm)
+    u = round(INTRINSICS.fx * c[0] / c[2] + INTRINSICS.cx)
+    v = round(INTRINSICS.fy * c[1] / c[2] + INTRINSICS.cy)
+    r = round(radius_mm * INTRINSICS.fx / c[2])
+    return slice(v - r, v + r + 1), slice(u - r, u + r + 1)
+
+
+def test_matched_depth_is_a_matchers_own_and_right_on_a_broad_surface() -> None:
+    url = "sim://?seed=2&rings=0&distance_mm=420&tilt_deg=0&clock=virtual"
+    model, _ = _depth_mm(url)
+    matched, _ = _depth_mm(url + "&stereo=matched")
+    again, _ = _depth_mm(url + "&stereo=matched")
+    assert np.array_equal(matched, again)  # deterministic, as the whole simulator is
+    centre = (slice(250, 550), slice(450, 850))  # the body, clear of the matcher's left band
+    a, b = model[centre], matched[centre]
+    both = (a > 0) & (b > 0)
+    assert both.mean() > 0.95
+    assert not np.array_equal(a[both], b[both])  # its errors are the matcher's, not the model's
+    # A face seen straight on spans many disparities on the body: the matcher is right there,
+    # within 0.05 px (0.12 mm at 420 mm) of the unbiased model.
+    assert abs(float(np.median(b[both] - a[both]))) < 0.12
+
+
+def test_matched_depth_smooths_the_rings_hole_toward_its_top_face() -> None:
+    # The ring's 3 mm step is about 1 px of disparity at 450 mm and its hole 20 px across: the
+    # matcher's window and its smoothness penalty pull the hole's floor toward the top face.
+    # That is the habit the pipeline's height check must live with; the model has none of it.
+    url = "sim://?seed=2&rings=1&distractors=0&distance_mm=450&tilt_deg=0&clock=virtual"
+    for stereo, lo, hi in (("model", -0.3, 0.3), ("matched", -2.5, -0.4)):
+        z, truth = _depth_mm(f"{url}&stereo={stereo}")
+        hole = z[_ring_window(truth, 3.0)]
+        floor = float(np.median(hole[hole > 0])) - truth.markers[0].entry_point_mm[2]
+        assert lo < floor < hi, (stereo, floor)
+
+
+def test_matched_depth_nearer_than_the_search_range_is_no_depth_of_the_ring() -> None:
+    # Extended disparity searches 0-190 px: nearer than about 350 mm on the 800P grid the right
+    # camera's match is outside it, and what the matcher returns is not the ring (it is invalid,
+    # or a wrong match far behind). On the 400P grid the same ring is in range.
+    url = "sim://?seed=2&rings=1&distractors=0&distance_mm=320&tilt_deg=0&clock=virtual&stereo=matched"
+    for mode, in_range in (("static_balance", False), ("dynamic_fast", True)):
+        z, truth = _depth_mm(url, mode)
+        ring = z[_ring_window(truth, 11.0)]
+        near = np.abs(ring - truth.markers[0].entry_point_mm[2]) < 10.0
+        assert (near.mean() > 0.9) == in_range, (mode, near.mean())

@@ -125,7 +125,10 @@ class SimCamera(Camera):
         offset += self.params.motion_mm
         renderer, scene, origin = self._render(offset)
         seq = self._next_seq()
-        depth = renderer.depth(renderer.hits(origin), origin, mode, self._rng(seq, 2))
+        sensor, _ = self._sensor(mode)
+        depth = renderer.depth(
+            renderer.hits(origin), origin, mode, self._rng(seq, 2), self.params.lux, sensor
+        )
         return DepthFrame(depth, seq, stamp, mode.name, dev, scene.truth(offset))
 
     def _capture_gray(self, mode: QualityMode) -> GrayFrame:
@@ -148,7 +151,7 @@ class SimCamera(Camera):
         seq = self._next_seq()
         sensor, exposure = self._sensor(mode)
         image = renderer.gray(hits, origin, mode, self.params.lux, self._rng(seq, 1), sensor)
-        depth = renderer.depth(hits, origin, mode, self._rng(seq, 2))
+        depth = renderer.depth(hits, origin, mode, self._rng(seq, 2), self.params.lux, sensor)
         truth = scene.truth(offset)
         return (
             GrayFrame(image, seq, stamp, mode.name, dev, truth, exposure),

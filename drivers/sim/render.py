@@ -19,7 +19,9 @@ Depth
     (oak/settings.DEPTH_UNITS_PER_M) and the driver averages them in that unit. Pixels are invalid
     where the right camera or the projector cannot see the point (stereo shadow), at occluding
     edges, at grazing incidence, on most black matte material, at random (1 %), and beyond the
-    device's range cap (oak/settings.MAX_RANGE_MM).
+    device's range cap (oak/settings.MAX_RANGE_MM). That is our model of a matcher; with
+    ``stereo=matched`` the depth comes from a real one instead, run on the IR pair the two cameras
+    see with the projector on (stereo.py).
 """
 
 from __future__ import annotations
@@ -32,6 +34,8 @@ import numpy as np
 import open3d as o3d
 
 from ringlocd.drivers.oak import settings as oak_settings
+from ringlocd.drivers.oak.camera import average_depth
+from ringlocd.drivers.sim import stereo
 from ringlocd.drivers.sim import variation as var
 from ringlocd.drivers.sim.scene import ALBEDO, Scene
 from ringlocd.drivers.sim.variation import ImagingParams
@@ -139,7 +143,9 @@ class Renderer:
         u, v = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
         self._dirs = self._directions(u, v)
         self._speckle = _speckle_pattern(self.imaging.dot_sigma_px, self.imaging.dot_density)
-        self._cache: tuple[tuple[float, float, float], Hits] | None = None
+        # The last casts (two-step captures reuse one): in stereo=matched the right camera's too.
+        self._cache: dict[tuple[float, float, float], Hits] = {}
+        self._cache_size = 2 if self.imaging.stereo == "matched" else 1
 
     # --- rays ----------------------------------------------------------------------------------
     def _directions(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -166,8 +172,8 @@ class Renderer:
     def hits(self, origin: np.ndarray) -> Hits:
         """Cast the primary rays from ``origin`` (cached: two-step captures reuse one cast)."""
         key = (float(origin[0]), float(origin[1]), float(origin[2]))
-        if self._cache is not None and self._cache[0] == key:
-            return self._cache[1]
+        if key in self._cache:
+            return self._cache[key]
         t, gid, cos_i = self._cast(origin, self._dirs)
         albedo = self._albedo[gid]
         flood = self._flood(t, albedo, cos_i)
@@ -183,7 +189,9 @@ class Renderer:
             flood = flood.copy()
             flood[skin] *= factor
         hits = Hits(t, z, albedo, cos_i, flood, points, material == "ceramic")
-        self._cache = (key, hits)
+        if len(self._cache) >= self._cache_size:
+            del self._cache[next(iter(self._cache))]
+        self._cache[key] = hits
         return hits
 
     def _supersample_edges(
@@ -230,23 +238,43 @@ class Renderer:
         """The 8-bit gray image for ``mode`` (projector on only in oneshot). ``sensor`` is the
         (exposure us, ISO) the driver set (drivers/oak/settings.exposure_for); None: the mode's
         own."""
+        dots = mode.projector if mode.oneshot else 0.0
+        return self._image(hits, origin, mode, mode.flood, dots, lux, rng, sensor)
+
+    def _image(
+        self,
+        hits: Hits,
+        camera: np.ndarray,
+        mode: QualityMode,
+        flood_on: float,
+        dots_on: float,
+        lux: float,
+        rng: np.random.Generator,
+        sensor: tuple[int, int] | None,
+        noise: float | None = None,
+    ) -> np.ndarray:
+        """One 8-bit exposure of ``hits`` under the flood and the projector at these
+        intensities. ``camera`` is the left camera's position, where the flood and the
+        projector are mounted, whichever camera cast ``hits``; ``noise`` is the sensor's noise
+        gain (None: the imaging's own)."""
         im = self.imaging
         flood = hits.radiance_flood
         if im.specular > 0:
             flood = flood + np.where(hits.ceramic, var.specular(hits.cos_i, im.specular), 0.0)
-        radiance = mode.flood * FLOOD_DN * flood * self._gain
+        radiance = flood_on * FLOOD_DN * flood * self._gain
         radiance = radiance + hits.albedo * AMBIENT_DN_PER_LUX * lux
-        if mode.oneshot:
-            radiance = radiance + mode.projector * self._speckle_term(hits, origin)
+        if dots_on:
+            radiance = radiance + dots_on * self._speckle_term(hits, camera)
         radiance = self._blur(radiance * im.exposure, hits.z)
         exposure_us, iso = sensor or (mode.gray_exposure_us, oak_settings.gray_iso(mode))
         # Time collects light, ISO amplifies it. The ratio is exactly 1 at the mode's own ISO,
         # so the mode's exposure renders the same bits as before there was a sensor argument.
         gain = mode.gray_gain * (iso / oak_settings.gray_iso(mode))
-        return _expose(radiance, float(exposure_us), gain, rng, im.noise, im.gamma)
+        gain_noise = im.noise if noise is None else noise
+        return _expose(radiance, float(exposure_us), gain, rng, gain_noise, im.gamma)
 
-    def _speckle_term(self, hits: Hits, origin: np.ndarray) -> np.ndarray:
-        p = hits.points - (origin + np.array([PROJECTOR_X_MM, 0.0, 0.0]))
+    def _speckle_term(self, hits: Hits, camera: np.ndarray) -> np.ndarray:
+        p = hits.points - (camera + np.array([PROJECTOR_X_MM, 0.0, 0.0]))
         z = np.where(p[..., 2] > 1.0, p[..., 2], 1.0)
         ph, pw = self._speckle.shape
         f = INTRINSICS.fx
@@ -282,11 +310,21 @@ class Renderer:
 
     # --- depth ---------------------------------------------------------------------------------
     def depth(
-        self, hits: Hits, origin: np.ndarray, mode: QualityMode, rng: np.random.Generator
+        self,
+        hits: Hits,
+        origin: np.ndarray,
+        mode: QualityMode,
+        rng: np.random.Generator,
+        lux: float = 0.0,
+        sensor: tuple[int, int] | None = None,
     ) -> np.ndarray:
         """The uint16 depth map (INTRINSICS.depth_scale units, 0 = invalid) for ``mode``,
-        registered to the gray grid: the mean of the mode's frames, each rounded to the unit."""
+        registered to the gray grid: the mean of the mode's frames, each rounded to the unit.
+        ``lux`` and ``sensor`` (as for :meth:`gray`) light and expose the IR pair that
+        ``stereo=matched`` matches (stereo.py); the depth model does not use them."""
         im = self.imaging
+        if im.stereo == "matched":
+            return self._matched_depth(hits, origin, mode, rng, lux, sensor)
         z = hits.z
         valid = np.isfinite(z) & (hits.cos_i >= GRAZING_COS)
         valid &= self._visible_from(hits, origin + np.array([BASELINE_MM, 0.0, 0.0]))
@@ -317,6 +355,38 @@ class Renderer:
         if s > 1:
             out = np.repeat(np.repeat(out, s, axis=0), s, axis=1)
         return out
+
+    def _matched_depth(
+        self,
+        hits: Hits,
+        origin: np.ndarray,
+        mode: QualityMode,
+        rng: np.random.Generator,
+        lux: float,
+        sensor: tuple[int, int] | None,
+    ) -> np.ndarray:
+        """``stereo=matched``: each of the mode's frames matched from the IR pair the device
+        sees in the depth step (projector on; the flood too only in oneshot, whose one exposure
+        is also the gray image), then the driver's mean (stereo.py)."""
+        im = self.imaging
+        right = self.hits(origin + np.array([BASELINE_MM, 0.0, 0.0]))
+        flood = mode.flood if mode.oneshot else 0.0
+        # depth_noise scales the matcher's input noise here: the pair's sensor noise.
+        noise = im.noise * im.depth_noise
+        per_mm = INTRINSICS.depth_scale / 1000.0
+        frames = []
+        for _ in range(mode.depth_frames):
+            pair = [
+                self._image(h, origin, mode, flood, mode.projector, lux, rng, sensor, noise)
+                for h in (hits, right)
+            ]
+            z = stereo.depth_mm(pair[0], pair[1], mode, self.intr.fx, BASELINE_MM)
+            z = np.where(z <= oak_settings.MAX_RANGE_MM, z, 0.0)  # the device's threshold filter
+            frames.append(np.rint(z * per_mm).astype(np.uint16))
+        mean = average_depth(frames).astype(np.float64)
+        valid = (mean > 0) & ~var.cluster_mask(mean.shape, im.clusters, rng)
+        z, valid = var.misalign(mean, valid, im.misalign_px, rng)
+        return np.where(valid, np.rint(z), 0.0).astype(np.uint16)
 
     def _visible_from(self, hits: Hits, eye: np.ndarray) -> np.ndarray:
         """True where the straight line from the hit point to ``eye`` is free."""

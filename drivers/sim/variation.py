@@ -68,6 +68,11 @@ class ImagingParams:
     # A real device whose registration was never measured states 0.3 (frames.Intrinsics).
     stated_registration_px: float = field(default=-1.0, metadata={"range": (-1.0, 2.0)})
     motion_mm: float = field(default=0.0, metadata={"range": (-5.0, 5.0)})
+    # Where depth comes from: "model", the true depth with the errors above (render.py); or
+    # "matched", a block matcher run on the IR pair rendered with the projector's dots
+    # (stereo.py), whose errors are the matcher's own. Then depth_noise scales the pair's sensor
+    # noise, fatten_px does not apply, and the clusters and misalignment apply to its result.
+    stereo: str = field(default="model", metadata={"choices": ("model", "matched")})
     # The projector's dots, which only oneshot's gray image shows (its depth step has them in
     # every mode, but our depth model does not render them): one dot's Gaussian sigma and how
     # many dots per pixel, both on the projector's grid (close to the camera's at any distance).
@@ -99,6 +104,7 @@ AXES: dict[str, tuple[Any, ...]] = {
     "misalign_px": (0.0, 0.5, 1.0),
     "stated_registration_px": (0.3, 0.6),
     "motion_mm": (0.0, 1.0, 2.0),
+    "stereo": ("model", "matched"),
     "dot_sigma_px": (0.7, 1.2, 1.8),
     "dot_density": (0.0625, 0.03, 0.015),
 }
@@ -135,6 +141,13 @@ def draw(rng: np.random.Generator) -> dict[str, Any]:
         "dot_sigma_px": round(float(rng.uniform(0.5, 2.0)), 3),
         "dot_density": round(float(np.exp(rng.uniform(np.log(0.012), np.log(0.08)))), 4),
     }
+
+
+def draw_stereo(rng: np.random.Generator) -> str:
+    """Where a random scene's depth comes from: the depth model or the matcher, one in two.
+    Drawn apart from :func:`draw` and after a scene's other draws, so the bench's mixed scenes
+    drawn before the matcher existed keep every other value they had."""
+    return "matched" if rng.random() < 0.5 else "model"
 
 
 def imaging_of(params: object) -> ImagingParams:

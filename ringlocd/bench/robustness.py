@@ -36,7 +36,7 @@ import numpy as np
 from ringlocd.bench.matching import match, repeatability, share_interval
 from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
-from ringlocd.drivers.sim.variation import AXES, draw, shows_in
+from ringlocd.drivers.sim.variation import AXES, draw, draw_stereo, shows_in
 from ringlocd.exposure import next_exposure
 from ringlocd.pipeline import locate_pair
 from ringlocd.progress import Progress
@@ -94,6 +94,7 @@ def scene_url(cell: Cell, k: int) -> tuple[str, str, float]:
     if cell.axis == "mixed":
         params.update(draw(rng))
         mode = str(rng.choice(MODES))
+        params["stereo"] = draw_stereo(rng)
     elif cell.axis == "mode":
         mode = str(cell.level)
     elif cell.axis != "nominal":
