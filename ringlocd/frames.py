@@ -27,6 +27,14 @@ class Intrinsics:
     (older takes, other sources): with a mode's sub-pixel bits it says which depths the device
     can deliver (QualityMode.disparity_grid), and so how coarsely one frame's depth is
     stepped.
+    ``matching_bias_px`` is the stereo matcher's systematic disparity error on the ring's top face
+    (sigma, px of the matching grid): a face 7 mm wide between two 3 mm steps is where a block
+    matcher's window straddles the walls and its sub-pixel estimate locks toward whole pixels,
+    and averaging frames does not remove either, so no residual shows it. Like the
+    registration it is a fact of the device, and each pose carries it along the line of sight
+    (z^2 / (f B) of depth per pixel: 0.24 mm at 400 mm). The default is for a matcher that has
+    not been measured: what OpenCV's semi-global matcher leaves on our rings (the simulator's
+    ``stereo=matched``, drivers/sim/stereo.py).
     """
 
     width: int
@@ -39,6 +47,7 @@ class Intrinsics:
     registration_px: float = 0.3
     source: str = ""
     baseline_mm: float = 0.0
+    matching_bias_px: float = 0.1
 
     @property
     def matrix(self) -> np.ndarray:

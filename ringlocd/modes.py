@@ -104,7 +104,7 @@ class QualityMode:
         baseline the device divides by (0 where not known: then nothing is known)."""
         f_b = fx / self.depth_scale_px * baseline_mm
         coarse = f_b / EXTENDED_FROM_PX if self.extended_disparity else 0.0
-        return DisparityGrid(f_b * 2.0**self.subpixel_bits, coarse)
+        return DisparityGrid(f_b * 2.0**self.subpixel_bits, coarse, f_b)
 
 
 @dataclass(frozen=True)
@@ -116,11 +116,20 @@ class DisparityGrid:
 
     scale_mm: float
     coarse_within_mm: float = 0.0
+    focal_baseline_mm: float = 0.0  # f B of the matching grid (px mm; 0: not known)
 
     def scale_at(self, z_mm: float) -> float:
         """The grid's constant for depths near ``z_mm``: its steps are z^2 / this, twice as
         coarse where extended disparity may have matched them at half size."""
         return self.scale_mm / 2.0 if z_mm < self.coarse_within_mm else self.scale_mm
+
+    def depth_per_px(self, z_mm: float) -> float:
+        """How far one pixel of the matching grid's disparity moves a depth near ``z_mm`` (mm;
+        0 where not known): z^2 / (f B). Not doubled where extended disparity may match on
+        half-size images (scale_at): a matcher's bias is measured in the pixels it reports."""
+        if self.focal_baseline_mm <= 0:
+            return 0.0
+        return z_mm * z_mm / self.focal_baseline_mm
 
 
 _TABLE = (

@@ -85,6 +85,7 @@ def camera_json(intr: Intrinsics, camera_id: str) -> dict[str, Any]:
         "registration_px": intr.registration_px,
         "intrinsics_source": intr.source,
         "baseline_mm": intr.baseline_mm,
+        "matching_bias_px": intr.matching_bias_px,
     }
 
 
@@ -126,6 +127,14 @@ def parse_camera_json(path: Path) -> tuple[Intrinsics, str]:
         raise BadRecording(
             path, f"'baseline_mm' must be 0 (not known) or positive, got {baseline!r}"
         )
+    # Optional (older takes lack it): the matcher's bias on the top face, else the default.
+    bias = (
+        _number(path, doc, "matching_bias_px", positive=False)
+        if "matching_bias_px" in doc
+        else Intrinsics.matching_bias_px
+    )
+    if bias < 0:
+        raise BadRecording(path, f"'matching_bias_px' must be 0 or positive, got {bias!r}")
     source = doc.get("intrinsics_source", "")  # optional, as above
     if not isinstance(source, str):
         raise BadRecording(path, f"'intrinsics_source' must be a string, got {source!r}")
@@ -143,6 +152,7 @@ def parse_camera_json(path: Path) -> tuple[Intrinsics, str]:
         registration,
         source[:200],
         baseline,
+        bias,
     )
     return intr, camera_id
 

@@ -16,12 +16,14 @@ import pytest
 from ringlocd.bench import robustness
 from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
+from ringlocd.drivers.sim.stereo import MATCHED_BIAS_PX
 from ringlocd.drivers.sim.variation import AXES, ImagingParams, draw, psf_kernel
 from ringlocd.errors import BadFrame, ConfigError
 from ringlocd.frames import DepthFrame, GrayFrame
 from ringlocd.modes import MODES
-from ringlocd.pipeline import edges, fillet, locate_pair
+from ringlocd.pipeline import PipelineConfig, edges, fillet, locate_pair
 from ringlocd.pipeline.fit import correlation_inflation
+from ringlocd.pipeline.gate import GateLimits
 from ringlocd.pipeline.mask import Ellipse
 from ringlocd.pipeline.uncertainty import (
     depth_inflation,
@@ -353,6 +355,56 @@ def test_one_frames_disparity_steps_are_stated_where_the_matcher_is_better_than_
         min(np.linalg.norm(np.subtract(p.entry_point_mm, t.entry_point_mm)) for t in truth)
         > p.r95_mm
         for p, truth in ((p, depth.truth.markers) for p in blind.markers)
+    )
+
+
+def test_a_matchers_bias_on_the_top_face_is_stated_along_the_line_of_sight() -> None:
+    # stereo=matched: depth from a real block matcher, whose sub-pixel estimate on the ring's
+    # narrow top face is off by a tenth of a pixel or more (0.25 mm at 380 mm), the same in every
+    # averaged frame. Gates lifted but for the geometry, so each ring gives a pose either way.
+    url = "sim://?seed=7&rings=3&distractors=0&distance_mm=380&tilt_deg=30&clock=virtual"
+    gray, depth, intr = _pair(url + "&stereo=matched")
+    assert depth.truth is not None and intr.matching_bias_px == MATCHED_BIAS_PX  # type: ignore[attr-defined]
+    lifted = PipelineConfig(limits=GateLimits(max_r95_mm=99.0, height_tolerance_mm=99.0))
+    stated = locate_pair(gray, depth, intr, lifted)
+    blind = locate_pair(gray, depth, replace(intr, matching_bias_px=0.0), lifted)  # type: ignore[type-var]
+    assert len(stated.markers) == len(blind.markers) == 3
+    grid = MODES["static_balance"].disparity_grid(intr.fx, intr.baseline_mm)  # type: ignore[attr-defined]
+    outside = []
+    for s, b in zip(stated.markers, blind.markers, strict=True):
+        assert s.entry_point_mm == b.entry_point_mm  # a statement about the pose, not a change
+        truth = min(
+            depth.truth.markers,
+            key=lambda t: np.linalg.norm(np.subtract(t.entry_point_mm, s.entry_point_mm)),
+        )
+        err = float(np.linalg.norm(np.subtract(s.entry_point_mm, truth.entry_point_mm)))
+        ray = np.array(s.entry_point_mm) / np.linalg.norm(s.entry_point_mm)
+        cs, cb = np.array(s.cov_mm2), np.array(b.cov_mm2)
+        assert ray @ cs @ ray > ray @ cb @ ray + 0.02  # sigma 0.25 mm along the ray, squared
+        # Across the ray (the gray edges' part) it adds little.
+        across = np.cross(ray, [0.0, 1.0, 0.0])
+        across /= np.linalg.norm(across)
+        assert across @ cs @ across < 1.5 * (across @ cb @ across) + 0.005
+        z = s.top_centre_mm[2]  # type: ignore[index]
+        bias = s.quality["matching_bias_mm"]
+        assert (
+            0.7 * MATCHED_BIAS_PX * grid.depth_per_px(z)
+            < bias
+            <= MATCHED_BIAS_PX * grid.depth_per_px(z)
+        )
+        assert err <= s.r95_mm  # type: ignore[operator]
+        outside.append(err > b.r95_mm)  # type: ignore[operator]
+    assert sum(outside) >= 2  # stated as noise alone, the tilted rings' poses miss their r95
+    # At the bench's far end the same matcher's bias alone is over the gate, and the reason says so.
+    far_url = "sim://?seed=7&rings=3&distractors=0&distance_mm=520&tilt_deg=10&clock=virtual&stereo=matched"
+    gray, depth, intr = _pair(far_url)
+    res = locate_pair(
+        gray, depth, intr, PipelineConfig(limits=GateLimits(height_tolerance_mm=99.0))
+    )
+    assert not res.markers
+    uncertain = [r.reason for r in res.rejected if r.reason.startswith("uncertain")]
+    assert uncertain and all(
+        "matcher's bias 0.3" in r or "matcher's bias 0.4" in r for r in uncertain
     )
 
 

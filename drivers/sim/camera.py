@@ -10,6 +10,7 @@ import numpy as np
 from ringlocd.clock import Clock, SystemClock, VirtualClock
 from ringlocd.drivers.base import Camera
 from ringlocd.drivers.oak import settings as oak_settings
+from ringlocd.drivers.sim import stereo
 from ringlocd.drivers.sim.params import SimParams
 from ringlocd.drivers.sim.render import INTRINSICS, Renderer
 from ringlocd.drivers.sim.scene import Scene, build_scene
@@ -67,7 +68,11 @@ class SimCamera(Camera):
         # another (stated_registration_px: an uncalibrated device states the default 0.3).
         stated = self.params.stated_registration_px
         truth = self.params.misalign_px / math.sqrt(2.0)
-        return replace(INTRINSICS, registration_px=stated if stated >= 0 else truth)
+        # Its depth model has no matcher's bias (INTRINSICS); its matcher has the one measured.
+        bias = stereo.MATCHED_BIAS_PX if self.params.stereo == "matched" else 0.0
+        return replace(
+            INTRINSICS, registration_px=stated if stated >= 0 else truth, matching_bias_px=bias
+        )
 
     @property
     def scene(self) -> Scene:

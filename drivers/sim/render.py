@@ -54,6 +54,7 @@ INTRINSICS = Intrinsics(
     depth_scale=oak_settings.DEPTH_UNITS_PER_M,
     source="simulator",
     baseline_mm=BASELINE_MM,
+    matching_bias_px=0.0,  # the depth model's; stereo=matched states its matcher's (camera.py)
 )
 PROJECTOR_X_MM = 37.5  # the dot projector sits between the two mono cameras
 DISPARITY_SIGMA_PX = 0.2  # sub-pixel matching noise of one stereo frame

@@ -386,7 +386,7 @@ def _refine(
     ray = top_fit / np.linalg.norm(top_fit)
     pivot = ray * float((depth_normal @ top_icp) / (depth_normal @ ray))
     lap("register")
-    offset_var, tilt_cov, rounding = _plane_cov(pts, u, v, top_mask, plane, basis, intr, grid)
+    offset_var, tilt_cov, rounding, bias = _plane_cov(pts, u, v, top_mask, plane, basis, intr, grid)
     cone = _cone(outline, found, pivot, depth_normal, tilt_cov, basis)
     lap("fit")  # the cone is stage 5 too (the paper's cone and circle fitting)
     # The covariance stays the one of the circles on the depth's plane and of the depth's tilt:
@@ -418,6 +418,7 @@ def _refine(
         motion_px=float(np.hypot(*motion)),
         depth_rounding_mm=rounding[0],
         depth_step_mm=rounding[1],
+        matching_bias_mm=bias,
     )
     radius_sd = float(np.sqrt(max(circles.cov[2, 2], circles.cov[3, 3])))
     reason = _gate(quality, normal, top, radius_sd, intr, limits)
@@ -494,10 +495,11 @@ def _plane_cov(
     basis: tuple[np.ndarray, np.ndarray],
     intr: Intrinsics,
     grid: DisparityGrid | None,
-) -> tuple[float, np.ndarray, tuple[float, float]]:
-    """The top plane's offset variance (mm^2, with the depth's rounding) and tilt covariance
-    (rad^2, about ``basis``, its plane_basis) from this ROI's own residuals, and the rounding's
-    own sigma along the normal with the step it is of (mm; uncertainty.py)."""
+) -> tuple[float, np.ndarray, tuple[float, float], float]:
+    """The top plane's offset variance (mm^2, with the depth's rounding and the matcher's bias)
+    and tilt covariance (rad^2, about ``basis``, its plane_basis) from this ROI's own residuals;
+    the rounding's own sigma along the normal with the step it is of, and the matcher's bias
+    along it (mm; uncertainty.py)."""
     e1, e2 = basis
     res = plane.signed_distance(pts[top_mask])
     inl = np.abs(res) < 3.0 * max(plane.rms_mm, 0.3)  # the plane fit's Tukey weights drop the rest
@@ -515,14 +517,19 @@ def _plane_cov(
     r_offset, r_tilt = rounding_covariance(on_plane[:, 2], xy, step, noise)
     # One frame's depth is stepped by the matcher's disparity grid too (coarser than 1/8 mm in
     # the unaveraged modes); where it is, that states the staircase and the unit's term adds.
-    scale = grid.scale_at(float(np.mean(on_plane[:, 2]))) if grid is not None else 0.0
+    z_mean = float(np.mean(on_plane[:, 2]))
+    scale = grid.scale_at(z_mean) if grid is not None else 0.0
     d_offset, d_tilt, d_step = disparity_rounding(
         top[:, 2], on_plane[:, 2], xy, scale, step, inflation
     )
     r_offset, r_tilt = r_offset + d_offset, r_tilt + d_tilt
     gain = abs(float(plane.normal @ rays.mean(axis=0)))
     rounding = (float(gain * np.sqrt(r_offset)), max(step, d_step))
-    return offset_var + gain**2 * r_offset, tilt_cov + gain**2 * r_tilt, rounding
+    # The matcher's systematic error on this face (Intrinsics.matching_bias_px): one disparity
+    # error shared by the whole face, so it moves the plane's offset and no residual shows it.
+    z_bias = intr.matching_bias_px * (grid.depth_per_px(z_mean) if grid is not None else 0.0)
+    offset = offset_var + gain**2 * (r_offset + z_bias**2)
+    return offset, tilt_cov + gain**2 * r_tilt, rounding, float(gain * z_bias)
 
 
 def _entry_cov(
@@ -574,9 +581,12 @@ def _gate(
         )
         rounding = q.depth_rounding_mm
         rounded = f", depth {steps}: {rounding:.2f} mm" if rounding >= 0.05 else ""
+        bias = q.matching_bias_mm
+        biased = f", matcher's bias {bias:.2f} mm" if bias >= 0.05 else ""
         return (
             f"uncertain: r95 {q.r95_mm:.2f} mm > {limits.max_r95_mm:.2f} "
-            f"(edges rms {q.edge_rms_mm:.3f} mm, top rms {q.fit_rms_mm:.2f} mm{moved}{rounded})"
+            f"(edges rms {q.edge_rms_mm:.3f} mm, top rms {q.fit_rms_mm:.2f} mm"
+            f"{moved}{rounded}{biased})"
         )
     reason = check_radii(
         q.outer_radius_mm, q.hole_radius_mm, radius_sd_mm, float(top[2]) / intr.fx, limits

@@ -53,6 +53,9 @@ class Quality:
     # The depth's step at the top face: the coarser of its unit and one frame's disparity step
     # there (QualityMode.disparity_grid), which depth_rounding_mm is the rounding of.
     depth_step_mm: float = 0.0
+    # The sigma the stereo matcher's stated bias on the top face adds to it along its normal
+    # (Intrinsics.matching_bias_px).
+    matching_bias_mm: float = 0.0
 
 
 @dataclass(frozen=True)
