@@ -123,6 +123,11 @@ class DepthFrame:
     live source, or a take that recorded one). With the gray image before the depth step, it
     brackets the depth step in time, so the pipeline can see whether the body moved while depth
     was taken (pipeline/motion.py). None for oneshot, where gray and depth are one exposure.
+
+    ``pair`` is the rectified IR pair (left, right; float32 H x W, the mean of the mode's frames)
+    the depth was matched from, where the source delivers it: the pipeline then measures each
+    ring's top plane on the images instead of the matcher's disparities (pipeline/pair.py).
+    The simulator's ``stereo=matched`` does; the OAK driver and takes do not yet.
     """
 
     depth: np.ndarray
@@ -132,3 +137,4 @@ class DepthFrame:
     device_ns: int | None = None
     truth: Truth | None = None
     after: GrayFrame | None = None
+    pair: tuple[np.ndarray, np.ndarray] | None = None

@@ -131,10 +131,10 @@ class SimCamera(Camera):
         renderer, scene, origin = self._render(offset)
         seq = self._next_seq()
         sensor, _ = self._sensor(mode)
-        depth = renderer.depth(
+        depth, pair = renderer.depth_and_pair(
             renderer.hits(origin), origin, mode, self._rng(seq, 2), self.params.lux, sensor
         )
-        return DepthFrame(depth, seq, stamp, mode.name, dev, scene.truth(offset))
+        return DepthFrame(depth, seq, stamp, mode.name, dev, scene.truth(offset), pair=pair)
 
     def _capture_gray(self, mode: QualityMode) -> GrayFrame:
         return self._gray(mode, mode.gray_s)
@@ -156,9 +156,11 @@ class SimCamera(Camera):
         seq = self._next_seq()
         sensor, exposure = self._sensor(mode)
         image = renderer.gray(hits, origin, mode, self.params.lux, self._rng(seq, 1), sensor)
-        depth = renderer.depth(hits, origin, mode, self._rng(seq, 2), self.params.lux, sensor)
+        depth, pair = renderer.depth_and_pair(
+            hits, origin, mode, self._rng(seq, 2), self.params.lux, sensor
+        )
         truth = scene.truth(offset)
         return (
             GrayFrame(image, seq, stamp, mode.name, dev, truth, exposure),
-            DepthFrame(depth, seq, stamp, mode.name, dev, truth),
+            DepthFrame(depth, seq, stamp, mode.name, dev, truth, pair=pair),
         )

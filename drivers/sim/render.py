@@ -323,6 +323,19 @@ class Renderer:
         registered to the gray grid: the mean of the mode's frames, each rounded to the unit.
         ``lux`` and ``sensor`` (as for :meth:`gray`) light and expose the IR pair that
         ``stereo=matched`` matches (stereo.py); the depth model does not use them."""
+        return self.depth_and_pair(hits, origin, mode, rng, lux, sensor)[0]
+
+    def depth_and_pair(
+        self,
+        hits: Hits,
+        origin: np.ndarray,
+        mode: QualityMode,
+        rng: np.random.Generator,
+        lux: float = 0.0,
+        sensor: tuple[int, int] | None = None,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
+        """:meth:`depth`, and in ``stereo=matched`` the IR pair it was matched from (the mean of
+        the mode's frames, float32; DepthFrame.pair); the depth model has none."""
         im = self.imaging
         if im.stereo == "matched":
             return self._matched_depth(hits, origin, mode, rng, lux, sensor)
@@ -355,7 +368,7 @@ class Renderer:
         out = np.where(valid, np.rint(np.asarray(total) / frames), 0.0).astype(np.uint16)
         if s > 1:
             out = np.repeat(np.repeat(out, s, axis=0), s, axis=1)
-        return out
+        return out, None
 
     def _matched_depth(
         self,
@@ -365,10 +378,10 @@ class Renderer:
         rng: np.random.Generator,
         lux: float,
         sensor: tuple[int, int] | None,
-    ) -> np.ndarray:
+    ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]]:
         """``stereo=matched``: each of the mode's frames matched from the IR pair the device
         sees in the depth step (projector on; the flood too only in oneshot, whose one exposure
-        is also the gray image), then the driver's mean (stereo.py)."""
+        is also the gray image), then the driver's mean (stereo.py); and the pair's mean."""
         im = self.imaging
         right = self.hits(origin + np.array([BASELINE_MM, 0.0, 0.0]))
         flood = mode.flood if mode.oneshot else 0.0
@@ -376,6 +389,7 @@ class Renderer:
         noise = im.noise * im.depth_noise
         per_mm = INTRINSICS.depth_scale / 1000.0
         frames = []
+        sums = [np.zeros(self.intr.shape), np.zeros(self.intr.shape)]
         for _ in range(mode.depth_frames):
             pair = [
                 self._image(h, origin, mode, flood, mode.projector, lux, rng, sensor, noise)
@@ -384,10 +398,14 @@ class Renderer:
             z = stereo.depth_mm(pair[0], pair[1], mode, self.intr.fx, BASELINE_MM)
             z = np.where(z <= oak_settings.MAX_RANGE_MM, z, 0.0)  # the device's threshold filter
             frames.append(np.rint(z * per_mm).astype(np.uint16))
+            sums[0] += pair[0]
+            sums[1] += pair[1]
         mean = average_depth(frames).astype(np.float64)
         valid = (mean > 0) & ~var.cluster_mask(mean.shape, im.clusters, rng)
         z, valid = var.misalign(mean, valid, im.misalign_px, rng)
-        return np.where(valid, np.rint(z), 0.0).astype(np.uint16)
+        depth = np.where(valid, np.rint(z), 0.0).astype(np.uint16)
+        n = mode.depth_frames
+        return depth, ((sums[0] / n).astype(np.float32), (sums[1] / n).astype(np.float32))
 
     def _visible_from(self, hits: Hits, eye: np.ndarray) -> np.ndarray:
         """True where the straight line from the hit point to ``eye`` is free."""

@@ -33,6 +33,7 @@ from ringlocd.pipeline.enhance import enhance
 from ringlocd.pipeline.gate import GateLimits
 from ringlocd.pipeline.mask import Blob, analyse_blob, label_mask, masked_depth, touches_border
 from ringlocd.pipeline.motion import context, roi_shift
+from ringlocd.pipeline.pair import PairCrops, crops
 from ringlocd.pipeline.refine import refine_ring
 from ringlocd.pipeline.traditional import locate_traditional
 from ringlocd.pipeline.types import Box, Detection, FrameResult, Rejection, RingPose
@@ -96,6 +97,17 @@ def check_inputs(
             raise BadFrame(f"{name} is {got}, expected {np.dtype(dtype)} {intr.shape}")
 
 
+def check_pair(pair: tuple[np.ndarray, np.ndarray], intr: Intrinsics) -> None:
+    """Raise BadFrame unless the IR pair is two real-valued HxW images on the intrinsics' grid."""
+    if not isinstance(pair, tuple) or len(pair) != 2:
+        raise BadFrame(f"IR pair is {type(pair).__name__}, expected (left, right) images")
+    for name, img in zip(("IR pair left", "IR pair right"), pair, strict=True):
+        ok = isinstance(img, np.ndarray) and img.shape == intr.shape and img.dtype.kind in "uf"
+        if not ok:
+            got = f"{img.dtype} {img.shape}" if isinstance(img, np.ndarray) else type(img).__name__
+            raise BadFrame(f"{name} is {got}, expected a float or uint image {intr.shape}")
+
+
 def _dedupe(poses: list[RingPose], limit_mm: float) -> tuple[list[RingPose], list[Rejection]]:
     """Keep one pose per ring when two ROIs landed on the same one."""
     kept: list[RingPose] = []
@@ -139,6 +151,7 @@ class _RoiTask:
     limits: GateLimits
     speckle: bool
     grid: DisparityGrid | None
+    pair: PairCrops | None  # the IR pair's windows around the ring, where the frame has a pair
 
 
 def _roi_task(
@@ -152,8 +165,10 @@ def _roi_task(
     speckle: bool,
     after: np.ndarray | None,
     grid: DisparityGrid | None,
+    pair: tuple[np.ndarray, np.ndarray] | None,
 ) -> _RoiTask:
-    """ROI ``k``'s task: its masked depth and its window of the gray images."""
+    """ROI ``k``'s task: its masked depth and its window of the gray images (and of the IR
+    pair)."""
     u, v, z = masked_depth(depth, mask, k + 1, blob.roi, intr.mm_per_unit())
     window = context(blob.roi, gray.shape)
     x, y, w, h = window
@@ -171,6 +186,7 @@ def _roi_task(
         cfg.limits,
         speckle,
         grid,
+        crops(pair, window, z, intr) if pair is not None else None,
     )
 
 
@@ -205,6 +221,7 @@ def _one_roi(task: _RoiTask, clock: Callable[[], float]) -> tuple[RingPose | Rej
             laps,
             motion,
             task.grid,
+            task.pair,
         )
     except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
         # A numerical failure on one ROI (degenerate points, a singular fit) is that ROI's
@@ -270,6 +287,7 @@ def locate_frame(
     ring_executor: Executor | None = None,
     after: np.ndarray | None = None,
     disparity_grid: DisparityGrid | None = None,
+    pair: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> FrameResult:
     """Locate every ring in one registered gray/depth pair.
 
@@ -277,7 +295,9 @@ def locate_frame(
     image taken after the depth step, if any: rings that moved while depth was taken are placed
     half-way and carry the rest as uncertainty (motion.py). ``disparity_grid`` says which depths
     the camera's matcher can deliver in this frame's mode (QualityMode.disparity_grid; None where
-    not known), so each pose states the steps of one frame's depth. Raises BadFrame for
+    not known), so each pose states the steps of one frame's depth. ``pair`` is the IR pair the
+    depth was matched from, if the source delivers it (DepthFrame.pair): each ring's top plane is
+    then measured on it (pair.py). Raises BadFrame for
     arrays that break the frame contract; everything else (no depth, a ring at the border, a
     distractor) becomes a rejection with its reason.
 
@@ -292,6 +312,8 @@ def locate_frame(
     check_inputs(gray, depth, intr)
     if after is not None:
         check_inputs(after, depth, intr, gray_name="after-gray")
+    if pair is not None:
+        check_pair(pair, intr)
     pool: Executor | _Inline = executor or _Inline()
     laps = _Laps(clock)
     detections = _detections(gray, cfg.detector, pool, laps)
@@ -302,7 +324,7 @@ def locate_frame(
         results = [_traditional(b, depth, intr, clock) for b in blobs]
     else:
         tasks = [
-            _roi_task(k, b, gray, depth, mask, intr, cfg, speckle, after, disparity_grid)
+            _roi_task(k, b, gray, depth, mask, intr, cfg, speckle, after, disparity_grid, pair)
             for k, b in enumerate(blobs)
         ]
         laps("mask")
@@ -362,4 +384,5 @@ def locate_pair(
         ring_executor=ring_executor,
         after=after,
         disparity_grid=mode.disparity_grid(intr.fx, intr.baseline_mm),
+        pair=depth.pair,
     )

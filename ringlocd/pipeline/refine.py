@@ -50,6 +50,7 @@ from ringlocd.pipeline.fit import (
 from ringlocd.pipeline.gate import GateLimits, check_height, check_radii, check_registration
 from ringlocd.pipeline.mask import Blob, Ellipse, despeckle_disc_px
 from ringlocd.pipeline.numeric import norms
+from ringlocd.pipeline.pair import PairCrops, PairPlane, top_from_pair
 from ringlocd.pipeline.register import pose_matrix, register
 from ringlocd.pipeline.types import Quality, Rejection, RingPose
 from ringlocd.pipeline.uncertainty import (
@@ -271,9 +272,16 @@ def _height(
 
 
 def _first_plane(
-    blob: Blob, pts: np.ndarray, u: np.ndarray, v: np.ndarray, hint: np.ndarray, limits: GateLimits
+    blob: Blob,
+    pts: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    hint: np.ndarray,
+    limits: GateLimits,
+    lowest_mm: float | None = None,
 ) -> Plane:
-    """Plane and height from the pixels the blob's ellipses put on the top face and the floor."""
+    """Plane and height from the pixels the blob's ellipses put on the top face and the floor;
+    the height must lie within FIRST_HEIGHT_MM, or above ``lowest_mm`` where that is given."""
     assert blob.hole is not None
     top = _inside(blob.outer, u, v, EDGE_MARGIN_PX) & _outside(blob.hole, u, v, EDGE_MARGIN_PX)
     if top.sum() < limits.min_top_points:
@@ -283,7 +291,8 @@ def _first_plane(
     plane = fit_plane(pts[top])
     centre = plane.intersect(hint[None, :])[0]
     height, _, _ = _height(plane, pts[_inside(blob.hole, u, v, 1.5)], pts, centre, limits)
-    if not FIRST_HEIGHT_MM[0] <= height <= FIRST_HEIGHT_MM[1]:
+    low = FIRST_HEIGHT_MM[0] if lowest_mm is None else lowest_mm
+    if not low <= height <= FIRST_HEIGHT_MM[1]:
         raise _Reject(check_height(height, limits) or f"height {height:.2f} mm")
     return plane
 
@@ -332,17 +341,20 @@ def refine_ring(
     lap: Lap,
     motion_px: tuple[float, float] = (0.0, 0.0),
     grid: DisparityGrid | None = None,
+    pair: PairCrops | None = None,
 ) -> RingPose | Rejection:
     """Locate one ring from its blob and masked depth (pixels u, v with depth z in mm).
 
     ``motion_px`` is the ring's image shift from the gray image to the one after the depth step
     (zero where there is none); ``grid`` says which depths the matcher can deliver
-    (QualityMode.disparity_grid; None where not known)."""
+    (QualityMode.disparity_grid; None where not known); ``pair`` is the IR pair's windows
+    around the ring, where the frame has a pair: the top plane and the height are then measured
+    on it (pair.py)."""
     if blob.hole is None:
         return Rejection("no hole in the blob", blob.roi)
     motion = np.asarray(motion_px)
     try:
-        return _refine(gray, blob, u, v, z, intr, speckle, limits, lap, motion, grid)
+        return _refine(gray, blob, u, v, z, intr, speckle, limits, lap, motion, grid, pair)
     except _Reject as why:
         return Rejection(str(why), blob.roi)
 
@@ -359,11 +371,14 @@ def _refine(
     lap: Lap,
     motion: np.ndarray,
     grid: DisparityGrid | None,
+    pair: PairCrops | None,
 ) -> RingPose:
     pts = back_project(u, v, z, intr)
     lap("cloud")
     hint = np.array([(blob.outer.cx - intr.cx) / intr.fx, (blob.outer.cy - intr.cy) / intr.fy, 1.0])
-    first = _first_plane(blob, pts, u, v, hint, limits)
+    # A matcher pulls the hole's floor toward the face (pair.py), never away: where the pair
+    # will measure the height, the first check only refuses a "top" below the skin.
+    first = _first_plane(blob, pts, u, v, hint, limits, 0.0 if pair is not None else None)
     found = _find_edges(gray, blob, speckle)
     # Half-way through the bracket: where the ring was, on average, while depth was taken.
     found = replace(found, rim=found.rim + motion / 2, hole=found.hole + motion / 2)
@@ -371,22 +386,32 @@ def _refine(
     u, v, pts, shift = _coregistered(u, v, z, pts, first, centre, intr)
     plane, floor, top_mask = _reselect(pts, first, centre, limits)
     top_points = int(top_mask.sum())
-    height, height_from, floor_points = _checked_top(plane, floor, pts, centre, limits)
-    top_fit, circles, outline = _circles_on(plane, found, centre, intr, limits)
-    lap("fit")
     # One basis for the plane's circles, its tilt covariance, the cone's prior and the pose.
     basis = plane_basis(plane.normal)
-    reg = register(
-        pts, pose_matrix(top_fit - RING.height_mm * plane.normal, plane.normal, basis[0])
+    measured = (
+        top_from_pair(pair, plane, centre, found.blur_px, basis, intr) if pair is not None else None
     )
-    depth_normal = reg.pose[:3, 2]
-    top_icp = reg.pose[:3, 3] + RING.height_mm * depth_normal
-    # The lateral centre comes from the gray edges and ICP contributes the plane it lies on;
-    # the cone fit then refines where on that plane the centre is and how the plane is tilted.
+    height, height_from, floor_points = _checked_top(plane, floor, pts, centre, limits, measured)
+    on = measured.plane if measured is not None else plane
+    top_fit, circles, outline = _circles_on(on, found, centre, intr, limits)
+    lap("fit")
+    reg = register(pts, pose_matrix(top_fit - RING.height_mm * on.normal, on.normal, basis[0]))
+    icp_normal = reg.pose[:3, 2]
+    top_icp = reg.pose[:3, 3] + RING.height_mm * icp_normal
+    # The lateral centre comes from the gray edges and ICP contributes the plane it lies on
+    # (the pair's plane, where there is one); the cone fit then refines where on that plane the
+    # centre is and how the plane is tilted.
     ray = top_fit / np.linalg.norm(top_fit)
-    pivot = ray * float((depth_normal @ top_icp) / (depth_normal @ ray))
     lap("register")
     offset_var, tilt_cov, rounding, bias = _plane_cov(pts, u, v, top_mask, plane, basis, intr, grid)
+    if measured is not None:  # measured on the images: no matcher's disparity, bias or steps
+        depth_normal = measured.plane.normal
+        pivot = measured.plane.intersect(ray[None, :])[0]
+        offset_var, tilt_cov = measured.offset_var, measured.tilt_cov
+        rounding, bias = (0.0, rounding[1]), 0.0
+    else:
+        depth_normal = icp_normal
+        pivot = ray * float((depth_normal @ top_icp) / (depth_normal @ ray))
     cone = _cone(outline, found, pivot, depth_normal, tilt_cov, basis)
     lap("fit")  # the cone is stage 5 too (the paper's cone and circle fitting)
     # The covariance stays the one of the circles on the depth's plane and of the depth's tilt:
@@ -413,7 +438,7 @@ def _refine(
         icp_fitness=reg.fitness,
         icp_rmse_mm=reg.rmse_mm,
         # ICP may slide along the annulus (reported), but must agree on the height.
-        icp_shift_mm=float(abs(depth_normal @ (top_icp - top_fit))),
+        icp_shift_mm=float(abs(icp_normal @ (top_icp - top_fit))),
         icp_slide_mm=float(np.linalg.norm(top_icp - top_fit)),
         motion_px=float(np.hypot(*motion)),
         depth_rounding_mm=rounding[0],
@@ -429,15 +454,23 @@ def _refine(
 
 
 def _checked_top(
-    plane: Plane, floor: np.ndarray, pts: np.ndarray, centre: np.ndarray, limits: GateLimits
+    plane: Plane,
+    floor: np.ndarray,
+    pts: np.ndarray,
+    centre: np.ndarray,
+    limits: GateLimits,
+    measured: PairPlane | None,
 ) -> tuple[float, str, int]:
     """The reselected top face's flatness and height checks; its height, where it was measured
-    from, and on how many points."""
+    from ("pair" where the IR pair measured it), and on how many points (pixels)."""
     if plane.rms_mm > limits.max_plane_rms_mm:
         raise _Reject(
             f"top face not flat: plane rms {plane.rms_mm:.2f} mm > {limits.max_plane_rms_mm:.2f}"
         )
-    height, height_from, floor_points = _height(plane, floor, pts, centre, limits)
+    if measured is not None and measured.height_mm is not None:
+        height, height_from, floor_points = measured.height_mm, "pair", measured.floor_pixels
+    else:
+        height, height_from, floor_points = _height(plane, floor, pts, centre, limits)
     reason = check_height(height, limits)
     if reason:
         raise _Reject(reason)

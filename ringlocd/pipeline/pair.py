@@ -1,0 +1,371 @@
+"""The ring's top plane from the IR pair itself, where a source delivers it (``DepthFrame.pair``).
+
+A stereo matcher reports one disparity per pixel from a window around it. On the ring's top face,
+an annulus 7 mm wide between two 3 mm steps, that window straddles the walls, and its sub-pixel
+estimate locks toward whole pixels on a face that holds a single disparity; averaging frames
+removes neither. Run on the simulator's IR pair, OpenCV's semi-global matcher leaves 0.1 px rms
+there (drivers/sim/stereo.py), 0.24 mm at 400 mm and 0.55 mm at 600 mm, with no residual to show it
+(Intrinsics.matching_bias_px states it instead).
+
+The face is a plane, and a plane's disparity is exactly affine in the pixel: d(u, v) = a (u - u0) +
+b (v - v0) + c. So the plane can be measured where the matcher measured it, on the images: warp the
+right image by that disparity onto the left over the face's pixels only (clear of both walls by
+the blur's reach) and move (a, b, c), with a gain and an offset for the two cameras' different
+view of the dots, until the pair agrees (Gauss-Newton on the photometric residual, Lucas-Kanade
+for an affine disparity). No window crosses a wall and the warp is continuous, so neither habit
+applies. The same fit with the slopes held gives the skin's disparity through the hole, from which
+the ring's height is measured as the matcher's depth cannot (its floor is pulled toward the face).
+
+The parameters' covariance comes from the residuals, inflated for the pixels that share one
+error (the optics' blur and the pre-smoothing correlate neighbours: uncertainty.depth_inflation).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ringlocd.frames import Intrinsics
+from ringlocd.geometry import RING
+from ringlocd.pipeline.cloud import pixel_rays
+from ringlocd.pipeline.fit import Plane
+from ringlocd.pipeline.numeric import norms
+from ringlocd.pipeline.uncertainty import depth_inflation
+
+SMOOTH_PX = 0.7  # both images alike: it keeps the warp's linearisation valid over a dot
+MARGIN_PX = 0.5  # beyond the blur's 2 sigma (2 % of the step left), half the pixel's own width
+MIN_PIXELS = 60
+MIN_FLOOR = 24  # the hole's skin: fewer pixels, and only one parameter moves there
+SKIN_BAND_MM = 5.0  # the skin around the ring, where the hole shows too little of it
+ITERATIONS = 20
+CONVERGED_PX = 1e-3
+MAX_MOVE_PX = 2.0  # a fit that wanders this far from the matcher's plane has not found it
+SEARCH_STEP_PX = 0.25  # the skin's search grid: finer than the dots' and the blur's reach
+# The skin's fit decides the height check only where it can tell a ring (3 mm) from a flat
+# look-alike (0 mm) by more than three sigma: sigma at most 1 mm / 3.
+MAX_HEIGHT_SD_MM = 1.0 / 3.0
+PAD_PX = 24  # the pair's windows reach this far past the ROI's, to the skin around the ring
+_H = 1e-4  # finite-difference step of the plane's parameters (px)
+
+
+@dataclass(frozen=True)
+class PairCrops:
+    """One ring's windows of the IR pair (float32): the left one holds the ring, the right one
+    the same rows where the ring's disparities put it; ``*_at`` are their (x, y) in the image."""
+
+    left: np.ndarray
+    left_at: tuple[int, int]
+    right: np.ndarray
+    right_at: tuple[int, int]
+
+    @property
+    def box(self) -> tuple[int, int, int, int]:
+        """The left window as (x, y, w, h)."""
+        return (*self.left_at, self.left.shape[1], self.left.shape[0])
+
+
+def crops(
+    pair: tuple[np.ndarray, np.ndarray],
+    window: tuple[int, int, int, int],
+    z_mm: np.ndarray,
+    intr: Intrinsics,
+) -> PairCrops | None:
+    """The pair's windows for a ring in ``window`` whose depths are ``z_mm``: the right one wide
+    enough for the disparities of those depths and a few pixels more. None without a baseline
+    or depth."""
+    if intr.baseline_mm <= 0 or len(z_mm) == 0:
+        return None
+    z_lo, z_hi = np.percentile(z_mm, [2.0, 98.0])
+    d_hi = intr.fx * intr.baseline_mm / max(float(z_lo), 1.0) + MAX_MOVE_PX + 4
+    d_lo = intr.fx * intr.baseline_mm / max(float(z_hi), 1.0) - MAX_MOVE_PX - 4
+    height, width = pair[0].shape
+    x, y = max(window[0] - PAD_PX, 0), max(window[1] - PAD_PX, 0)
+    w = min(window[0] + window[2] + PAD_PX, width) - x
+    h = min(window[1] + window[3] + PAD_PX, height) - y
+    x0 = max(int(np.floor(x - d_hi)), 0)
+    x1 = min(int(np.ceil(x + w - d_lo)), width)
+    if x1 - x0 < 8:
+        return None
+    left = pair[0][y : y + h, x : x + w].astype(np.float32)
+    right = pair[1][y : y + h, x0:x1].astype(np.float32)
+    return PairCrops(_smoothed(left), (x, y), _smoothed(right), (x0, y))
+
+
+@dataclass(frozen=True)
+class PairFit:
+    """An affine disparity d = a (u - u0) + b (v - v0) + c fitted on a pixel set, and its
+    covariance (px^2 over a, b, c; a and b per px)."""
+
+    abc: np.ndarray
+    cov: np.ndarray
+    origin: tuple[float, float]
+    pixels: int
+    rms_dn: float
+
+
+def _affine_of(plane: Plane, origin: tuple[float, float], intr: Intrinsics) -> np.ndarray:
+    """(a, b, c) of ``plane``'s disparity about ``origin``: d = fx B (m . ray), m = -n / d."""
+    m = -plane.normal / plane.d
+    b_mm = intr.baseline_mm
+    u0, v0 = origin
+    a = b_mm * m[0]
+    b = intr.fx / intr.fy * b_mm * m[1]
+    c = a * (u0 - intr.cx) + b * (v0 - intr.cy) + intr.fx * b_mm * m[2]
+    return np.array([a, b, c])
+
+
+def plane_of(abc: np.ndarray, origin: tuple[float, float], intr: Intrinsics) -> Plane:
+    """The 3-D plane (normal toward the camera) whose disparity is ``abc`` about ``origin``."""
+    a, b, c = (float(x) for x in abc)
+    b_mm = intr.baseline_mm
+    u0, v0 = origin
+    m = np.array(
+        [
+            a / b_mm,
+            b * intr.fy / (intr.fx * b_mm),
+            (c - a * (u0 - intr.cx) - b * (v0 - intr.cy)) / (intr.fx * b_mm),
+        ]
+    )
+    size = float(np.linalg.norm(m))
+    return Plane(-m / size, 1.0 / size, 0.0, 0)
+
+
+def _smoothed(img: np.ndarray) -> np.ndarray:
+    return np.asarray(cv2.GaussianBlur(img.astype(np.float32), (0, 0), SMOOTH_PX))
+
+
+def fit_disparity(
+    pair: PairCrops,
+    us: np.ndarray,
+    vs: np.ndarray,
+    start: np.ndarray,
+    origin: tuple[float, float],
+    slopes_free: bool = True,
+    min_pixels: int = MIN_PIXELS,
+    search_px: tuple[float, float] | None = None,
+) -> PairFit | None:
+    """Fit the affine disparity that maps the right window onto the left one at the image's
+    integer pixels (us, vs), from ``start``; None where it does not converge near it. With
+    ``slopes_free`` False only c moves (a face parallel to one already measured). With
+    ``search_px`` (lo, hi) c is first searched on that range in SEARCH_STEP_PX steps, so the
+    answer does not lean on where the search started."""
+    if len(us) < min_pixels:
+        return None
+    right = pair.right
+    gx = np.gradient(right, axis=1)
+    (lx, ly), (rx, ry) = pair.left_at, pair.right_at
+    target = pair.left[vs - ly, us - lx].astype(np.float64)
+    du, dv = us - origin[0], vs - origin[1]
+    if search_px is not None:
+        start = _searched(right, target, us - rx, vs - ry, du, dv, start, search_px)
+    p = np.array([*start, 1.0, 0.0])  # a, b, c, gain, offset
+    free = [0, 1, 2, 3, 4] if slopes_free else [2, 3, 4]
+    res = np.zeros(len(us))
+    jac = np.zeros((len(us), len(free)))
+    for _ in range(ITERATIONS):
+        d = p[0] * du + p[1] * dv + p[2]
+        mx = (us - d - rx).astype(np.float32)[None, :]
+        my = (vs - ry).astype(np.float32)[None, :]
+        warped = cv2.remap(right, mx, my, cv2.INTER_CUBIC).ravel().astype(np.float64)
+        slope = cv2.remap(gx.astype(np.float32), mx, my, cv2.INTER_CUBIC).ravel()
+        res = target - (p[3] * warped + p[4])
+        # The prediction g R(u - d) + o moves by -g R_x per px of disparity.
+        dd = -p[3] * slope.astype(np.float64)
+        full = np.column_stack([dd * du, dd * dv, dd, warped, np.ones_like(warped)])
+        jac = full[:, free]
+        step = np.linalg.lstsq(jac, res, rcond=None)[0]
+        p[free] = p[free] + step
+        if abs(p[2] - start[2]) > MAX_MOVE_PX or not np.all(np.isfinite(p)):
+            return None
+        if abs(step[free.index(2)]) < CONVERGED_PX:
+            break
+    else:
+        return None
+    inflation = depth_inflation(us.astype(float), vs.astype(float), res)
+    s2 = float(res @ res) / max(len(res) - len(free), 1) * inflation
+    cov_free = np.linalg.inv(jac.T @ jac) * s2
+    cov = np.zeros((3, 3))
+    k = [free.index(i) for i in (0, 1, 2) if i in free]
+    idx = [i for i in (0, 1, 2) if i in free]
+    cov[np.ix_(idx, idx)] = cov_free[np.ix_(k, k)]
+    rms = float(np.sqrt(np.mean(res**2)))
+    return PairFit(p[:3].copy(), cov, origin, len(us), rms)
+
+
+def _searched(
+    right: np.ndarray,
+    target: np.ndarray,
+    ur: np.ndarray,
+    vr: np.ndarray,
+    du: np.ndarray,
+    dv: np.ndarray,
+    start: np.ndarray,
+    search: tuple[float, float],
+) -> np.ndarray:
+    """``start`` with c moved to where, on the grid over ``search``, the warped right window
+    (its gain and offset fitted) best matches ``target``."""
+    best, best_c = np.inf, float(start[2])
+    for c in np.arange(search[0], search[1] + 1e-9, SEARCH_STEP_PX):
+        d = start[0] * du + start[1] * dv + c
+        mx, my = (ur - d).astype(np.float32)[None, :], vr.astype(np.float32)[None, :]
+        warped = cv2.remap(right, mx, my, cv2.INTER_CUBIC).ravel().astype(np.float64)
+        design = np.column_stack([warped, np.ones_like(warped)])
+        coef = np.linalg.lstsq(design, target, rcond=None)[0]
+        cost = float(np.sum((target - design @ coef) ** 2))
+        if cost < best:
+            best, best_c = cost, float(c)
+    return np.array([start[0], start[1], best_c])
+
+
+def _band(
+    plane: Plane, centre: np.ndarray, intr: Intrinsics, r_lo: float, r_hi: float, box: tuple
+) -> tuple[np.ndarray, np.ndarray]:
+    """The pixels of ``box`` whose ray meets ``plane`` between radii r_lo and r_hi (mm) of
+    ``centre``."""
+    x, y, w, h = box
+    vv, uu = np.mgrid[y : y + h, x : x + w]
+    us, vs = uu.ravel(), vv.ravel()
+    hit = plane.intersect(pixel_rays(us.astype(float), vs.astype(float), intr))
+    rel = hit - centre
+    radial = norms(rel - np.outer(rel @ plane.normal, plane.normal), axis=1)
+    keep = (radial > r_lo) & (radial < r_hi)
+    return us[keep], vs[keep]
+
+
+def _skin_seen(
+    top: Plane, centre: np.ndarray, intr: Intrinsics, inside: bool, margin: float, box: tuple
+) -> tuple[np.ndarray, np.ndarray]:
+    """The pixels of ``box`` that see the skin under the ring's plane (3 mm behind the top face
+    ``top``, whose centre is ``centre``) from both cameras: through the hole (``inside``), or
+    around the ring, out to SKIN_BAND_MM beyond it. Each camera's line of sight to that skin
+    point must cross the top face's plane clear of the ceramic by ``margin`` (mm), so neither
+    the walls nor, at a tilt, the ring itself stand in the way, and no blurred edge of the
+    ceramic reaches the pixel."""
+    floor = Plane(top.normal, top.d + RING.height_mm, 0.0, 0)
+    below = centre - RING.height_mm * top.normal
+    x, y, w, h = box
+    vv, uu = np.mgrid[y : y + h, x : x + w]
+    us, vs = uu.ravel(), vv.ravel()
+    rays = pixel_rays(us.astype(float), vs.astype(float), intr)
+    skin = floor.intersect(rays)
+
+    def radius(points: np.ndarray, at: np.ndarray) -> np.ndarray:
+        rel = points - at
+        return norms(rel - np.outer(rel @ top.normal, top.normal), axis=1)
+
+    right = np.array([intr.baseline_mm, 0.0, 0.0])
+    to_skin = skin - right
+    t = -(top.normal @ right + top.d) / (to_skin @ top.normal)
+    crossings = (top.intersect(rays), right + to_skin * t[:, None])
+    r_skin = radius(skin, below)
+    if inside:
+        keep = r_skin < RING.hole_radius_mm - margin
+        for c in crossings:
+            keep &= radius(c, centre) < RING.hole_radius_mm - margin
+    else:
+        keep = r_skin < RING.outer_radius_mm + margin + SKIN_BAND_MM
+        for c in crossings:
+            keep &= radius(c, centre) > RING.outer_radius_mm + margin
+    return us[keep], vs[keep]
+
+
+@dataclass(frozen=True)
+class PairPlane:
+    """The top plane measured on the IR pair, with its offset's variance along the normal (mm^2)
+    and its tilt's covariance about ``basis`` (rad^2), and the ring's height above the skin seen
+    through the hole (mm; None where the hole shows too little of it)."""
+
+    plane: Plane
+    offset_var: float
+    tilt_cov: np.ndarray
+    height_mm: float | None
+    pixels: int
+    floor_pixels: int
+
+
+def _plane_cov(
+    fit: PairFit, centre: np.ndarray, basis: tuple[np.ndarray, np.ndarray], intr: Intrinsics
+) -> tuple[float, np.ndarray]:
+    """The fit's covariance carried onto the plane's offset at ``centre``'s ray and its tilt."""
+    e1, e2 = basis
+    ray = centre / np.linalg.norm(centre)
+    ref = plane_of(fit.abc, fit.origin, intr)
+    out = []
+    for i in range(3):
+        step = np.zeros(3)
+        step[i] = _H
+        p = plane_of(fit.abc + step, fit.origin, intr)
+        hit = ray * (-p.d / float(ray @ p.normal))
+        offset = float(ref.normal @ hit + ref.d)  # how far the moved plane lies off the fitted
+        out.append([offset / _H, float(p.normal @ e1) / _H, float(p.normal @ e2) / _H])
+    jac = np.array(out).T  # rows: offset, tilt about e1, tilt about e2
+    base = np.array([0.0, float(ref.normal @ e1), float(ref.normal @ e2)])
+    jac[1:, :] -= base[1:, None] / _H
+    cov = jac @ fit.cov @ jac.T
+    return float(cov[0, 0]), cov[1:, 1:]
+
+
+def top_from_pair(
+    pair: PairCrops,
+    plane: Plane,
+    centre: np.ndarray,
+    blur_px: float,
+    basis: tuple[np.ndarray, np.ndarray],
+    intr: Intrinsics,
+) -> PairPlane | None:
+    """The top plane from the IR pair, started from the depth's ``plane`` about the gray edges'
+    ``centre`` (mm), over the face's pixels in ``box``, clear of the walls by the blur's reach;
+    None where the source's baseline is not known or the fit does not converge."""
+    if intr.baseline_mm <= 0:
+        return None
+    z = float(centre[2])
+    margin = (2.0 * float(np.hypot(blur_px, SMOOTH_PX)) + MARGIN_PX) * z / intr.fx  # both blurs
+    box = pair.box
+    us, vs = _band(
+        plane, centre, intr, RING.hole_radius_mm + margin, RING.outer_radius_mm - margin, box
+    )
+    if len(us) < MIN_PIXELS:
+        return None
+    origin = (float(us.mean()), float(vs.mean()))
+    fit = fit_disparity(pair, us, vs, _affine_of(plane, origin, intr), origin)
+    if fit is None:
+        return None
+    top = plane_of(fit.abc, origin, intr)
+    offset_var, tilt_cov = _plane_cov(fit, centre, basis, intr)
+    on_top = top.intersect((centre / centre[2])[None, :])[0]
+    height, floor_pixels = _height(pair, top, fit, on_top, margin, intr)
+    return PairPlane(top, offset_var, tilt_cov, height, fit.pixels, floor_pixels)
+
+
+def _height(
+    pair: PairCrops, top: Plane, fit: PairFit, centre: np.ndarray, margin: float, intr: Intrinsics
+) -> tuple[float | None, int]:
+    """The top face's height above the skin (through the hole, else around the ring: _skin_seen),
+    from the skin's disparity fitted parallel to the face, and on how many pixels; None where no
+    fit converges to a sigma that can tell a ring from a flat look-alike."""
+    floor = Plane(top.normal, top.d + RING.height_mm, 0.0, 0)  # parallel, 3 mm behind
+    below = centre - RING.height_mm * top.normal
+    origin = fit.origin
+    # Searched from the face itself (0 mm) to twice the ring's height, so a flat look-alike
+    # finds its 0 and nothing is started at the answer a ring would give.
+    top_c = float(_affine_of(top, origin, intr)[2])
+    deep = Plane(top.normal, top.d + 2 * RING.height_mm, 0.0, 0)
+    twice = float(_affine_of(deep, origin, intr)[2])
+    search = (min(top_c, twice), max(top_c, twice))
+    tried = 0
+    for inside in (True, False):  # through the hole, else the skin around the ring
+        us, vs = _skin_seen(top, centre, intr, inside, margin, pair.box)
+        tried = max(tried, len(us))
+        start = _affine_of(floor, origin, intr)
+        skin = fit_disparity(pair, us, vs, start, origin, False, MIN_FLOOR, search_px=search)
+        if skin is None:
+            continue
+        seen = plane_of(skin.abc, origin, intr)
+        at = below / np.linalg.norm(below)
+        hit = at * (-seen.d / float(at @ seen.normal))
+        sd = float(np.sqrt(skin.cov[2, 2])) * float(below[2]) ** 2 / (intr.fx * intr.baseline_mm)
+        if sd <= MAX_HEIGHT_SD_MM:
+            return float(-(top.normal @ hit + top.d)), skin.pixels
+    return None, tried

@@ -1,0 +1,145 @@
+"""The ring's top plane measured on the IR pair (pipeline/pair.py), where the matcher's depth is
+biased on the narrow face: the affine-disparity fit itself, and the pipeline with and without it."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from ringlocd.clock import VirtualClock
+from ringlocd.drivers import camera_for_url
+from ringlocd.errors import BadFrame
+from ringlocd.frames import Intrinsics
+from ringlocd.pipeline import PipelineConfig, locate_pair
+from ringlocd.pipeline.fit import Plane
+from ringlocd.pipeline.gate import GateLimits
+from ringlocd.pipeline.pair import PairCrops, _affine_of, crops, fit_disparity, plane_of
+
+INTR = Intrinsics(1280, 800, 880.0, 880.0, 639.5, 399.5, baseline_mm=75.0)
+
+
+def _dots(xs: np.ndarray, ys: np.ndarray, shape: tuple[int, int], sigma: float) -> np.ndarray:
+    """Gaussian dots at sub-pixel positions, each sampled exactly (no interpolation)."""
+    img = np.zeros(shape)
+    for x, y in zip(xs, ys, strict=True):
+        x0, y0 = int(x), int(y)
+        if not (4 <= x0 < shape[1] - 5 and 4 <= y0 < shape[0] - 5):
+            continue
+        yy, xx = np.mgrid[y0 - 4 : y0 + 5, x0 - 4 : x0 + 5]
+        img[y0 - 4 : y0 + 5, x0 - 4 : x0 + 5] += np.exp(
+            -((xx - x) ** 2 + (yy - y) ** 2) / (2 * sigma**2)
+        )
+    return img
+
+
+def test_plane_and_affine_disparity_are_one_and_the_same() -> None:
+    plane = Plane(np.array([0.3, -0.2, -0.93]) / np.linalg.norm([0.3, -0.2, -0.93]), 410.0, 0, 0)
+    origin = (700.0, 380.0)
+    back = plane_of(_affine_of(plane, origin, INTR), origin, INTR)
+    assert np.allclose(back.normal, plane.normal) and back.d == pytest.approx(plane.d)
+    # d = f B / z at a pixel on the plane.
+    abc = _affine_of(plane, origin, INTR)
+    ray = np.array([(origin[0] - INTR.cx) / INTR.fx, (origin[1] - INTR.cy) / INTR.fy, 1.0])
+    z = -plane.d / float(ray @ plane.normal)
+    assert abc[2] == pytest.approx(INTR.fx * INTR.baseline_mm / z)
+
+
+def test_an_affine_disparity_is_found_on_a_dotted_pair_to_a_hundredth_of_a_pixel() -> None:
+    # A slanted face's dots seen from both cameras, rendered exactly (the right camera sees a dot
+    # at x - d(x, y)), with sensor-like noise. The fit starts 0.4 px off, as far as a block
+    # matcher's bias leaves it, and must land within a hundredth of a pixel, honestly stated.
+    rng = np.random.default_rng(3)
+    shape, n = (120, 420), 120 * 420 // 16
+    xs, ys = rng.uniform(0, shape[1], n), rng.uniform(0, shape[0], n)
+    truth = np.array([0.04, -0.03, 150.37])
+    origin = (330.0, 60.0)
+    d = truth[0] * (xs - origin[0]) + truth[1] * (ys - origin[1]) + truth[2]
+    left = 60 * _dots(xs, ys, shape, 0.9) + 10 + rng.normal(0, 1.0, shape)
+    right = 55 * _dots(xs - d, ys, shape, 0.9) + 12 + rng.normal(0, 1.0, shape)
+    pair = PairCrops(
+        left[:, 250:420].astype(np.float32), (250, 0), right.astype(np.float32), (0, 0)
+    )
+    vv, uu = np.mgrid[20:100, 270:400]
+    fit = fit_disparity(pair, uu.ravel(), vv.ravel(), truth + np.array([0.0, 0.0, 0.4]), origin)
+    assert fit is not None
+    err = fit.abc[2] - truth[2]
+    sd = float(np.sqrt(fit.cov[2, 2]))
+    assert abs(err) < 0.01 and abs(err) < 4 * sd and sd < 0.01
+    # Started beyond the fit's reach it gives up rather than answer.
+    assert (
+        fit_disparity(pair, uu.ravel(), vv.ravel(), truth + np.array([0.0, 0.0, 2.5]), origin)
+        is None
+    )
+
+
+def _matched(url: str) -> tuple:
+    with camera_for_url(url + "&stereo=matched", clock=VirtualClock()) as cam:
+        gray, depth = cam.acquire("static_balance")
+        return gray, depth, cam.intrinsics
+
+
+def test_the_pair_measures_the_face_and_the_height_the_matchers_depth_gets_wrong() -> None:
+    # At 380 mm and 30 deg the matcher puts these rings' faces 0.2-0.35 mm toward the camera
+    # and their hole's skin 1-1.3 mm too high (test_sim, test_robustness). Gates lifted but for
+    # the geometry, so both runs give every ring.
+    gray, depth, intr = _matched("sim://?seed=7&rings=3&distractors=0&distance_mm=380&tilt_deg=30")
+    assert depth.pair is not None and depth.truth is not None
+    lifted = PipelineConfig(limits=GateLimits(max_r95_mm=99.0, height_tolerance_mm=99.0))
+    with_pair = locate_pair(gray, depth, intr, lifted)
+    without = locate_pair(gray, replace(depth, pair=None), intr, lifted)
+    assert len(with_pair.markers) == len(without.markers) == 3
+
+    def along(p):
+        t = min(
+            depth.truth.markers,
+            key=lambda t: np.linalg.norm(np.subtract(t.entry_point_mm, p.entry_point_mm)),
+        )
+        e = np.subtract(p.entry_point_mm, t.entry_point_mm)
+        return float(np.linalg.norm(e)), float(
+            e @ np.array(p.entry_point_mm) / np.linalg.norm(p.entry_point_mm)
+        )
+
+    for p in with_pair.markers:
+        err, _ = along(p)
+        assert err <= p.r95_mm and p.quality["matching_bias_mm"] == 0.0
+    errs_with = [abs(along(p)[1]) for p in with_pair.markers]
+    errs_without = [abs(along(p)[1]) for p in without.markers]
+    assert max(errs_with) < 0.1 < min(errs_without)
+    heights = [
+        p.quality["height_mm"] for p in with_pair.markers if p.quality["height_from"] == "pair"
+    ]
+    assert len(heights) >= 2 and all(abs(h - 3.0) < 0.4 for h in heights)
+    assert all(p.quality["height_mm"] < 2.4 for p in without.markers)  # the matcher's floor
+
+
+def test_a_flat_look_alike_stands_no_height_in_the_pair() -> None:
+    # The first distractor is a sticker with a hole: a ring's radii and no height. With the
+    # first height check left to the pair, it must still be refused, on its height.
+    gray, depth, intr = _matched("sim://?seed=7&rings=2&distractors=1&distance_mm=380&tilt_deg=20")
+    res = locate_pair(gray, depth, intr)
+    assert len(res.markers) == 2 and all(p.quality["height_from"] == "pair" for p in res.markers)
+    flat = [r.reason for r in res.rejected if r.reason.startswith("height")]
+    assert flat and all(abs(float(r.split()[1])) < 0.5 for r in flat)
+
+
+def test_a_pair_that_breaks_the_frame_contract_is_a_bad_frame() -> None:
+    gray, depth, intr = _matched("sim://?seed=7&rings=1&distractors=0&distance_mm=400")
+    assert depth.pair is not None
+    with pytest.raises(BadFrame, match="IR pair right"):
+        locate_pair(gray, replace(depth, pair=(depth.pair[0], depth.pair[1][:, :-1])), intr)
+    with pytest.raises(BadFrame, match="IR pair"):
+        locate_pair(gray, replace(depth, pair=depth.pair[0]), intr)  # type: ignore[arg-type]
+
+
+def test_crops_hold_the_ring_and_where_its_disparities_put_it_in_the_right_image() -> None:
+    left = np.zeros(INTR.shape, np.float32)
+    right = np.zeros(INTR.shape, np.float32)
+    z = np.full(100, 400.0)
+    c = crops((left, right), (600, 380, 40, 40), z, INTR)
+    assert c is not None
+    d = INTR.fx * INTR.baseline_mm / 400.0  # 165 px
+    x0, _ = c.right_at
+    assert x0 <= 600 - 24 - d and x0 + c.right.shape[1] >= 640 + 24 - d
+    assert crops((left, right), (600, 380, 40, 40), z, replace(INTR, baseline_mm=0.0)) is None
