@@ -94,20 +94,24 @@ def test_same_input_gives_the_same_bits_serial_threaded_or_in_worker_processes(
 ) -> None:
     """The rings may run inline, on threads or on the daemon's worker processes (each sent only
     its ROI's task): the same bits every way, also with the speckled oneshot image and with a
-    ring that moved between the gray images around the depth step (the after-image's window)."""
+    ring that moved between the gray images around the depth step (the after-image's window),
+    and with the IR pair's windows of a matched depth."""
     gray, depth, intr = scene
     first = _canon(locate_frame(gray.image, depth.depth, intr))
     assert _canon(locate_frame(gray.image, depth.depth, intr)) == first
     oneshot = _capture(SCENE, "oneshot")
     moved = _capture("sim://?seed=5&rings=3&tilt_deg=30&motion_mm=0.4&clock=virtual")
-    assert moved[1].after is not None
-    inline = [_canon(locate_pair(g, d, i)) for g, d, i in (oneshot, moved)]
+    matched = _capture(
+        "sim://?seed=7&rings=3&distance_mm=380&tilt_deg=30&clock=virtual&stereo=matched"
+    )
+    assert moved[1].after is not None and matched[1].pair is not None
+    inline = [_canon(locate_pair(g, d, i)) for g, d, i in (oneshot, moved, matched)]
     assert all(json.loads(r)["markers"] for r in inline)
     with ThreadPoolExecutor(2) as pool, ring_processes(2) as rings:
         assert _canon(locate_frame(gray.image, depth.depth, intr, executor=pool)) == first
         got = locate_frame(gray.image, depth.depth, intr, executor=pool, ring_executor=rings)
         assert _canon(got) == first
-        for (g, d, i), want in zip((oneshot, moved), inline, strict=True):
+        for (g, d, i), want in zip((oneshot, moved, matched), inline, strict=True):
             assert _canon(locate_pair(g, d, i, executor=pool, ring_executor=rings)) == want
 
 

@@ -361,10 +361,12 @@ def test_one_frames_disparity_steps_are_stated_where_the_matcher_is_better_than_
 def test_a_matchers_bias_on_the_top_face_is_stated_along_the_line_of_sight() -> None:
     # stereo=matched: depth from a real block matcher, whose sub-pixel estimate on the ring's
     # narrow top face is off by a tenth of a pixel or more (0.25 mm at 380 mm), the same in every
-    # averaged frame. Gates lifted but for the geometry, so each ring gives a pose either way.
+    # averaged frame, and no IR pair to measure the face on. Gates lifted but for the geometry,
+    # so each ring gives a pose either way.
     url = "sim://?seed=7&rings=3&distractors=0&distance_mm=380&tilt_deg=30&clock=virtual"
     gray, depth, intr = _pair(url + "&stereo=matched")
     assert depth.truth is not None and intr.matching_bias_px == MATCHED_BIAS_PX  # type: ignore[attr-defined]
+    depth = replace(depth, pair=None)  # as the OAK driver and takes deliver it (test_pair.py)
     lifted = PipelineConfig(limits=GateLimits(max_r95_mm=99.0, height_tolerance_mm=99.0))
     stated = locate_pair(gray, depth, intr, lifted)
     blind = locate_pair(gray, depth, replace(intr, matching_bias_px=0.0), lifted)  # type: ignore[type-var]
@@ -398,6 +400,7 @@ def test_a_matchers_bias_on_the_top_face_is_stated_along_the_line_of_sight() -> 
     # At the bench's far end the same matcher's bias alone is over the gate, and the reason says so.
     far_url = "sim://?seed=7&rings=3&distractors=0&distance_mm=520&tilt_deg=10&clock=virtual&stereo=matched"
     gray, depth, intr = _pair(far_url)
+    depth = replace(depth, pair=None)
     res = locate_pair(
         gray, depth, intr, PipelineConfig(limits=GateLimits(height_tolerance_mm=99.0))
     )

@@ -310,21 +310,6 @@ class Renderer:
         return (1 - frac) * stack[i0, rows, cols] + frac * stack[i0 + 1, rows, cols]
 
     # --- depth ---------------------------------------------------------------------------------
-    def depth(
-        self,
-        hits: Hits,
-        origin: np.ndarray,
-        mode: QualityMode,
-        rng: np.random.Generator,
-        lux: float = 0.0,
-        sensor: tuple[int, int] | None = None,
-    ) -> np.ndarray:
-        """The uint16 depth map (INTRINSICS.depth_scale units, 0 = invalid) for ``mode``,
-        registered to the gray grid: the mean of the mode's frames, each rounded to the unit.
-        ``lux`` and ``sensor`` (as for :meth:`gray`) light and expose the IR pair that
-        ``stereo=matched`` matches (stereo.py); the depth model does not use them."""
-        return self.depth_and_pair(hits, origin, mode, rng, lux, sensor)[0]
-
     def depth_and_pair(
         self,
         hits: Hits,
@@ -334,8 +319,11 @@ class Renderer:
         lux: float = 0.0,
         sensor: tuple[int, int] | None = None,
     ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
-        """:meth:`depth`, and in ``stereo=matched`` the IR pair it was matched from (the mean of
-        the mode's frames, float32; DepthFrame.pair); the depth model has none."""
+        """The uint16 depth map (INTRINSICS.depth_scale units, 0 = invalid) for ``mode``,
+        registered to the gray grid: the mean of the mode's frames, each rounded to the unit; and
+        in ``stereo=matched`` the IR pair it was matched from (the mean of the mode's frames,
+        float32: DepthFrame.pair), which the depth model has none of. ``lux`` and ``sensor`` (as
+        for :meth:`gray`) light and expose that pair (stereo.py); the depth model ignores them."""
         im = self.imaging
         if im.stereo == "matched":
             return self._matched_depth(hits, origin, mode, rng, lux, sensor)

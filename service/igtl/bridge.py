@@ -104,7 +104,9 @@ class Bridge:
         self._stop = threading.Event()
         self._logged: dict[str, float] = {}
         self._log_lock = threading.Lock()  # its own: _once is called with or without _lock
-        self._zenoh_error: str | None = None  # why there is no Zenoh session yet
+        # Why there is no Zenoh session yet: none until one opens. A client served before the
+        # first attempt fails (it may take seconds on a loaded host) is told so, not "no camera".
+        self._zenoh_error: str | None = f"no Zenoh peer at {', '.join(cfg.connect)} yet"
         if not self._several:
             long = Names(cfg.camera_id, False).too_long()
             if long is not None:
