@@ -13,8 +13,9 @@ right image by that disparity onto the left over the face's pixels only (clear o
 the blur's reach) and move (a, b, c), with a gain and an offset for the two cameras' different
 view of the dots, until the pair agrees (Gauss-Newton on the photometric residual, Lucas-Kanade
 for an affine disparity). No window crosses a wall and the warp is continuous, so neither habit
-applies. The same fit with the slopes held gives the skin's disparity through the hole, from which
-the ring's height is measured as the matcher's depth cannot (its floor is pulled toward the face).
+applies. The same fit with the slopes held gives the skin's disparity through the hole (or
+around the ring), from which the ring's height is measured as the matcher's depth cannot (its
+floor is pulled toward the face).
 
 The parameters' covariance comes from the residuals, inflated for the pixels that share one
 error (the optics' blur and the pre-smoothing correlate neighbours: uncertainty.depth_inflation).
@@ -274,8 +275,9 @@ def _skin_seen(
 @dataclass(frozen=True)
 class PairPlane:
     """The top plane measured on the IR pair, with its offset's variance along the normal (mm^2)
-    and its tilt's covariance about ``basis`` (rad^2), and the ring's height above the skin seen
-    through the hole (mm; None where the hole shows too little of it)."""
+    and its tilt's covariance about ``basis`` (rad^2), and the ring's height above the skin
+    (mm, through the hole or around the ring; None where neither shows enough of it) with the
+    pixels it was measured on."""
 
     plane: Plane
     offset_var: float
@@ -316,8 +318,9 @@ def top_from_pair(
     intr: Intrinsics,
 ) -> PairPlane | None:
     """The top plane from the IR pair, started from the depth's ``plane`` about the gray edges'
-    ``centre`` (mm), over the face's pixels in ``box``, clear of the walls by the blur's reach;
-    None where the source's baseline is not known or the fit does not converge."""
+    ``centre`` (mm), over the face's pixels in the pair's left window, clear of the walls by
+    the blur's reach (``blur_px``, the rim's own); None where the source's baseline is not
+    known or the fit does not converge."""
     if intr.baseline_mm <= 0:
         return None
     z = float(centre[2])

@@ -12,7 +12,9 @@ Order of work, and why:
    with two radii fitted to both (exact perspective correction; see fit.py). Where a wall moves
    the outline seen (tilted rings), that stretch of the edge is left out.
 4. Depth reselected in 3D around that centre (radial bands stay clear of the walls at any tilt),
-   the plane refitted, the edges back-projected again, the height measured again.
+   the plane refitted, the edges back-projected again, the height measured again. Where the
+   frame carries the IR pair the depth was matched from, the top plane and the height are
+   measured on the images instead (pair.py), and the matcher's disparities drop out of both.
 5. ICP against the template, started from the fit; it gives the plane's distance and a first
    normal, which the outline then refines (the cone fit, cone.py); the lateral centre is the
    cone's.
