@@ -256,3 +256,18 @@ def test_matched_depth_nearer_than_the_search_range_is_no_depth_of_the_ring() ->
         ring = z[_ring_window(truth, 11.0)]
         near = np.abs(ring - truth.markers[0].entry_point_mm[2]) < 10.0
         assert (near.mean() > 0.9) == in_range, (mode, near.mean())
+
+
+def test_a_400p_pair_holds_only_what_its_half_size_images_hold() -> None:
+    # The device matches 400P on half-size images, and that is all of the pair it has: the
+    # frame's pair is those images on the output grid, so its finest detail is gone.
+    url = "sim://?seed=2&rings=1&distractors=0&distance_mm=420&tilt_deg=0&clock=virtual&stereo=matched"
+
+    def finest(mode: str) -> float:
+        with camera_for_url(url, clock=VirtualClock()) as cam:
+            _, depth = cam.acquire(mode)
+        assert depth.pair is not None and depth.pair[0].shape == INTRINSICS.shape
+        left = depth.pair[0][300:500, 500:780].astype(float)
+        return float(np.mean(np.abs(np.diff(left, axis=1))) / max(left.mean(), 1.0))
+
+    assert finest("dynamic_fast") < 0.6 * finest("dynamic_balance")

@@ -386,8 +386,8 @@ class Renderer:
             z = stereo.depth_mm(pair[0], pair[1], mode, self.intr.fx, BASELINE_MM)
             z = np.where(z <= oak_settings.MAX_RANGE_MM, z, 0.0)  # the device's threshold filter
             frames.append(np.rint(z * per_mm).astype(np.uint16))
-            sums[0] += pair[0]
-            sums[1] += pair[1]
+            sums[0] += stereo.as_matched(pair[0], mode)
+            sums[1] += stereo.as_matched(pair[1], mode)
         mean = average_depth(frames).astype(np.float64)
         valid = (mean > 0) & ~var.cluster_mask(mean.shape, im.clusters, rng)
         z, valid = var.misalign(mean, valid, im.misalign_px, rng)

@@ -83,6 +83,19 @@ def disparity(left: np.ndarray, right: np.ndarray, mode: QualityMode) -> np.ndar
     return np.asarray(d, dtype=np.float64)
 
 
+def as_matched(image: np.ndarray, mode: QualityMode) -> np.ndarray:
+    """``image`` as the mode's matching grid holds it, back on the output grid (float32): a 400P
+    pair keeps only what its half-size images have, upsampled linearly (the frame contract's
+    grid; DepthFrame.pair)."""
+    s = mode.depth_scale_px
+    img = image.astype(np.float32)
+    if s == 1:
+        return img
+    h, w = img.shape
+    small = cv2.resize(img, (w // s, h // s), interpolation=cv2.INTER_AREA)
+    return np.asarray(cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR))
+
+
 def depth_mm(
     left: np.ndarray, right: np.ndarray, mode: QualityMode, fx: float, baseline_mm: float
 ) -> np.ndarray:

@@ -378,9 +378,9 @@ def _refine(
     pts = back_project(u, v, z, intr)
     lap("cloud")
     hint = np.array([(blob.outer.cx - intr.cx) / intr.fx, (blob.outer.cy - intr.cy) / intr.fy, 1.0])
-    # A matcher pulls the hole's floor toward the face (pair.py), never away: where the pair
-    # will measure the height, the first check only refuses a "top" below the skin.
-    first = _first_plane(blob, pts, u, v, hint, limits, 0.0 if pair is not None else None)
+    # A matcher pulls the hole's floor toward the face (pair.py), as far as flattening the ring
+    # in 400P: where the pair will measure the height, the first check leaves it to the pair.
+    first = _first_plane(blob, pts, u, v, hint, limits, -np.inf if pair is not None else None)
     found = _find_edges(gray, blob, speckle)
     # Half-way through the bracket: where the ring was, on average, while depth was taken.
     found = replace(found, rim=found.rim + motion / 2, hole=found.hole + motion / 2)
