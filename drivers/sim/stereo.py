@@ -7,15 +7,17 @@ comes from an actual matcher run on what the OAK-D Pro's mono pair sees during t
 projector's dots on the scene (flood off, as drivers/oak/camera.py switches it), rendered from the
 left camera and from the right one BASELINE_MM to its right, each with its own sensor noise. So its
 errors are a matcher's, not ours: windows that straddle the ring's 3 mm walls, the walls smoothed
-into ramps, fattening on the side the right camera cannot see, no match on the black matte
-surround or where the dots are too dim, pixel locking of the sub-pixel disparity, and the search
-range's nearest depth (extended disparity's 190 px: about 350 mm on the 800P grid).
+into ramps and the hole's skin pulled toward the face, the black matte surround (where the dots
+are too dim to match) filled in by the smoothness penalty rather than left empty, pixel locking
+of the sub-pixel disparity, and the search range's nearest depth (extended disparity's 190 px:
+about 350 mm on the 800P grid; nearer, wrong matches far behind or none).
 
 The matcher is OpenCV's semi-global block matcher, not the device's census-based engine, whose
 parameters are not public; what is known of the device is applied as its settings say
 (drivers/oak/settings.py): the mode's grid (400P matches on half-size images and is repeated back
 to the output grid), its sub-pixel bits where they are coarser than OpenCV's 1/16 px, the 5x5
-median of the unaveraged modes, the left-right check, and the driver's mean of a mode's frames.
+median of the modes that are not static, the left-right check, and the driver's mean of a
+mode's frames.
 The spatial filter of the static modes is not modelled. What this still shares with our own
 renderer: the scene, its materials and the dot pattern (render.py).
 """

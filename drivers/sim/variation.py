@@ -74,10 +74,11 @@ class ImagingParams:
     # noise, fatten_px does not apply, and the clusters and misalignment apply to its result.
     stereo: str = field(default="model", metadata={"choices": ("model", "matched")})
     # The projector's dots, which only oneshot's gray image shows (its depth step has them in
-    # every mode, but our depth model does not render them): one dot's Gaussian sigma and how
-    # many dots per pixel, both on the projector's grid (close to the camera's at any distance).
-    # Nominal: about 2 px across, one per 16 px. The OAK-D Pro's own pattern has not been
-    # measured here, so the bench sweeps both toward larger and sparser dots.
+    # every mode: the depth model does not render them, stereo=matched matches them): one dot's
+    # Gaussian sigma and how many dots per pixel, both on the projector's grid (close to the
+    # camera's at any distance). Nominal: about 2 px across, one per 16 px. The OAK-D Pro's own
+    # pattern has not been measured here, so the bench sweeps both toward larger and sparser
+    # dots (in oneshot: the matrix's stereo=matched cell keeps the nominal pattern).
     dot_sigma_px: float = field(default=0.7, metadata={"range": (0.4, 3.0), "shows_in": "oneshot"})
     dot_density: float = field(
         default=0.0625, metadata={"range": (0.005, 0.15), "shows_in": "oneshot"}
