@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ringlocd.frames import Intrinsics
+from ringlocd.pipeline.numeric import norms
 
 
 def back_project(u: np.ndarray, v: np.ndarray, z_mm: np.ndarray, intr: Intrinsics) -> np.ndarray:
@@ -17,3 +18,10 @@ def back_project(u: np.ndarray, v: np.ndarray, z_mm: np.ndarray, intr: Intrinsic
 def pixel_rays(u: np.ndarray, v: np.ndarray, intr: Intrinsics) -> np.ndarray:
     """(N, 3) ray directions (z = 1) through pixels (u, v)."""
     return np.column_stack([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, np.ones_like(u)])
+
+
+def axis_distance(points: np.ndarray, axis: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """Distance (mm) of each point (N, 3) from the line through ``centre`` along the unit
+    ``axis`` (a ring's axis: its plane's normal)."""
+    rel = points - centre
+    return norms(rel - np.outer(rel @ axis, axis), axis=1)

@@ -30,9 +30,8 @@ import numpy as np
 
 from ringlocd.frames import Intrinsics
 from ringlocd.geometry import RING
-from ringlocd.pipeline.cloud import pixel_rays
+from ringlocd.pipeline.cloud import axis_distance, pixel_rays
 from ringlocd.pipeline.fit import Plane
-from ringlocd.pipeline.numeric import norms
 from ringlocd.pipeline.uncertainty import depth_inflation
 
 SMOOTH_PX = 0.7  # both images alike: it keeps the warp's linearisation valid over a dot
@@ -103,7 +102,6 @@ class PairFit:
     cov: np.ndarray
     origin: tuple[float, float]
     pixels: int
-    rms_dn: float
 
 
 def _affine_of(plane: Plane, origin: tuple[float, float], intr: Intrinsics) -> np.ndarray:
@@ -191,8 +189,7 @@ def fit_disparity(
     k = [free.index(i) for i in (0, 1, 2) if i in free]
     idx = [i for i in (0, 1, 2) if i in free]
     cov[np.ix_(idx, idx)] = cov_free[np.ix_(k, k)]
-    rms = float(np.sqrt(np.mean(res**2)))
-    return PairFit(p[:3].copy(), cov, origin, len(us), rms)
+    return PairFit(p[:3].copy(), cov, origin, len(us))
 
 
 def _searched(
@@ -220,18 +217,22 @@ def _searched(
     return np.array([start[0], start[1], best_c])
 
 
+def _box_rays(box: tuple, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every pixel (u, v) of ``box`` and its ray."""
+    x, y, w, h = box
+    vv, uu = np.mgrid[y : y + h, x : x + w]
+    us, vs = uu.ravel(), vv.ravel()
+    return us, vs, pixel_rays(us.astype(float), vs.astype(float), intr)
+
+
 def _band(
     plane: Plane, centre: np.ndarray, intr: Intrinsics, r_lo: float, r_hi: float, box: tuple
 ) -> tuple[np.ndarray, np.ndarray]:
     """The pixels of ``box`` whose ray meets ``plane`` between radii r_lo and r_hi (mm) of
     ``centre``."""
-    x, y, w, h = box
-    vv, uu = np.mgrid[y : y + h, x : x + w]
-    us, vs = uu.ravel(), vv.ravel()
-    hit = plane.intersect(pixel_rays(us.astype(float), vs.astype(float), intr))
-    rel = hit - centre
-    radial = norms(rel - np.outer(rel @ plane.normal, plane.normal), axis=1)
-    keep = (radial > r_lo) & (radial < r_hi)
+    us, vs, rays = _box_rays(box, intr)
+    r = axis_distance(plane.intersect(rays), plane.normal, centre)
+    keep = (r > r_lo) & (r < r_hi)
     return us[keep], vs[keep]
 
 
@@ -246,15 +247,11 @@ def _skin_seen(
     ceramic reaches the pixel."""
     floor = Plane(top.normal, top.d + RING.height_mm, 0.0, 0)
     below = centre - RING.height_mm * top.normal
-    x, y, w, h = box
-    vv, uu = np.mgrid[y : y + h, x : x + w]
-    us, vs = uu.ravel(), vv.ravel()
-    rays = pixel_rays(us.astype(float), vs.astype(float), intr)
+    us, vs, rays = _box_rays(box, intr)
     skin = floor.intersect(rays)
 
     def radius(points: np.ndarray, at: np.ndarray) -> np.ndarray:
-        rel = points - at
-        return norms(rel - np.outer(rel @ top.normal, top.normal), axis=1)
+        return axis_distance(points, top.normal, at)
 
     right = np.array([intr.baseline_mm, 0.0, 0.0])
     to_skin = skin - right
@@ -283,7 +280,6 @@ class PairPlane:
     offset_var: float
     tilt_cov: np.ndarray
     height_mm: float | None
-    pixels: int
     floor_pixels: int
 
 
@@ -339,7 +335,7 @@ def top_from_pair(
     offset_var, tilt_cov = _plane_cov(fit, centre, basis, intr)
     on_top = top.intersect((centre / centre[2])[None, :])[0]
     height, floor_pixels = _height(pair, top, fit, on_top, margin, intr)
-    return PairPlane(top, offset_var, tilt_cov, height, fit.pixels, floor_pixels)
+    return PairPlane(top, offset_var, tilt_cov, height, floor_pixels)
 
 
 def _height(

@@ -36,7 +36,7 @@ from ringlocd.frames import Intrinsics
 from ringlocd.geometry import RING
 from ringlocd.modes import DisparityGrid
 from ringlocd.pipeline import edges, fillet
-from ringlocd.pipeline.cloud import back_project, pixel_rays
+from ringlocd.pipeline.cloud import axis_distance, back_project, pixel_rays
 from ringlocd.pipeline.cone import Cone, fit_cone
 from ringlocd.pipeline.coregister import Shift, estimate_shift
 from ringlocd.pipeline.fit import (
@@ -250,8 +250,7 @@ def _cone(
 
 def _radial(pts: np.ndarray, plane: Plane, centre: np.ndarray) -> np.ndarray:
     """Distance of each point from the axis through ``centre`` along the plane's normal."""
-    rel = pts - centre
-    return norms(rel - np.outer(rel @ plane.normal, plane.normal), axis=1)
+    return axis_distance(pts, plane.normal, centre)
 
 
 def _height(
