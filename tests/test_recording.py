@@ -126,6 +126,11 @@ def _break(root: Path, how: str) -> str:
         doc["baseline_mm"] = -75.0
         (root / "camera.json").write_text(json.dumps(doc))
         return "camera.json"
+    if how in ("negative matching bias", "text matching bias"):
+        doc = json.loads((root / "camera.json").read_text())
+        doc["matching_bias_px"] = -0.1 if how.startswith("negative") else "0.1"
+        (root / "camera.json").write_text(json.dumps(doc))
+        return "'matching_bias_px' must be"  # the key, in camera.json's error
     if how == "missing png":
         (root / "000001.depth.png").unlink()
         return "000001.depth.png"
@@ -153,6 +158,8 @@ def _break(root: Path, how: str) -> str:
         "bad json",
         "bad schema",
         "negative baseline",
+        "negative matching bias",
+        "text matching bias",
         "missing png",
         "8-bit depth",
         "wrong size",
