@@ -125,7 +125,7 @@ class ReplayCamera(Camera):
         f = self._read(self.take.depth, i)
         seq = self._relabel(f.seq)
         after = None if f.after is None else replace(f.after, seq=seq)
-        return DepthFrame(f.depth, seq, f.stamp_ns, f.mode, f.device_ns, f.truth, after)
+        return replace(f, seq=seq, after=after)  # the rest (the IR pair too) as recorded
 
     def _capture_gray(self, mode: QualityMode) -> GrayFrame:
         return self._gray_at(self._position())

@@ -127,7 +127,7 @@ class DepthFrame:
     ``pair`` is the rectified IR pair (left, right; float32 H x W, the mean of the mode's frames)
     the depth was matched from, where the source delivers it: the pipeline then measures each
     ring's top plane on the images instead of the matcher's disparities (pipeline/pair.py).
-    The simulator's ``stereo=matched`` does; the OAK driver and takes do not yet.
+    The simulator's ``stereo=matched``, the OAK driver and takes that recorded it do.
     """
 
     depth: np.ndarray

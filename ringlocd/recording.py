@@ -8,11 +8,16 @@ A take is a directory::
     frames.jsonl     {"index": i, "gray_stamp_ns": int, "depth_stamp_ns": int, "mode": "..."}
                      one line per frame, indices strictly increasing. Extra keys are allowed;
                      ringlocd's own: the device clocks ("gray_device_ns", ...), the
-                     after-image's stamps, and "gray_exposure" (GrayFrame.exposure, when not 1).
+                     after-image's stamps, "gray_exposure" (GrayFrame.exposure, when not 1) and
+                     "pair_units_per_dn" (the IR pair's unit, when the take holds one).
     NNNNNN.gray.png  8-bit, one channel       (NNNNNN = zero-padded index)
     NNNNNN.depth.png 16-bit, one channel, 0 = invalid, registered to the gray image
     NNNNNN.after.png optional: 8-bit, the gray image after the depth step (DepthFrame.after),
                      when frames.jsonl's line has "after_stamp_ns"
+    NNNNNN.left.png  optional: the rectified IR pair the depth was matched from (DepthFrame.pair,
+    NNNNNN.right.png the mean of the mode's frames), 8- or 16-bit, one channel, in 1/u of the
+                     sensor's 8-bit level, when frames.jsonl's line has "pair_units_per_dn": u
+                     (ringlocd writes 16-bit at u = PAIR_UNITS_PER_DN)
     truth.jsonl      optional: {"index": i, "markers": [{"entry_point_mm": [x, y, z],
                      "normal": [nx, ny, nz]}], ...}
 
@@ -39,6 +44,9 @@ SCHEMA = "ringloc.recording/1"
 CAMERA_JSON = "camera.json"
 FRAMES_JSONL = "frames.jsonl"
 TRUTH_JSONL = "truth.jsonl"
+# The IR pair's unit when ringlocd writes it: the mean of 1-6 or 8 frames of 8 bits lies on this
+# grid exactly (the mode table's frame counts), and 255 of them still fit in 16 bits.
+PAIR_UNITS_PER_DN = 240
 
 
 def gray_name(index: int) -> str:
@@ -56,6 +64,11 @@ def after_name(index: int) -> str:
     return f"{index:06d}.after.png"
 
 
+def pair_names(index: int) -> tuple[str, str]:
+    """File names of frame ``index``'s IR pair (left, right)."""
+    return f"{index:06d}.left.png", f"{index:06d}.right.png"
+
+
 @dataclass(frozen=True)
 class FrameEntry:
     """One line of frames.jsonl."""
@@ -69,6 +82,7 @@ class FrameEntry:
     after_stamp_ns: int | None = None  # present when the take holds the after-image
     after_device_ns: int | None = None
     gray_exposure: float = 1.0  # the exposure the gray image had, as a multiple of its mode's
+    pair_units_per_dn: float | None = None  # present when the take holds the IR pair
 
 
 # --- camera.json ---------------------------------------------------------------------------------
@@ -205,11 +219,11 @@ def _int_field(where: str, doc: dict[str, Any], key: str) -> int:
     return value
 
 
-def _exposure_field(where: str, doc: dict[str, Any]) -> float:
-    value = doc.get("gray_exposure", 1.0)
+def _positive_field(where: str, doc: dict[str, Any], key: str, default: float) -> float:
+    value = doc.get(key, default)
     ok = isinstance(value, int | float) and not isinstance(value, bool)
     if not ok or not math.isfinite(value) or value <= 0:
-        raise BadRecording(where, f"'gray_exposure' must be a positive number, got {value!r}")
+        raise BadRecording(where, f"{key!r} must be a positive number, got {value!r}")
     return float(value)
 
 
@@ -234,7 +248,10 @@ def parse_frames(path: Path) -> list[FrameEntry]:
                 _int_field(where, doc, "depth_stamp_ns"),
                 str(mode),
                 **optional,
-                gray_exposure=_exposure_field(where, doc),
+                gray_exposure=_positive_field(where, doc, "gray_exposure", 1.0),
+                pair_units_per_dn=_positive_field(where, doc, "pair_units_per_dn", 1.0)
+                if "pair_units_per_dn" in doc
+                else None,
             )
         )
     if not entries:
@@ -303,19 +320,24 @@ def truth_json(index: int, truth: Truth) -> dict[str, Any]:
 
 
 # --- images --------------------------------------------------------------------------------------
-def read_image(path: Path, dtype: type, shape: tuple[int, int]) -> np.ndarray:
-    """Read one PNG and check it is single-channel ``dtype`` of ``shape``."""
+_BITS = {np.dtype(np.uint8): "8-bit", np.dtype(np.uint16): "16-bit"}
+
+
+def read_image(path: Path, dtype: type | tuple[type, ...], shape: tuple[int, int]) -> np.ndarray:
+    """Read one PNG and check it is single-channel ``dtype`` (or one of them) of ``shape``."""
     if not path.exists():
         raise BadRecording(path, "missing file")
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise BadRecording(path, "not a readable PNG image")
-    want = "8-bit" if dtype is np.uint8 else "16-bit"
+    allowed = [np.dtype(d) for d in (dtype if isinstance(dtype, tuple) else (dtype,))]
     if image.ndim != 2:
         raise BadRecording(path, f"expected one channel, got {image.shape[2]} channels")
-    if image.dtype != dtype:
-        got = {np.dtype(np.uint8): "8-bit", np.dtype(np.uint16): "16-bit"}.get(image.dtype)
-        raise BadRecording(path, f"expected a {want} image, got {got or image.dtype}")
+    if image.dtype not in allowed:
+        want = " or ".join(_BITS[d] for d in allowed)
+        raise BadRecording(
+            path, f"expected a {want} image, got {_BITS.get(image.dtype, image.dtype)}"
+        )
     if image.shape != shape:
         raise BadRecording(
             path,
@@ -377,7 +399,23 @@ class Take:
             e.depth_device_ns,
             self.truth.get(e.index),
             after,
+            self._pair(e),
         )
+
+    def _pair(self, e: FrameEntry) -> tuple[np.ndarray, np.ndarray] | None:
+        """Frame ``e``'s IR pair in DN (float32), where the take holds one."""
+        if e.pair_units_per_dn is None:
+            return None
+        units = e.pair_units_per_dn
+        left, right = (
+            # In float64 first: the mean of n 8-bit frames, k / n, then comes back as the
+            # float32 the source delivered (k / n rounded once).
+            (
+                read_image(self.root / name, (np.uint8, np.uint16), self.intrinsics.shape) / units
+            ).astype(np.float32)
+            for name in pair_names(e.index)
+        )
+        return left, right
 
 
 class TakeWriter:
@@ -420,6 +458,11 @@ class TakeWriter:
             line["after_stamp_ns"] = depth.after.stamp_ns
             if depth.after.device_ns is not None:
                 line["after_device_ns"] = depth.after.device_ns
+        if depth.pair is not None:
+            for name, image in zip(pair_names(index), depth.pair, strict=True):
+                units = np.rint(np.asarray(image, np.float64) * PAIR_UNITS_PER_DN)
+                _write_png(self.root / name, np.clip(units, 0, 65535).astype(np.uint16))
+            line["pair_units_per_dn"] = PAIR_UNITS_PER_DN
         self._frames.write(json.dumps(line) + "\n")
         self._frames.flush()
         # The format keeps one truth per frame: the depth step's, which fixes the 3D geometry.

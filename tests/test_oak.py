@@ -27,7 +27,7 @@ from ringlocd.modes import MODES, REFERENCE_EXPOSURE_US, REFERENCE_ISO
 
 from .conftest import camera_attached
 from .daemon_util import client, endpoint, free_port, get_json
-from .fakes.fake_depthai import FLOOD_PX, PROJECTOR_PX, SCENE_MM, FakeOak
+from .fakes.fake_depthai import FLOOD_PX, PROJECTOR_PX, SCENE_MM, SEQUENCE_PX, FakeOak
 from .fakes.fake_usb import FakeUsbBackend, FakeUsbDevice
 
 
@@ -59,6 +59,36 @@ def test_oneshot_pairs_meet_on_one_exposure_however_slow_the_host() -> None:
         for _ in range(4):
             gray, depth = cam.capture_oneshot("oneshot")
             assert gray.seq == depth.seq and gray.image[PROJECTOR_PX] == 255
+
+
+def _row_shift(left: np.ndarray, right: np.ndarray, search: range) -> int:
+    """The shift along the rows that best lays ``right`` over ``left`` (px)."""
+    a, b = (img[100:700].astype(np.float64) - img[100:700].mean() for img in (left, right))
+    return max(search, key=lambda d: float((a[:, d:] * b[:, : b.shape[1] - d]).mean()))
+
+
+def test_each_depth_frame_carries_the_ir_pair_of_its_own_exposures() -> None:
+    # The pipeline measures each ring's face on the pair (pipeline/pair.py), so it must be the
+    # projector-lit pair the depth was matched from, registered as the device rectified it. The
+    # fake's right queue loses every third frame and numbers its frames one off the others'.
+    assert {"rectifiedLeft", "rectifiedRight", "depth"} <= set(dir(dai.node.StereoDepth))
+    oak = FakeOak(drop_right_every=3, right_sequence_offset=1)
+    with OakCamera("oak://", backend=oak.backend()) as cam:
+        for name in ("static_quality", "dynamic_fast", "oneshot"):  # 8 frames; 400P; one shot
+            mode = MODES[name]
+            gray, depth = cam.acquire(mode)
+            assert depth.pair is not None
+            left, right = depth.pair
+            assert left.shape == right.shape == (800, 1280) and left.dtype == np.float32
+            assert left[PROJECTOR_PX] == 255  # the depth step's light ...
+            assert left[FLOOD_PX] == (100 * mode.flood if mode.oneshot else 0)
+            assert left[SEQUENCE_PX] == right[SEQUENCE_PX]  # ... and the same exposures
+            intr = cam.intrinsics
+            disparity = intr.fx * intr.baseline_mm / SCENE_MM  # the plane's, 165.2 px at 800P
+            assert abs(_row_shift(left, right, range(150, 180)) - disparity) < 0.5
+            if mode.oneshot:
+                assert np.array_equal(left, gray.image)  # one exposure: the gray is the left
+        assert cam.discarded > 0
 
 
 def test_without_settle_frames_the_light_delay_spoils_the_gray_image(

@@ -6,6 +6,7 @@ import json
 import shutil
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -16,6 +17,7 @@ from ringlocd.cli import main as cli_main
 from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
 from ringlocd.errors import BadRecording, EndOfStream
+from ringlocd.pipeline import locate_pair
 from ringlocd.recording import gray_name
 
 from .conftest import SIM_URL
@@ -42,6 +44,34 @@ def test_record_then_replay_is_bit_exact(sim_take: Path) -> None:
             replay.acquire("static_balance")
 
 
+MATCHED_URL = "sim://?seed=7&rings=2&distractors=0&distance_mm=380&tilt_deg=20&stereo=matched"
+
+
+def test_a_take_keeps_the_ir_pair_and_replays_its_poses_bit_exact(tmp_path: Path) -> None:
+    # The simulator's matched depth carries the IR pair it was matched from: a take must keep it,
+    # or a recorded case would replay through the matcher's depth instead, to other poses.
+    out = tmp_path / "matched"
+    rc = cli_main(["record", "--source", MATCHED_URL, "--frames", "1", "--out", str(out)])
+    assert rc == 0
+    assert {p.name for p in out.glob("000000.*.png")} >= {"000000.left.png", "000000.right.png"}
+    live = camera_for_url(MATCHED_URL)
+    replay = camera_for_url(f"replay://{out}?pace=fast")
+    with live, replay:
+        g0, d0 = live.acquire("static_balance")
+        g1, d1 = replay.acquire("static_balance")
+        intr = replay.intrinsics
+    assert d0.pair is not None and d1.pair is not None
+    for a, b in zip(d0.pair, d1.pair, strict=True):
+        assert b.dtype == np.float32 and np.array_equal(a, b)  # the mean of 6 frames, exactly
+    p0, p1 = locate_pair(g0, d0, intr), locate_pair(g1, d1, intr)
+    assert p0.markers and [(m.entry_point_mm, m.r95_mm) for m in p0.markers] == [
+        (m.entry_point_mm, m.r95_mm) for m in p1.markers
+    ]
+    # ... and they are the pair's poses, not the matcher's depth's.
+    without = locate_pair(g1, replace(d1, pair=None), intr)
+    assert [m.entry_point_mm for m in without.markers] != [m.entry_point_mm for m in p1.markers]
+
+
 def _independent_take(root: Path, n: int = 2, width: int = 64, height: int = 48) -> Path:
     """Write a take the way another tool would: plain json and OpenCV, no ringlocd code."""
     root.mkdir()
@@ -62,18 +92,19 @@ def _independent_take(root: Path, n: int = 2, width: int = 64, height: int = 48)
             depth = rng.integers(0, 2000, (height, width), dtype=np.uint16)
             cv2.imwrite(str(root / f"{i:06d}.gray.png"), gray)
             cv2.imwrite(str(root / f"{i:06d}.depth.png"), depth)
-            f.write(
-                json.dumps(
-                    {
-                        "index": i,
-                        "gray_stamp_ns": 1000 + 10 * i,
-                        "depth_stamp_ns": 1005 + 10 * i,
-                        "mode": "oneshot",
-                        "note": "extra keys are allowed",
-                    }
-                )
-                + "\n"
-            )
+            line = {
+                "index": i,
+                "gray_stamp_ns": 1000 + 10 * i,
+                "depth_stamp_ns": 1005 + 10 * i,
+                "mode": "oneshot",
+                "note": "extra keys are allowed",
+            }
+            if i == 1:  # the IR pair, 8-bit in quarters of the sensor's level
+                for side in ("left", "right"):
+                    ir = rng.integers(0, 256, (height, width), dtype=np.uint8)
+                    cv2.imwrite(str(root / f"{i:06d}.{side}.png"), ir)
+                line["pair_units_per_dn"] = 4
+            f.write(json.dumps(line) + "\n")
     return root
 
 
@@ -95,6 +126,10 @@ def test_replay_reads_a_take_from_another_writer(tmp_path: Path) -> None:
         assert np.array_equal(g.image, cv2.imread(str(root / "000000.gray.png"), -1))
         assert np.array_equal(d.depth, cv2.imread(str(root / "000000.depth.png"), -1))
         assert (g.seq, g.stamp_ns, d.stamp_ns, g.truth) == (0, 1000, 1005, None)
+        assert d.pair is None  # no "pair_units_per_dn": no pair
+        _, d = cam.acquire("oneshot")
+        assert d.pair is not None  # an 8-bit pair at its own unit
+        assert np.array_equal(d.pair[1] * 4, cv2.imread(str(root / "000001.right.png"), -1))
 
 
 def test_replay_keeps_the_recorded_pace_on_the_clock(tmp_path: Path) -> None:
@@ -143,6 +178,17 @@ def _break(root: Path, how: str) -> str:
     if how == "colour gray":
         cv2.imwrite(str(root / "000000.gray.png"), np.zeros((48, 64, 3), np.uint8))
         return "000000.gray.png"
+    if how == "missing pair image":
+        (root / "000001.right.png").unlink()
+        return "000001.right.png"
+    if how == "colour pair image":
+        cv2.imwrite(str(root / "000001.left.png"), np.zeros((48, 64, 3), np.uint8))
+        return "000001.left.png"
+    if how == "zero pair unit":
+        lines = (root / "frames.jsonl").read_text().splitlines()
+        lines[1] = lines[1].replace('"pair_units_per_dn": 4', '"pair_units_per_dn": 0')
+        (root / "frames.jsonl").write_text("\n".join(lines) + "\n")
+        return "frames.jsonl:2"
     if how == "unknown mode":
         lines = (root / "frames.jsonl").read_text().splitlines()
         lines[1] = lines[1].replace("oneshot", "warp")
@@ -164,6 +210,9 @@ def _break(root: Path, how: str) -> str:
         "8-bit depth",
         "wrong size",
         "colour gray",
+        "missing pair image",
+        "colour pair image",
+        "zero pair unit",
         "unknown mode",
     ],
 )

@@ -42,7 +42,7 @@ class RawFrame:
 class StreamSettings:
     """Everything that needs a pipeline (re)build when it changes."""
 
-    width: int  # output grid: the rectified left mono image
+    width: int  # output grid: the rectified left mono image, as the camera contract delivers it
     height: int
     stereo_width: int  # grid stereo matching runs on (400P or 800P)
     stereo_height: int
@@ -89,12 +89,19 @@ class OakLink(Protocol):
         later, so frames say what they had (RawFrame.exposure_s, RawFrame.iso)."""
         ...
 
-    def next_gray(self, timeout_s: float) -> RawFrame | None:
-        """The next rectified-left frame (uint8), or None after ``timeout_s``."""
+    def next_left(self, timeout_s: float) -> RawFrame | None:
+        """The next rectified-left frame (uint8, on the stereo grid: the gray image, and the
+        left of the IR pair), or None after ``timeout_s``."""
+        ...
+
+    def next_right(self, timeout_s: float) -> RawFrame | None:
+        """The next rectified-right frame (uint8, on the stereo grid), or None."""
         ...
 
     def next_depth(self, timeout_s: float) -> RawFrame | None:
-        """The next depth frame (uint16 mm, aligned to rectified left), or None."""
+        """The next depth frame (uint16 in the depth unit, aligned to rectified left), or None.
+        The three streams of one exposure carry one sequence number; each queue drops its own
+        oldest frames when the host falls behind."""
         ...
 
     def usb_speed(self) -> str:

@@ -10,6 +10,11 @@ the mode table's times). Depth of a mode that averages N frames is the per-pixel
 frames, over the frames where the pixel is valid; a pixel valid in fewer than half stays 0. The
 device sends depth in 1/8 mm (settings.DEPTH_UNITS_PER_M), and the mean keeps that unit.
 
+The depth frame also carries the rectified IR pair its frames were matched from (the mean of the
+same exposures' rectified left and right, DepthFrame.pair): the pipeline measures each ring's face
+on it, where the device's own matcher has an unmeasured bias (pipeline/pair.py). The three
+streams are matched by their device timestamps, never by arrival order (_shots says why).
+
 Faults (DeviceLost from the backend) close the link and raise CameraUnavailable; the next open()
 rediscovers the device and rebuilds the pipeline. Construction never touches the device.
 """
@@ -19,8 +24,10 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, TypeVar
 
+import cv2
 import numpy as np
 
 from ringlocd.drivers.base import Camera, DeviceFacts
@@ -45,6 +52,7 @@ T = TypeVar("T")
 TIMEOUT_MARGIN_S = 1.0  # beyond a step's expected time before a capture counts as stalled
 USB_RESET_EVERY_S = 60.0  # a stuck device gets at most one USB reset in this long
 SWITCH_PROBE_FRAMES = 8  # gray frames watched after a light switch (ringlocd check)
+SAME_EXPOSURE_PERIODS = 0.25  # frames stamped closer than this (in frame periods) are one exposure
 
 
 def default_backend() -> OakBackend:
@@ -297,7 +305,7 @@ class OakCamera(Camera):
         deadline = commanded + 2.0
         levels: list[float] = []
         while len(levels) < SWITCH_PROBE_FRAMES and time.monotonic() < deadline:
-            frame = link.next_gray(0.5)
+            frame = link.next_left(0.5)
             if frame is not None and frame.host_s >= commanded:
                 h, w = frame.data.shape
                 levels.append(float(frame.data[h // 4 : 3 * h // 4, w // 4 : 3 * w // 4].mean()))
@@ -311,7 +319,7 @@ class OakCamera(Camera):
         exposure = self._set_exposure(link, mode)
         after = self._switch(link, 0.0, mode.flood)
         deadline = time.monotonic() + mode.gray_s + TIMEOUT_MARGIN_S
-        (frame,) = self._clean_frames(link.next_gray, after, 1, deadline, "gray", exposure)
+        (frame,) = self._clean_frames(link.next_left, after, 1, deadline, "gray", exposure)
         return self._gray_frame(frame, mode, self._next_seq(), exposure)
 
     def _gray_frame(
@@ -320,7 +328,7 @@ class OakCamera(Camera):
         stamp, dev = self._stamp(frame)
         had = _stated_exposure(frame) or exposure
         return GrayFrame(
-            np.ascontiguousarray(frame.data, np.uint8),
+            np.ascontiguousarray(self._on_grid(frame.data, "rectified-left", frame.sequence)),
             seq,
             stamp,
             mode.name,
@@ -333,39 +341,83 @@ class OakCamera(Camera):
         exposure = self._set_exposure(link, mode)  # in force already after a pair's gray step
         after = self._switch(link, mode.projector, 0.0)
         deadline = time.monotonic() + mode.depth_s + TIMEOUT_MARGIN_S
-        frames = self._clean_frames(
-            link.next_depth, after, mode.depth_frames, deadline, "depth", exposure
-        )
-        depth = self._to_grid(average_depth([f.data for f in frames]))
-        stamp, dev = self._stamp(frames[-1])
-        return DepthFrame(depth, self._next_seq(), stamp, mode.name, dev)
+        shots = self._shots(link, after, mode.depth_frames, deadline, exposure)
+        depth = self._to_grid(average_depth([shot.depth.data for shot in shots]))
+        stamp, dev = self._stamp(shots[-1].depth)
+        return DepthFrame(depth, self._next_seq(), stamp, mode.name, dev, pair=self._pair(shots))
 
     def _oneshot(self, mode: QualityMode) -> tuple[GrayFrame, DepthFrame]:
         link = self._ready(mode)
         exposure = self._set_exposure(link, mode)
         after = self._switch(link, mode.projector, mode.flood)
         deadline = time.monotonic() + mode.acquisition_s + TIMEOUT_MARGIN_S
-        (gray,) = self._clean_frames(link.next_gray, after, 1, deadline, "gray", exposure)
-        (depth,) = self._clean_frames(link.next_depth, after, 1, deadline, "depth")
-        # The same exposure on both streams: step the one that is behind until the sequence
-        # numbers meet. A slow host may find the other queue has already dropped the match.
-        while gray.sequence != depth.sequence:
-            if gray.sequence < depth.sequence:
-                (gray,) = self._clean_frames(link.next_gray, after, 1, deadline, "gray", exposure)
-            else:
-                (depth,) = self._clean_frames(link.next_depth, after, 1, deadline, "depth")
+        # One exposure for both: its rectified left is the gray image, under both lights.
+        (shot,) = self._shots(link, after, 1, deadline, exposure)
         seq = self._next_seq()
-        gray_frame = self._gray_frame(gray, mode, seq, exposure)
-        return (
-            gray_frame,
-            DepthFrame(
-                self._to_grid(depth.data),
-                seq,
-                gray_frame.stamp_ns,
-                mode.name,
-                gray_frame.device_ns,
-            ),
+        gray = self._gray_frame(shot.left, mode, seq, exposure)
+        depth = self._to_grid(shot.depth.data)
+        pair = self._pair([shot])
+        return gray, DepthFrame(depth, seq, gray.stamp_ns, mode.name, gray.device_ns, pair=pair)
+
+    def _shots(
+        self,
+        link: OakLink,
+        after_s: float,
+        count: int,
+        deadline_s: float,
+        exposure: tuple[int, int],
+    ) -> list[_Shot]:
+        """``count`` exposures after ``after_s``, each as its depth and the rectified pair it
+        was matched from: the three streams' frames of one exposure. Each queue drops its own
+        oldest frames when the host falls behind, so an exposure one of them lost is skipped
+        (and counted in ``discarded``) rather than paired with its neighbour's.
+
+        Frames of one exposure are found by their device timestamps, not their sequence
+        numbers: the two mono cameras keep counters of their own, which depthai users have seen
+        one apart on frames exposed microseconds apart (luxonis/depthai-ros#441)."""
+
+        def clean(read: Callable[[float], RawFrame | None], what: str, **kw: Any) -> RawFrame:
+            return self._clean_frames(read, after_s, 1, deadline_s, what, **kw)[0]
+
+        # Exposures lie a frame period apart: anything within a quarter of one is the same.
+        same_s = SAME_EXPOSURE_PERIODS / link.settings.fps
+        # The exposure is checked on the left camera's own frames (the gray image's stream).
+        left = _InOrder(lambda: clean(link.next_left, "rectified-left", exposure=exposure), same_s)
+        right = _InOrder(lambda: clean(link.next_right, "rectified-right"), same_s)
+        shots: list[_Shot] = []
+        while len(shots) < count:
+            depth = clean(link.next_depth, "depth")
+            pair = left.at(depth.device_s), right.at(depth.device_s)
+            if pair[0] is None or pair[1] is None:
+                self.discarded += 1
+                continue
+            shots.append(_Shot(depth, pair[0], pair[1]))
+        return shots
+
+    def _pair(self, shots: list[_Shot]) -> tuple[np.ndarray, np.ndarray]:
+        """The mean of the shots' rectified pair on the output grid (float32, DN):
+        DepthFrame.pair, the images the pipeline measures each ring's face on."""
+        last = shots[-1]
+        left = self._on_grid(_mean([s.left for s in shots]), "rectified-left", last.left.sequence)
+        right = self._on_grid(
+            _mean([s.right for s in shots]), "rectified-right", last.right.sequence
         )
+        return left, right
+
+    def _on_grid(self, image: np.ndarray, what: str, sequence: int) -> np.ndarray:
+        """A rectified image on the output grid. 400P modes match on 640x400; the contract's
+        grid is 800P, so those are upsampled linearly (the depth is repeated 2x2: _to_grid)."""
+        assert self._link is not None
+        s = self._link.settings
+        if image.shape == (s.height, s.width):
+            return image
+        if image.shape != (s.stereo_height, s.stereo_width):
+            raise BadFrame(
+                f"{self.url}: {what} frame {sequence} is {image.shape[1]}x{image.shape[0]}, "
+                f"expected {s.width}x{s.height} or the stereo grid "
+                f"{s.stereo_width}x{s.stereo_height}"
+            )
+        return np.asarray(cv2.resize(image, (s.width, s.height), interpolation=cv2.INTER_LINEAR))
 
     def _to_grid(self, depth: np.ndarray) -> np.ndarray:
         """Depth on the output grid. Only the 400P stereo grid is resized (repeated 2x2, aligned
@@ -390,6 +442,44 @@ class OakCamera(Camera):
 
     def _capture_oneshot(self, mode: QualityMode) -> tuple[GrayFrame, DepthFrame]:
         return self._guard(lambda: self._oneshot(mode))
+
+
+@dataclass(frozen=True)
+class _Shot:
+    """One exposure of the depth step: its depth and the rectified pair it was matched from."""
+
+    depth: RawFrame
+    left: RawFrame
+    right: RawFrame
+
+
+class _InOrder:
+    """One stream read in order for the frames of given exposures. A frame read past the one
+    asked for belongs to a later exposure, so it is held for that one."""
+
+    def __init__(self, read: Callable[[], RawFrame], tolerance_s: float) -> None:
+        self._read = read
+        self._tolerance_s = tolerance_s
+        self._held: RawFrame | None = None
+
+    def at(self, device_s: float) -> RawFrame | None:
+        """The frame exposed at ``device_s`` (the device's clock); None where the queue
+        dropped it."""
+        while True:
+            frame = self._held if self._held is not None else self._read()
+            self._held = None
+            if abs(frame.device_s - device_s) <= self._tolerance_s:
+                return frame
+            if frame.device_s > device_s:
+                self._held = frame
+                return None
+
+
+def _mean(frames: list[RawFrame]) -> np.ndarray:
+    """Per-pixel mean of 8-bit frames, summed in float64 and delivered as float32 (k / n rounded
+    once, so a take's PNG at PAIR_UNITS_PER_DN holds it exactly)."""
+    total = np.sum([f.data for f in frames], axis=0, dtype=np.float64)
+    return np.asarray(total / len(frames), dtype=np.float32)
 
 
 def _stated_exposure(frame: RawFrame) -> tuple[float, int] | None:

@@ -4,6 +4,8 @@ v3, not v2: a pipeline is bound to a device (``dai.Pipeline(dai.Device(info))``)
 queues directly (``output.createOutputQueue``), and the emitters are set in 0..1 with
 ``setIrLaserDotProjectorIntensity`` / ``setIrFloodLightIntensity``. Mono cameras are CAM_B (left)
 and CAM_C (right); depth is aligned to the rectified left image, whose frames are the gray image.
+The rectified pair (StereoDepth's ``rectifiedLeft`` and ``rectifiedRight``) comes at the stereo
+grid's size; in the depth step it is the IR pair the depth was matched from (DepthFrame.pair).
 settings.py says which v3 defaults we override and why.
 
 What touches a device (``dai.Device``, ``dai.Pipeline`` and the device list) is injected through
@@ -16,10 +18,9 @@ from __future__ import annotations
 import datetime
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
-import cv2
 import depthai as dai
 import numpy as np
 
@@ -36,7 +37,6 @@ from ringlocd.drivers.oak.settings import (
     MAX_RANGE_MM,
     MAX_RECONNECTION_ATTEMPTS,
 )
-from ringlocd.errors import BadFrame
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +58,7 @@ _SPEEDS = {
 # whose text carries the XLink status.
 _LOST_MARKERS = ("X_LINK", "Communication exception", "closed", "Closed connection")
 FIRST_FRAME_S = 3.0  # how long connect waits for the first gray frame (its intrinsics)
+QUEUE_FRAMES = 8  # each output queue's depth: about a quarter of a second at 30 fps
 START = dai.CameraExposureOffset.START
 RECTIFIED_LEFT = dai.StereoDepthConfig.AlgorithmControl.DepthAlign.RECTIFIED_LEFT
 
@@ -124,14 +125,15 @@ class DepthaiLink:
         try:
             # Set before anything can fail: a device that drops out must end this link at once.
             self._device.setMaxReconnectionAttempts(MAX_RECONNECTION_ATTEMPTS)
-            self._pipeline, self._gray_q, self._depth_q, self._controls = self._build(api, settings)
+            queues = self._build(api, settings)
+            self._pipeline, self._left_q, self._right_q, self._depth_q, self._controls = queues
             self._pipeline.start()
             self._intr = self._read_intrinsics()
         except Exception:
             self._device.close()
             raise
 
-    def _build(self, api: DaiApi, s: StreamSettings) -> tuple[Any, Any, Any, list[Any]]:
+    def _build(self, api: DaiApi, s: StreamSettings) -> tuple[Any, Any, Any, Any, list[Any]]:
         p = api.pipeline(self._device)
         prepare_pipeline(p)
         size = (s.stereo_width, s.stereo_height)
@@ -153,11 +155,15 @@ class DepthaiLink:
         # disparity steps the driver states from the calibrated baseline.
         stereo.setDisparityToDepthUseSpecTranslation(False)
         configure_stereo(stereo.initialConfig, s)
-        gray_q = stereo.rectifiedLeft.createOutputQueue(maxSize=4, blocking=False)
-        depth_q = stereo.depth.createOutputQueue(maxSize=8, blocking=False)
+        # The three streams are read together in the depth step (camera.py matches them by
+        # sequence number), so each queue holds as many frames as the longest wait between them.
+        left_q, right_q, depth_q = (
+            out.createOutputQueue(maxSize=QUEUE_FRAMES, blocking=False)
+            for out in (stereo.rectifiedLeft, stereo.rectifiedRight, stereo.depth)
+        )
         # Input queues exist only if made before the pipeline starts.
         controls = [cam.inputControl.createInputQueue() for cam in (left, right)]
-        return p, gray_q, depth_q, controls
+        return p, left_q, right_q, depth_q, controls
 
     def _read_intrinsics(self) -> LinkIntrinsics:
         """From the first rectified-left frame's own transformation; else from CAM_C.
@@ -168,7 +174,7 @@ class DepthaiLink:
         s = self.settings
         out = (s.width, s.height)
         baseline = self._read_baseline()
-        msg = self._get(self._gray_q, FIRST_FRAME_S)
+        msg = self._get(self._left_q, FIRST_FRAME_S)
         t = msg.getTransformation() if msg is not None else None
         if t is not None and t.isValid():
             fx, fy, cx, cy = scale_intrinsics(t.getIntrinsicMatrix(), t.getSize(), out)
@@ -245,20 +251,11 @@ class DepthaiLink:
             int(msg.getSensitivity()),
         )
 
-    def next_gray(self, timeout_s: float) -> RawFrame | None:
-        frame = self._next(self._gray_q, timeout_s)
-        s = self.settings
-        if frame is None or frame.data.shape == (s.height, s.width):
-            return frame
-        if frame.data.shape != (s.stereo_height, s.stereo_width):
-            raise BadFrame(
-                f"rectified-left frame {frame.sequence} is {frame.data.shape[1]}x"
-                f"{frame.data.shape[0]}, expected {s.width}x{s.height} or the stereo grid "
-                f"{s.stereo_width}x{s.stereo_height}"
-            )
-        # 400P modes match on 640x400; the gray image stays on the 800P grid of the contract.
-        big = cv2.resize(frame.data, (s.width, s.height), interpolation=cv2.INTER_LINEAR)
-        return replace(frame, data=big)
+    def next_left(self, timeout_s: float) -> RawFrame | None:
+        return self._next(self._left_q, timeout_s)
+
+    def next_right(self, timeout_s: float) -> RawFrame | None:
+        return self._next(self._right_q, timeout_s)
 
     def next_depth(self, timeout_s: float) -> RawFrame | None:
         return self._next(self._depth_q, timeout_s)

@@ -26,7 +26,13 @@ from what we meant shows up here as it would on the device:
   from 0), else its queues close;
 - **light**: an emitter change takes effect ``light_delay_s`` late, and a frame shows the light
   in force when its exposure *started* (the timestamp is its end, as depthai's is);
-- **400P**: the rectified left image comes at the stereo grid's size;
+- **400P**: the rectified images come at the stereo grid's size;
+- **the rectified pair**: ``rectifiedLeft`` and ``rectifiedRight`` show the projector's dots on
+  the scene's plane, the right one shifted by the plane's disparity (from the calibrated
+  baseline, whatever depthai divides by); each stream has its own queue, which drops its own
+  frames (every ``drop_right_every``-th right frame never arrives, as under a loaded link); the
+  right camera's sequence numbers may run ``right_sequence_offset`` off the others' and its
+  stamps are 12 us late; both rectified images show their exposure's index at SEQUENCE_PX;
 - **exposure**: the gray level the flood gives goes with exposure time x ISO (LIT_DN at
   LIT_EXPOSURE), so a short exposure at a low ISO is dark; a CameraControl sent on a camera's
   ``inputControl`` queue takes effect ``control_delay_s`` late (a few frames, as the sensor's
@@ -48,6 +54,7 @@ import threading
 import time
 from typing import Any
 
+import cv2
 import depthai as dai
 import numpy as np
 
@@ -65,6 +72,11 @@ MISALIGNED_ROWS = 6
 SCENE_MM = 400
 PROJECTOR_PX = (0, 2)  # where, on the 1280x800 output grid, the gray image shows the light
 FLOOD_PX = (0, 12)
+SEQUENCE_PX = (12, 6)  # ... and where both rectified images show their sequence number (mod 256)
+DOT_DN = 120  # a full projector dot's level, and the share of pixels that are dots
+DOT_SHARE = 0.08
+NOISE_FRAMES = 5  # distinct noise draws per stream, cycled by sequence number
+RIGHT_STAMP_OFFSET_S = 12e-6
 LIT_DN = 120  # what the full flood adds to the fake scene's gray level ...
 LIT_EXPOSURE = 8000 * 400  # ... at this exposure time (us) x ISO
 GAIN_STEPS = 16  # the sensor's analogue gain steps per unit of gain (ISO 100)
@@ -90,8 +102,12 @@ class FakeOak:
         temperature_c: float = 46.5,
         custom_depth_unit: bool = True,
         calibrated_baseline: bool = True,
+        drop_right_every: int = 0,
+        right_sequence_offset: int = 0,
     ) -> None:
         self.present = present
+        self.drop_right_every = drop_right_every  # 0: the right queue loses nothing on its own
+        self.right_sequence_offset = right_sequence_offset
         self.custom_depth_unit = custom_depth_unit  # False: firmware that sends mm, asked or not
         self.calibrated_baseline = calibrated_baseline  # False: no stereo link in the EEPROM
         self.temperature_c = temperature_c
@@ -343,9 +359,12 @@ class FakeStereo:
         self.rectification = self.extended = self.lr_check = False
         self.spec_translation = True  # depthai 3.12's default for disparity to depth
         self.rectifiedLeft = FakeOutput(self, "gray")
+        self.rectifiedRight = FakeOutput(self, "right")
         self.depth = FakeOutput(self, "depth")
         self._previous: np.ndarray | None = None
         self._rng = np.random.default_rng(0)
+        self._pools: dict[tuple[str, tuple[int, int]], list[np.ndarray]] = {}
+        self._depths: dict[tuple[Any, ...], np.ndarray] = {}
 
     def build(self, left: tuple[int, int], right: tuple[int, int], presetMode: Any) -> FakeStereo:
         self.size, self.preset = left, presetMode
@@ -380,22 +399,79 @@ class FakeStereo:
         )
 
     # --- images ---------------------------------------------------------------------------------
-    def image(self, stream: str, projector: float, flood: float, exposure: float) -> np.ndarray:
+    def disparity_px(self) -> float:
+        """The scene plane's disparity on the stereo grid: the calibrated pair's geometry."""
+        return CAM_C_K[0][0] * self.size[0] / 1280.0 * np.linalg.norm(CAM_B_TO_C_CM) * 10 / SCENE_MM
+
+    def _noise(self, what: str, sequence: int, draw: Any) -> np.ndarray:
+        """Frame ``sequence``'s sensor noise for ``what``, one of NOISE_FRAMES drawn once per
+        grid: the host reads a frame in a millisecond, so the fake must not take longer to
+        make one than the device's frame period."""
+        key = (what, self.size)
+        if key not in self._pools:
+            w, h = self.size
+            self._pools[key] = [draw(self._rng, (h, w)) for _ in range(NOISE_FRAMES)]
+        return self._pools[key][sequence % NOISE_FRAMES]
+
+    def _dot_pattern(self, side: str) -> np.ndarray:
+        """The projector's dots on the plane as one camera sees them: the right one's view is
+        the left one's shifted by the disparity (linearly between pixels)."""
+        key = ("dots " + side, self.size)
+        if key not in self._pools:
+            w, h = self.size
+            dots = np.random.default_rng(1).random((h, w + 2 * w // 5)) < DOT_SHARE
+            dots = cv2.GaussianBlur(dots * float(DOT_DN), (0, 0), 0.8)
+            d = self.disparity_px()
+            k, a = int(d), d - int(d)
+            view = (
+                dots[:, :w]
+                if side == "left"
+                else (1 - a) * dots[:, k : k + w] + a * dots[:, k + 1 : k + 1 + w]
+            )
+            self._pools[key] = [view]
+        return self._pools[key][0]
+
+    def _rectified(
+        self, side: str, sequence: int, projector: float, flood: float, exposure: float
+    ) -> np.ndarray:
+        w, h = self.size
+        img = self._noise(side, sequence, lambda g, n: g.integers(20, 60, n, dtype=np.uint8))
+        if projector > 0:
+            key = (f"dots {side} {projector}", self.size)
+            if key not in self._pools:
+                self._pools[key] = [np.rint(projector * self._dot_pattern(side)).astype(np.uint8)]
+            img = cv2.add(img, self._pools[key][0])  # saturating, as the sensor does
+        img = cv2.add(img, min(round(LIT_DN * flood * exposure / LIT_EXPOSURE), 255))
+        img[: h // 20] = 5
+        c = w / 1280  # marks scale with the grid, so 400P upsampled still shows them
+        img[round(8 * c) : round(16 * c), : round(16 * c)] = sequence % 256
+        if side == "left":
+            b = w // 160
+            img[:2, :b] = 255 if projector > 0 else 0
+            img[:2, b : 2 * b] = round(100 * flood)
+        return img
+
+    def image(
+        self, stream: str, sequence: int, projector: float, flood: float, exposure: float
+    ) -> np.ndarray:
         """The frame a stream shows under the given light; ``exposure`` is time (us) x ISO."""
         w, h = self.size
         strip = h // 20
-        if stream == "gray":
-            img = self._rng.integers(20, 60, (h, w), dtype=np.uint8)
-            img += np.uint8(min(round(LIT_DN * flood * exposure / LIT_EXPOSURE), 195))
-            img[:strip] = 5
-            b = w // 160  # marker blocks scale with the grid, so 400P upsampled still shows them
-            img[:2, :b] = 255 if projector > 0 else 0
-            img[:2, b : 2 * b] = round(100 * flood)
-            return img
+        if stream in ("gray", "right"):
+            side = "left" if stream == "gray" else "right"
+            return self._rectified(side, sequence, projector, flood, exposure)
         cfg = self.initialConfig
         lit = projector > 0
-        depth = (SCENE_MM + self._rng.normal(0, 0.5, (h, w))) if lit else np.full((h, w), 300.0)
-        conf = self._rng.uniform(60, 190, (h, w)) if lit else self._rng.uniform(0, 60, (h, w))
+        key = (sequence % NOISE_FRAMES, lit, self._config_key())
+        temporal = cfg.postProcessing.temporalFilter.enable
+        if key in self._depths and not temporal:
+            return self._depths[key]
+        if lit:
+            depth = SCENE_MM + self._noise("depth", sequence, lambda g, n: g.normal(0, 0.5, n))
+            conf = self._noise("lit", sequence, lambda g, n: g.uniform(60, 190, n))
+        else:
+            depth = np.full((h, w), 300.0)
+            conf = self._noise("unlit", sequence, lambda g, n: g.uniform(0, 60, n))
         valid = conf > cfg.getConfidenceThreshold()  # v3: over the threshold is kept
         valid[: strip if self.aligned else strip + MISALIGNED_ROWS] = False
         spec = self.spec_translation or not self.pipeline.device.oak.calibrated_baseline
@@ -407,7 +483,27 @@ class FakeStereo:
             depth = np.where(both, 0.4 * depth + 0.6 * prev, np.where(depth > 0, depth, prev))
         self._previous = depth
         d = max(1, int(cfg.postProcessing.decimationFilter.decimationFactor))
-        return _in_depth_unit(depth[::d, ::d], cfg, self.pipeline.device.oak.custom_depth_unit)
+        out = _in_depth_unit(depth[::d, ::d], cfg, self.pipeline.device.oak.custom_depth_unit)
+        self._depths[key] = out
+        return out
+
+    def _config_key(self) -> tuple[Any, ...]:
+        """What the depth frame depends on beyond its noise and light (a frame is made once)."""
+        cfg = self.initialConfig
+        control, post = cfg.algorithmControl, cfg.postProcessing
+        return (
+            cfg.getConfidenceThreshold(),
+            control.enableSubpixel,
+            control.subpixelFractionalBits,
+            control.depthUnit,
+            control.customDepthUnitMultiplier,
+            post.decimationFilter.decimationFactor,
+            post.thresholdFilter.minRange,
+            post.thresholdFilter.maxRange,
+            self.aligned,
+            self.spec_translation,
+            self.size,
+        )
 
 
 def _on_disparity_grid(
@@ -465,6 +561,9 @@ class FakeQueue:
         now = time.monotonic()
         newest = int((now - epoch) / period) - 1  # frame k's exposure ends at epoch + (k+1)/fps
         k = max(self._cursor, newest - self.size + 1)
+        every = dev.oak.drop_right_every
+        while self.stream == "right" and every and k % every == 0:
+            k += 1  # lost on the way: the next one is all this queue will get
         end = epoch + (k + 1) * period
         if end > now + wait:
             time.sleep(wait)
@@ -484,14 +583,19 @@ class FakeQueue:
         projector, flood = pipeline.device.light_at(end - exposure.total_seconds())
         iso = round(control.getSensitivity() * GAIN_STEPS / 100) * 100 / GAIN_STEPS
         data = self.stereo.image(
-            self.stream, projector, flood, exposure.total_seconds() * 1e6 * iso
+            self.stream, k, projector, flood, exposure.total_seconds() * 1e6 * iso
         )
         frame = dai.ImgFrame()
-        frame.setType(dai.ImgFrame.Type.GRAY8 if self.stream == "gray" else dai.ImgFrame.Type.RAW16)
+        gray8 = self.stream != "depth"
+        frame.setType(dai.ImgFrame.Type.GRAY8 if gray8 else dai.ImgFrame.Type.RAW16)
         frame.setWidth(data.shape[1])
         frame.setHeight(data.shape[0])
         frame.setFrame(data)
-        frame.setSequenceNum(k)
+        right = self.stream == "right"
+        # The right camera keeps its own counter (``right_sequence_offset`` off the others', as
+        # depthai-ros#441 saw) and its exposure starts microseconds off the left's.
+        frame.setSequenceNum(k + (pipeline.device.oak.right_sequence_offset if right else 0))
+        end += RIGHT_STAMP_OFFSET_S if right else 0.0
         settings = frame.cam
         said = pipeline.device.oak.exposure_metadata
         settings.exposureTimeUs = int(exposure.total_seconds() * 1e6) if said else 0
