@@ -35,6 +35,18 @@ The bounds are operating guidance, each with its reason next to it:
   anything else is another pair or a unit slip (7.5 is centimetres). 0, not in the calibration,
   warns: one frame's depth is then taken as continuous, and its disparity steps are not stated
   in the poses' uncertainty (QualityMode.disparity_grid);
+- **ir pair**, where the source delivers the rectified pair the depth was matched from
+  (``DepthFrame.pair``; the pipeline then measures each ring's face on it): on tiles of
+  PAIR_TILE_PX of the central quarter (those with depth almost throughout, spanning at most
+  PAIR_SLOPE_PX of disparity, so one shift holds), the right view is phase-correlated with
+  the left at the disparity the tile's depth states. Where the views are the pair the depth
+  came from, nearly every tile agrees within a pixel (under PAIR_AGREE: swapped or mirrored
+  views, or views of another exposure: fail). The median row offset is the rectification's
+  error, which the matcher and the pair's fit (which searches along rows only) both take as
+  texture: up to 0.25 px of the matching grid it passes, beyond 0.5 px it fails (recalibrate).
+  The median disparity offset is what the depth's matcher leaves on the skin against the
+  images: beyond 0.5 px warns, beyond 1 px fails (the depth and the pair disagree by more than
+  any sub-pixel matcher's bias). A scene steeper than about 40 deg has no such tile (n/a);
 - **depth grid**, in the modes whose depth is one frame (dynamic_fast, oneshot): at least
   GRID_SHARE of the central quarter's depths lie on the grid that baseline and the mode's
   sub-pixel bits state (f B 2^bits / n for whole n, within half the unit). Less warns: the
@@ -53,6 +65,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
+import cv2
 import numpy as np
 
 from ringlocd.commands.common import positive
@@ -73,6 +86,14 @@ HFOV_DEG = (60.0, 95.0)
 BASELINE_MM = (72.0, 78.0)
 GRID_SHARE = 0.99  # one frame's depths on the stated disparity grid (the sim and the fake: 1.0)
 CENTRE_SHARE = 0.10
+PAIR_TILE_PX = 64  # one tile of the pair's check, on the matching grid
+PAIR_AGREE = 0.8  # pass from (share of tiles whose views agree with the depth within a pixel)
+# A tile whose disparity spans more (10th-90th percentile) stretches its dots by a tenth of its
+# width between the views: the correlation peak then broadens and splits (at 45 deg, a quarter
+# of the tiles read over a pixel off), so it is left out.
+PAIR_SLOPE_PX = 6.0
+PAIR_ROWS_PX = (0.25, 0.5)  # pass up to, warn up to (median row offset, matching grid px)
+PAIR_DISPARITY_PX = (0.5, 1.0)  # pass up to, warn up to (median disparity offset, same px)
 EXPOSURE_DARKER = 0.8  # the mean of a half-exposure gray image, as a share of the full one's
 STATUSES = ("pass", "n/a", "warn", "fail")
 
@@ -183,6 +204,95 @@ def _grid_item(mode: QualityMode, depth: DepthFrame, intr: Intrinsics) -> Item:
     return Item(mode.name, "depth grid", status, {"on_grid": round(share, 4), "odd": odd}, reason)
 
 
+def pair_item(mode: QualityMode, depth: DepthFrame, intr: Intrinsics) -> Item:
+    """The ir pair line of one depth frame (module docstring)."""
+    if depth.pair is None:
+        why = "the source delivers no IR pair: the poses carry the matcher's stated bias"
+        return Item(mode.name, "ir pair", "n/a", None, why)
+    if intr.baseline_mm <= 0:
+        return Item(mode.name, "ir pair", "n/a", None, "no baseline stated")
+    offsets = pair_offsets(depth, intr, mode.depth_scale_px)
+    if len(offsets) == 0:
+        why = "no tile of the central quarter has depth that is flat enough: face a flat target"
+        return Item(mode.name, "ir pair", "n/a", None, why)
+    agree = float(np.mean(np.all(np.abs(offsets) <= 1.0, axis=1)))
+    d_px, rows_px = (float(v) for v in np.median(offsets, axis=0))
+    value = {"agree": round(agree, 3), "disparity_px": round(d_px, 3), "rows_px": round(rows_px, 3)}
+    reason = (
+        f"{agree:.0%} of {len(offsets)} tiles agree with the depth; rows {rows_px:+.2f} px, "
+        f"disparity {d_px:+.2f} px against the depth's (matching grid)"
+    )
+    if agree < PAIR_AGREE:
+        status = "fail"
+        reason += ": the views are swapped, mirrored or not of the depth's exposure"
+    else:
+        status = max(
+            _bounded(abs(rows_px), *PAIR_ROWS_PX),
+            _bounded(abs(d_px), *PAIR_DISPARITY_PX),
+            key=STATUSES.index,
+        )
+        if status != "pass":
+            reason += "; rows: recalibrate; disparity: the matcher and the images disagree"
+    return Item(mode.name, "ir pair", status, value, reason)
+
+
+def pair_offsets(depth: DepthFrame, intr: Intrinsics, scale: int = 1) -> np.ndarray:
+    """(disparity, row) offsets, in pixels of the matching grid (the output grid / ``scale``),
+    of the right view against the left where each tile's median depth puts it: one row per
+    tile of the central quarter that has depth almost throughout. The pair's disparity is
+    x_left - x_right, so a tile of the right view is read ``fx B / z`` to the left."""
+    assert depth.pair is not None
+    left, right, z = depth.pair[0], depth.pair[1], depth.depth.astype(np.float64)
+    if scale > 1:
+        # 400P modes match on half-size views, which the frame holds upsampled: measured on
+        # the output grid, phase correlation's sub-pixel peak reads half a pixel as 0.1.
+        size = (left.shape[1] // scale, left.shape[0] // scale)
+        left, right = (cv2.resize(v, size, interpolation=cv2.INTER_AREA) for v in (left, right))
+        z = z[::scale, ::scale]
+    f_b = intr.fx / scale * intr.baseline_mm / intr.mm_per_unit()  # disparity = f_b / z units
+    t = PAIR_TILE_PX
+    window = cv2.createHanningWindow((t, t), cv2.CV_64F)
+    h, w = z.shape
+    tiles = (
+        _tile_offset(left, right, z[y : y + t, x : x + t], y, x, f_b, window)
+        for y in range(h // 4, 3 * h // 4 - t + 1, t)
+        for x in range(w // 4, 3 * w // 4 - t + 1, t)
+    )
+    return np.array([o for o in tiles if o is not None], dtype=np.float64).reshape(-1, 2)
+
+
+def _tile_offset(
+    left: np.ndarray,
+    right: np.ndarray,
+    z: np.ndarray,
+    y: int,
+    x: int,
+    f_b: float,
+    window: np.ndarray,
+) -> tuple[float, float] | None:
+    """One tile's (disparity, row) offset at (x, y); None where its depth is sparse (a ring's
+    walls, a shadow), too steep for one shift to hold, or its match lies off the image."""
+    if np.mean(z > 0) < 0.8:
+        return None
+    spread = f_b / np.percentile(z[z > 0], [10, 90])
+    if spread[0] - spread[1] > PAIR_SLOPE_PX:
+        return None
+    d = f_b / float(np.median(z[z > 0]))
+    n = round(d)
+    t = z.shape[0]
+    if x - n < 0:
+        return None
+    a = left[y : y + t, x : x + t].astype(np.float64)
+    b = right[y : y + t, x - n : x - n + t].astype(np.float64)
+    (dx, dy), _ = cv2.phaseCorrelate(a, b, window)
+    return n - dx - d, dy
+
+
+def _bounded(value: float, good: float, fair: float) -> str:
+    """Pass up to ``good``, warn up to ``fair``, fail beyond."""
+    return "pass" if value <= good else "warn" if value <= fair else "fail"
+
+
 def _range_item(mode: str, depth: DepthFrame, mm_per_unit: float) -> Item:
     centre = _central(depth)
     if not centre.any():
@@ -225,6 +335,7 @@ def _frame_items(
     )
     out.append(_range_item(mode.name, depth, mm_per_unit))
     out.append(_grid_item(mode, depth, intr))
+    out.append(pair_item(mode, depth, intr))
     stamps = [d.stamp_ns for _, d in pairs]
     if len(stamps) < 2 or stamps[-1] <= stamps[0]:
         out.append(Item(mode.name, "rate", "n/a", None, "needs 2 frames with rising stamps"))

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from ringlocd.check import check_camera, passed
+from ringlocd.check import check_camera, pair_item, passed
 from ringlocd.cli import main as cli_main
 from ringlocd.drivers.oak.camera import OakCamera
 from ringlocd.modes import MODES
@@ -16,8 +18,8 @@ from .conftest import SIM_URL
 from .fakes.fake_depthai import FakeControlQueue, FakeOak, FakeStereo
 
 LINES = {"usb", "calibration", "temperature", "light switch", "intrinsics", "baseline",
-         "depth size", "depth fill", "depth range", "depth grid", "rate", "clock drift",
-         "exposure"}  # fmt: skip
+         "depth size", "depth fill", "depth range", "depth grid", "ir pair", "rate",
+         "clock drift", "exposure"}  # fmt: skip
 
 
 def _run(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, dict]:  # type: ignore[type-arg]
@@ -38,6 +40,8 @@ def test_check_passes_on_the_simulator_and_says_what_it_cannot_know(
     assert lines["depth fill"]["status"] == "pass" and lines["depth fill"]["value"] >= 0.8
     assert lines["rate"]["status"] == "pass"  # virtual time keeps to the mode table
     assert lines["exposure"]["status"] == "pass" and lines["exposure"]["value"]["had"] == 0.5
+    # Depth rendered without a matcher comes without the pair it would have been matched from.
+    assert lines["ir pair"]["status"] == "n/a" and "stated bias" in lines["ir pair"]["reason"]
 
 
 def test_check_on_a_take_reads_what_was_recorded(
@@ -73,8 +77,41 @@ def test_check_of_every_mode_on_the_oak_driver() -> None:
     assert {m: i.status for m, i in grid.items()} == {
         m.name: "pass" if m.depth_frames == 1 else "n/a" for m in MODES.values()
     }
+    for pair in (i for i in items if i.name == "ir pair"):
+        assert pair.value["agree"] == 1.0 and abs(pair.value["rows_px"]) < 0.1, pair
     # 400 mm on 800P is in extended disparity's range, and the fake fills in every step there.
     assert 0.3 < grid["oneshot"].value["odd"] < 0.7 and grid["dynamic_fast"].value["odd"] is None
+
+
+def test_the_ir_pair_line_sees_a_stale_rectification() -> None:
+    # The right view's rows 0.8 px (of 800P) off the left's: a calibration a knock has spoiled.
+    # 800P modes match on that grid (fail); 400P on half of it, 0.4 px there (warn).
+    items = check_camera(
+        OakCamera("oak://", backend=FakeOak(rectify_rows_px=0.8).backend()),
+        [MODES["static_fast"], MODES["dynamic_fast"]],
+        1,
+        progress=False,
+    )
+    pair = {i.mode: i for i in items if i.name == "ir pair"}
+    assert pair["static_fast"].status == "fail" and "recalibrate" in pair["static_fast"].reason
+    assert abs(pair["static_fast"].value["rows_px"] - 0.8) < 0.1
+    assert pair["dynamic_fast"].status == "warn"
+    assert abs(pair["dynamic_fast"].value["rows_px"] - 0.4) < 0.1
+
+
+def test_the_ir_pair_line_fails_views_that_are_not_the_depths() -> None:
+    """Swapped or mirrored views (v2 mirrored the rectified images by default): almost no tile
+    agrees with the depth, so the line fails instead of reading their median."""
+    with OakCamera("oak://", backend=FakeOak().backend()) as cam:
+        _, depth = cam.acquire("static_fast")
+        intr = cam.intrinsics
+    assert depth.pair is not None
+    left, right = depth.pair
+    for views in ((right, left), (left, np.ascontiguousarray(right[:, ::-1]))):
+        item = pair_item(MODES["static_fast"], replace(depth, pair=views), intr)
+        assert item.status == "fail" and item.value["agree"] < 0.5
+        assert "swapped, mirrored" in item.reason
+    assert pair_item(MODES["static_fast"], depth, intr).status == "pass"
 
 
 def test_check_warns_where_the_calibration_holds_no_stereo_baseline() -> None:

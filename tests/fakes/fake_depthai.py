@@ -104,8 +104,12 @@ class FakeOak:
         calibrated_baseline: bool = True,
         drop_right_every: int = 0,
         right_sequence_offset: int = 0,
+        rectify_rows_px: float = 0.0,
     ) -> None:
         self.present = present
+        # A calibration gone stale (a knock, heat): the rectified right view's rows sit this far
+        # below the left's, which neither the matcher nor the stored calibration knows.
+        self.rectify_rows_px = rectify_rows_px
         self.drop_right_every = drop_right_every  # 0: the right queue loses nothing on its own
         self.right_sequence_offset = right_sequence_offset
         self.custom_depth_unit = custom_depth_unit  # False: firmware that sends mm, asked or not
@@ -428,6 +432,9 @@ class FakeStereo:
                 if side == "left"
                 else (1 - a) * dots[:, k : k + w] + a * dots[:, k + 1 : k + 1 + w]
             )
+            rows = self.pipeline.device.oak.rectify_rows_px * self.size[0] / 1280.0
+            if side == "right" and rows:
+                view = cv2.warpAffine(view, np.float64([[1, 0, 0], [0, 1, rows]]), (w, h))
             self._pools[key] = [view]
         return self._pools[key][0]
 
