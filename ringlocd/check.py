@@ -38,15 +38,15 @@ The bounds are operating guidance, each with its reason next to it:
 - **ir pair**, where the source delivers the rectified pair the depth was matched from
   (``DepthFrame.pair``; the pipeline then measures each ring's face on it): on tiles of
   PAIR_TILE_PX of the central quarter (those with depth almost throughout, spanning at most
-  PAIR_SLOPE_PX of disparity, so one shift holds), the right view is phase-correlated with
-  the left at the disparity the tile's depth states. Where the views are the pair the depth
-  came from, nearly every tile agrees within a pixel (under PAIR_AGREE: swapped or mirrored
-  views, or views of another exposure: fail). The median row offset is the rectification's
-  error, which the matcher and the pair's fit (which searches along rows only) both take as
-  texture: up to 0.25 px of the matching grid it passes, beyond 0.5 px it fails (recalibrate).
-  The median disparity offset is what the depth's matcher leaves on the skin against the
-  images: beyond 0.5 px warns, beyond 1 px fails (the depth and the pair disagree by more than
-  any sub-pixel matcher's bias). A scene steeper than about 40 deg has no such tile (n/a);
+  PAIR_SLOPE_PX of disparity), the right view is aligned to the left from the disparity the
+  tile's depth states (_aligned). Where the views are the pair the depth came from, nearly
+  every tile agrees within a pixel (under PAIR_AGREE, 80%: swapped or mirrored views, or views
+  of another exposure: fail). The median row offset is the rectification's error, which the
+  matcher and the pair's fit (which searches along rows only) both take as texture: up to
+  0.25 px of the matching grid it passes, beyond 0.5 px it fails (recalibrate). The median
+  disparity offset is what the depth's matcher leaves on the skin against the images: beyond
+  0.5 px warns, beyond 1 px fails (the depth and the pair disagree by more than any sub-pixel
+  matcher's bias). A scene steeper than about 30 deg at 400 mm has no such tile (n/a);
 - **depth grid**, in the modes whose depth is one frame (dynamic_fast, oneshot): at least
   GRID_SHARE of the central quarter's depths lie on the grid that baseline and the mode's
   sub-pixel bits state (f B 2^bits / n for whole n, within half the unit). Less warns: the
@@ -88,10 +88,12 @@ GRID_SHARE = 0.99  # one frame's depths on the stated disparity grid (the sim an
 CENTRE_SHARE = 0.10
 PAIR_TILE_PX = 64  # one tile of the pair's check, on the matching grid
 PAIR_AGREE = 0.8  # pass from (share of tiles whose views agree with the depth within a pixel)
-# A tile whose disparity spans more (10th-90th percentile) stretches its dots by a tenth of its
-# width between the views: the correlation peak then broadens and splits (at 45 deg, a quarter
-# of the tiles read over a pixel off), so it is left out.
+# A tile whose disparity spans more (10th-90th percentile) is steeper than about 30 deg at
+# 400 mm, or holds a ring's or a fold's walls: with its slopes fitted, 30% of such tiles at 45 deg
+# still read over a pixel off the median depth's disparity, so it is left out.
 PAIR_SLOPE_PX = 6.0
+PAIR_ITERATIONS, PAIR_STEP_PX = 15, 1e-3  # the sub-pixel alignment's steps (_aligned)
+PAIR_REACH_PX = 4  # how far it may move from the depth's disparity (beyond PAIR_SLOPE_PX / 2)
 PAIR_ROWS_PX = (0.25, 0.5)  # pass up to, warn up to (median row offset, matching grid px)
 PAIR_DISPARITY_PX = (0.5, 1.0)  # pass up to, warn up to (median disparity offset, same px)
 EXPOSURE_DARKER = 0.8  # the mean of a half-exposure gray image, as a share of the full one's
@@ -215,8 +217,9 @@ def pair_item(mode: QualityMode, depth: DepthFrame, intr: Intrinsics) -> Item:
     if len(offsets) == 0:
         why = "no tile of the central quarter has depth that is flat enough: face a flat target"
         return Item(mode.name, "ir pair", "n/a", None, why)
-    agree = float(np.mean(np.all(np.abs(offsets) <= 1.0, axis=1)))
-    d_px, rows_px = (float(v) for v in np.median(offsets, axis=0))
+    agree = float(np.mean(np.all(np.abs(offsets) <= 1.0, axis=1)))  # NaN: not within
+    matched = offsets[np.isfinite(offsets).all(axis=1)]
+    d_px, rows_px = (float(v) for v in np.median(matched, axis=0)) if len(matched) else (0.0, 0.0)
     value = {"agree": round(agree, 3), "disparity_px": round(d_px, 3), "rows_px": round(rows_px, 3)}
     reason = (
         f"{agree:.0%} of {len(offsets)} tiles agree with the depth; rows {rows_px:+.2f} px, "
@@ -270,22 +273,60 @@ def _tile_offset(
     f_b: float,
     window: np.ndarray,
 ) -> tuple[float, float] | None:
-    """One tile's (disparity, row) offset at (x, y); None where its depth is sparse (a ring's
-    walls, a shadow), too steep for one shift to hold, or its match lies off the image."""
+    """One tile's (disparity, row) offset at (x, y), NaN where the views do not match there;
+    None where its depth is sparse (a ring's walls, a shadow), too steep for one shift to hold,
+    or its match lies off the image."""
     if np.mean(z > 0) < 0.8:
         return None
     spread = f_b / np.percentile(z[z > 0], [10, 90])
     if spread[0] - spread[1] > PAIR_SLOPE_PX:
         return None
     d = f_b / float(np.median(z[z > 0]))
-    n = round(d)
-    t = z.shape[0]
-    if x - n < 0:
+    n, t, reach = round(d), z.shape[0], PAIR_REACH_PX + 2  # the search's, and the kernel's
+    if x - n - reach < 0 or x - n + t + reach > right.shape[1] or y < reach:
         return None
     a = left[y : y + t, x : x + t].astype(np.float64)
-    b = right[y : y + t, x - n : x - n + t].astype(np.float64)
-    (dx, dy), _ = cv2.phaseCorrelate(a, b, window)
-    return n - dx - d, dy
+    shift = _aligned(a, right, (x - n, y), window)
+    # A tile the right view does not match near the depth's disparity disagrees: NaN.
+    return (math.nan, math.nan) if shift is None else (n - shift[0] - d, shift[1])
+
+
+def _aligned(
+    a: np.ndarray, image: np.ndarray, at: tuple[int, int], window: np.ndarray
+) -> tuple[float, float] | None:
+    """The sub-pixel (dx, dy) at which ``image``'s tile from ``at`` matches ``a``: phase
+    correlation for the whole pixels, then Gauss-Newton on the intensities (Lucas-Kanade) with
+    a gain and an offset, and the shift's slopes across the tile, which a sloped surface has
+    (its dots stretch between the views); the shift is the tile centre's. Phase correlation
+    alone weights every frequency alike, so the sensor's noise and the dots' aliasing move its
+    sub-pixel peak: half a pixel read 0.1-0.7 on shifted dots, where the intensity fit read it
+    within 0.01. None where the fit moves beyond PAIR_REACH_PX or does not settle: the views
+    do not match there."""
+    t, x, y = a.shape[0], at[0], at[1]
+    (sx, sy), _ = cv2.phaseCorrelate(a, image[y : y + t, x : x + t].astype(np.float64), window)
+    reach = PAIR_REACH_PX + 2  # the caller keeps this much of the image around the tile
+    x0, y0 = x - reach, y - reach
+    crop = np.ascontiguousarray(image[y0 : y + t + reach, x0 : x + t + reach], np.float32)
+    planes = (crop, np.gradient(crop, axis=1), np.gradient(crop, axis=0))
+    vv, uu = np.mgrid[0:t, 0:t].astype(np.float32) - np.float32((t - 1) / 2)
+    du, dv = uu.ravel().astype(np.float64), vv.ravel().astype(np.float64)
+    centre = reach + (t - 1) / 2
+    slope = np.zeros(2)  # the disparity's change per px across the tile (a sloped surface)
+    target = a.ravel()
+    for _ in range(PAIR_ITERATIONS):
+        if max(abs(sx), abs(sy)) > PAIR_REACH_PX:
+            return None
+        mx = uu + (uu * slope[0] + vv * slope[1] + centre + sx).astype(np.float32)
+        my = vv + np.float32(centre + sy)
+        b, bx, by = (
+            cv2.remap(p, mx, my, cv2.INTER_CUBIC).astype(np.float64).ravel() for p in planes
+        )
+        jac = np.column_stack([bx, by, bx * du, bx * dv, b, np.ones_like(b)])
+        step = np.linalg.lstsq(jac, target - b, rcond=None)[0]
+        sx, sy, slope = sx + float(step[0]), sy + float(step[1]), slope + step[2:4]
+        if abs(step[0]) < PAIR_STEP_PX and abs(step[1]) < PAIR_STEP_PX:
+            return sx, sy
+    return None
 
 
 def _bounded(value: float, good: float, fair: float) -> str:

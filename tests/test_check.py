@@ -6,6 +6,7 @@ import json
 from dataclasses import replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -17,6 +18,7 @@ from ringlocd.modes import MODES
 from .conftest import SIM_URL
 from .fakes.fake_depthai import FakeControlQueue, FakeOak, FakeStereo
 
+CUBIC = cv2.INTER_CUBIC
 LINES = {"usb", "calibration", "temperature", "light switch", "intrinsics", "baseline",
          "depth size", "depth fill", "depth range", "depth grid", "ir pair", "rate",
          "clock drift", "exposure"}  # fmt: skip
@@ -99,19 +101,32 @@ def test_the_ir_pair_line_sees_a_stale_rectification() -> None:
     assert abs(pair["dynamic_fast"].value["rows_px"] - 0.4) < 0.1
 
 
-def test_the_ir_pair_line_fails_views_that_are_not_the_depths() -> None:
-    """Swapped or mirrored views (v2 mirrored the rectified images by default): almost no tile
-    agrees with the depth, so the line fails instead of reading their median."""
+def test_the_ir_pair_line_reads_sub_pixel_offsets_and_fails_views_that_are_not_the_depths() -> None:
+    """Offsets of a tenth to nine tenths of a pixel read as they are (phase correlation's own
+    peak read half a pixel as 0.1-0.5 here); swapped or mirrored views (v2 mirrored the
+    rectified images by default) have almost no tile agree with the depth, so the line fails
+    instead of reading their median."""
+    mode = MODES["static_fast"]
     with OakCamera("oak://", backend=FakeOak().backend()) as cam:
-        _, depth = cam.acquire("static_fast")
+        _, depth = cam.acquire(mode)
         intr = cam.intrinsics
     assert depth.pair is not None
     left, right = depth.pair
+    base = pair_item(mode, depth, intr)
+    assert base.status == "pass"
+    size = right.shape[::-1]
+    for s in (0.1, 0.3, 0.5, 0.7, 0.9):
+        # Rows down by s; content left by s, so the disparity x_left - x_right grows by s.
+        rows = cv2.warpAffine(right, np.float32([[1, 0, 0], [0, 1, s]]), size, flags=CUBIC)
+        cols = cv2.warpAffine(right, np.float32([[1, 0, -s], [0, 1, 0]]), size, flags=CUBIC)
+        read_rows = pair_item(mode, replace(depth, pair=(left, rows)), intr).value["rows_px"]
+        read_cols = pair_item(mode, replace(depth, pair=(left, cols)), intr).value["disparity_px"]
+        assert abs(read_rows - base.value["rows_px"] - s) < 0.02, (s, read_rows)
+        assert abs(read_cols - base.value["disparity_px"] - s) < 0.05, (s, read_cols)
     for views in ((right, left), (left, np.ascontiguousarray(right[:, ::-1]))):
-        item = pair_item(MODES["static_fast"], replace(depth, pair=views), intr)
+        item = pair_item(mode, replace(depth, pair=views), intr)
         assert item.status == "fail" and item.value["agree"] < 0.5
         assert "swapped, mirrored" in item.reason
-    assert pair_item(MODES["static_fast"], depth, intr).status == "pass"
 
 
 def test_check_warns_where_the_calibration_holds_no_stereo_baseline() -> None:

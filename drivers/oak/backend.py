@@ -34,6 +34,11 @@ class RawFrame:
     sequence: int  # the device's own frame counter
     host_s: float  # host-synced start of the exposure (time.monotonic() clock)
     device_s: float  # the device's own clock, at the same moment
+    # The device clock's stamp as depthai stores it: the one moment every stream of one
+    # exposure shares. (The start-of-exposure stamps above are it minus the frame's stated
+    # exposure time, and a stream that states none, depth perhaps, would sit a whole exposure
+    # off the others: 8 ms, a quarter of a frame period at 30 fps.)
+    stamp_device_s: float
     exposure_s: float = 0.0  # so the end of the exposure, which frame stamps mean, is known
     iso: int = 0  # the gain the frame was taken at (0: the frame does not say)
 
@@ -100,8 +105,9 @@ class OakLink(Protocol):
 
     def next_depth(self, timeout_s: float) -> RawFrame | None:
         """The next depth frame (uint16 in the depth unit, aligned to rectified left), or None.
-        The three streams of one exposure carry one sequence number; each queue drops its own
-        oldest frames when the host falls behind."""
+        The three streams of one exposure share one device stamp (``stamp_device_s``), not
+        always one sequence number; each queue drops its own oldest frames when the host falls
+        behind."""
         ...
 
     def usb_speed(self) -> str:

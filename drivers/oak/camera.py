@@ -372,7 +372,7 @@ class OakCamera(Camera):
         oldest frames when the host falls behind, so an exposure one of them lost is skipped
         (and counted in ``discarded``) rather than paired with its neighbour's.
 
-        Frames of one exposure are found by their device timestamps, not their sequence
+        Frames of one exposure are found by their device stamps, not their sequence
         numbers: the two mono cameras keep counters of their own, which depthai users have seen
         one apart on frames exposed microseconds apart (luxonis/depthai-ros#441)."""
 
@@ -387,7 +387,7 @@ class OakCamera(Camera):
         shots: list[_Shot] = []
         while len(shots) < count:
             depth = clean(link.next_depth, "depth")
-            pair = left.at(depth.device_s), right.at(depth.device_s)
+            pair = left.at(depth.stamp_device_s), right.at(depth.stamp_device_s)
             if pair[0] is None or pair[1] is None:
                 self.discarded += 1
                 continue
@@ -462,15 +462,15 @@ class _InOrder:
         self._tolerance_s = tolerance_s
         self._held: RawFrame | None = None
 
-    def at(self, device_s: float) -> RawFrame | None:
-        """The frame exposed at ``device_s`` (the device's clock); None where the queue
-        dropped it."""
+    def at(self, stamp_s: float) -> RawFrame | None:
+        """The frame of the exposure stamped ``stamp_s`` (RawFrame.stamp_device_s); None where
+        the queue dropped it."""
         while True:
             frame = self._held if self._held is not None else self._read()
             self._held = None
-            if abs(frame.device_s - device_s) <= self._tolerance_s:
+            if abs(frame.stamp_device_s - stamp_s) <= self._tolerance_s:
                 return frame
-            if frame.device_s > device_s:
+            if frame.stamp_device_s > stamp_s:
                 self._held = frame
                 return None
 

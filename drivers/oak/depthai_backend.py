@@ -117,7 +117,8 @@ def scale_intrinsics(
 
 
 class DepthaiLink:
-    """A started pipeline: rectified left (gray) and depth queues, and the emitters."""
+    """A started pipeline: rectified left (gray), rectified right and depth queues, and the
+    emitters."""
 
     def __init__(self, device_info: Any, settings: StreamSettings, api: DaiApi) -> None:
         self.settings = settings
@@ -156,7 +157,7 @@ class DepthaiLink:
         stereo.setDisparityToDepthUseSpecTranslation(False)
         configure_stereo(stereo.initialConfig, s)
         # The three streams are read together in the depth step (camera.py matches them by
-        # sequence number), so each queue holds as many frames as the longest wait between them.
+        # device stamp), so each queue holds as many frames as the longest wait between them.
         left_q, right_q, depth_q = (
             out.createOutputQueue(maxSize=QUEUE_FRAMES, blocking=False)
             for out in (stereo.rectifiedLeft, stereo.rectifiedRight, stereo.depth)
@@ -247,6 +248,7 @@ class DepthaiLink:
             # The start of the exposure, so the settle test asks what light the frame began under.
             msg.getTimestamp(START).total_seconds(),
             msg.getTimestampDevice(START).total_seconds(),
+            msg.getTimestampDevice().total_seconds(),
             msg.getExposureTime().total_seconds(),
             int(msg.getSensitivity()),
         )

@@ -33,6 +33,9 @@ from what we meant shows up here as it would on the device:
   frames (every ``drop_right_every``-th right frame never arrives, as under a loaded link); the
   right camera's sequence numbers may run ``right_sequence_offset`` off the others' and its
   stamps are 12 us late; both rectified images show their exposure's index at SEQUENCE_PX;
+  ``rectify_rows_px`` puts the right view's rows that far (of 800P) below the left's (a stale
+  calibration); depth frames state no exposure time, so their start-of-exposure stamps sit a
+  whole exposure after the images' and only the stored stamps match;
 - **exposure**: the gray level the flood gives goes with exposure time x ISO (LIT_DN at
   LIT_EXPOSURE), so a short exposure at a low ISO is dark; a CameraControl sent on a camera's
   ``inputControl`` queue takes effect ``control_delay_s`` late (a few frames, as the sensor's
@@ -604,7 +607,10 @@ class FakeQueue:
         frame.setSequenceNum(k + (pipeline.device.oak.right_sequence_offset if right else 0))
         end += RIGHT_STAMP_OFFSET_S if right else 0.0
         settings = frame.cam
-        said = pipeline.device.oak.exposure_metadata
+        # Depth frames state no exposure here: whether depthai copies it from the inputs is not
+        # documented, so their start-of-exposure stamps are their stamps (the driver must match
+        # the streams on the stamps they share).
+        said = pipeline.device.oak.exposure_metadata and self.stream != "depth"
         settings.exposureTimeUs = int(exposure.total_seconds() * 1e6) if said else 0
         settings.sensitivityIso = round(iso) if said else 0
         frame.cam = settings
