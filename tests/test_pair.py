@@ -15,7 +15,14 @@ from ringlocd.frames import Intrinsics
 from ringlocd.pipeline import PipelineConfig, locate_pair
 from ringlocd.pipeline.fit import Plane
 from ringlocd.pipeline.gate import GateLimits
-from ringlocd.pipeline.pair import PairCrops, _affine_of, crops, fit_disparity, plane_of
+from ringlocd.pipeline.pair import (
+    PairCrops,
+    PairFit,
+    _affine_of,
+    crops,
+    fit_disparity,
+    plane_of,
+)
 
 INTR = Intrinsics(1280, 800, 880.0, 880.0, 639.5, 399.5, baseline_mm=75.0)
 
@@ -67,11 +74,42 @@ def test_an_affine_disparity_is_found_on_a_dotted_pair_to_a_hundredth_of_a_pixel
     err = fit.abc[2] - truth[2]
     sd = float(np.sqrt(fit.cov[2, 2]))
     assert abs(err) < 0.01 and abs(err) < 4 * sd and sd < 0.01
+    assert abs(fit.rows_px) < 0.01
     # Started beyond the fit's reach it gives up rather than answer.
     assert (
         fit_disparity(pair, uu.ravel(), vv.ravel(), truth + np.array([0.0, 0.0, 2.5]), origin)
         is None
     )
+
+
+@pytest.mark.parametrize("rows", [0.3, -0.6])
+def test_the_fit_holds_where_the_right_views_rows_are_off(rows: float) -> None:
+    """A real rectification leaves the right view's rows a little off the left's (a knock, heat
+    moves it more): the fit measures that offset with the disparity, and gives up beyond a
+    pixel, where it is not the calibration's any more."""
+    rng = np.random.default_rng(4)
+    shape, n = (120, 420), 120 * 420 // 16
+    xs, ys = rng.uniform(0, shape[1], n), rng.uniform(0, shape[0], n)
+    truth, origin = np.array([0.02, 0.01, 150.62]), (330.0, 60.0)
+    d = truth[0] * (xs - origin[0]) + truth[1] * (ys - origin[1]) + truth[2]
+    left = 60 * _dots(xs, ys, shape, 0.9) + 10 + rng.normal(0, 1.0, shape)
+
+    def fitted(e: float) -> object:
+        right = 55 * _dots(xs - d, ys + e, shape, 0.9) + 12 + rng.normal(0, 1.0, shape)
+        pair = PairCrops(
+            left[:, 250:420].astype(np.float32), (250, 0), right.astype(np.float32), (0, 0)
+        )
+        vv, uu = np.mgrid[20:100, 270:400]
+        return fit_disparity(
+            pair, uu.ravel(), vv.ravel(), truth + np.array([0.0, 0.0, 0.3]), origin
+        )
+
+    fit = fitted(rows)
+    assert isinstance(fit, PairFit)
+    # The disparity is what the pose uses; the rows' offset is a diagnostic, read to a few
+    # hundredths (0.284 for 0.3 here).
+    assert abs(fit.abc[2] - truth[2]) < 0.01 and abs(fit.rows_px - rows) < 0.03
+    assert fitted(1.5) is None
 
 
 def _matched(url: str) -> tuple:

@@ -42,6 +42,9 @@ SKIN_BAND_MM = 5.0  # the skin around the ring, where the hole shows too little 
 ITERATIONS = 20
 CONVERGED_PX = 1e-3
 MAX_MOVE_PX = 2.0  # a fit that wanders this far from the matcher's plane has not found it
+# A rectification off by more than this is not the calibration's; its depth is not to be used
+# either (the matcher's windows then compare different rows), so the fit gives up.
+MAX_ROWS_PX = 1.0
 SEARCH_STEP_PX = 0.25  # the skin's search grid: finer than the dots' and the blur's reach
 # The skin's fit decides the height check only where it can tell a ring (3 mm) from a flat
 # look-alike (0 mm) by more than three sigma: sigma at most 1 mm / 3.
@@ -96,12 +99,14 @@ def crops(
 @dataclass(frozen=True)
 class PairFit:
     """An affine disparity d = a (u - u0) + b (v - v0) + c fitted on a pixel set, and its
-    covariance (px^2 over a, b, c; a and b per px)."""
+    covariance (px^2 over a, b, c; a and b per px); ``rows_px``, how far the right view's rows
+    lay from the left's there (the rectification's local error, fitted or held)."""
 
     abc: np.ndarray
     cov: np.ndarray
     origin: tuple[float, float]
     pixels: int
+    rows_px: float = 0.0
 
 
 def _affine_of(plane: Plane, origin: tuple[float, float], intr: Intrinsics) -> np.ndarray:
@@ -144,41 +149,54 @@ def fit_disparity(
     slopes_free: bool = True,
     min_pixels: int = MIN_PIXELS,
     search_px: tuple[float, float] | None = None,
+    rows_px: float | None = None,
 ) -> PairFit | None:
     """Fit the affine disparity that maps the right window onto the left one at the image's
     integer pixels (us, vs), from ``start``; None where it does not converge near it. With
     ``slopes_free`` False only c moves (a face parallel to one already measured). With
     ``search_px`` (lo, hi) c is first searched on that range in SEARCH_STEP_PX steps, so the
-    answer does not lean on where the search started."""
+    answer does not lean on where the search started.
+
+    The right view's rows may lie off the left's (a real rectification's residual, a
+    calibration a knock has moved): that offset is fitted too, or held at ``rows_px`` where
+    given (the skin's few pixels, beside a face that measured it). Held at 0, a 0.2 px offset
+    doubled a ring's r95 on the simulator's pair, and 0.4 px refused rings at 470 mm."""
     if len(us) < min_pixels:
         return None
     right = pair.right
-    gx = np.gradient(right, axis=1)
+    gx, gy = np.gradient(right, axis=1), np.gradient(right, axis=0)
     (lx, ly), (rx, ry) = pair.left_at, pair.right_at
     target = pair.left[vs - ly, us - lx].astype(np.float64)
     du, dv = us - origin[0], vs - origin[1]
     if search_px is not None:
-        start = _searched(right, target, us - rx, vs - ry, du, dv, start, search_px)
-    p = np.array([*start, 1.0, 0.0])  # a, b, c, gain, offset
-    free = [0, 1, 2, 3, 4] if slopes_free else [2, 3, 4]
+        start = _searched(
+            right, target, us - rx, vs + (rows_px or 0.0) - ry, du, dv, start, search_px
+        )
+    p = np.array([*start, 1.0, 0.0, rows_px or 0.0])  # a, b, c, gain, offset, rows
+    free = ([0, 1] if slopes_free else []) + [2, 3, 4] + ([5] if rows_px is None else [])
     res = np.zeros(len(us))
     jac = np.zeros((len(us), len(free)))
     for _ in range(ITERATIONS):
         d = p[0] * du + p[1] * dv + p[2]
         mx = (us - d - rx).astype(np.float32)[None, :]
-        my = (vs - ry).astype(np.float32)[None, :]
-        warped = cv2.remap(right, mx, my, cv2.INTER_CUBIC).ravel().astype(np.float64)
-        slope = cv2.remap(gx.astype(np.float32), mx, my, cv2.INTER_CUBIC).ravel()
+        my = (vs + p[5] - ry).astype(np.float32)[None, :]
+        warped, slope, drop = (
+            cv2.remap(g, mx, my, cv2.INTER_CUBIC).ravel().astype(np.float64)
+            for g in (right, gx, gy)
+        )
         res = target - (p[3] * warped + p[4])
-        # The prediction g R(u - d) + o moves by -g R_x per px of disparity.
-        dd = -p[3] * slope.astype(np.float64)
-        full = np.column_stack([dd * du, dd * dv, dd, warped, np.ones_like(warped)])
+        # The prediction g R(u - d, v + e) + o moves by -g R_x per px of disparity and by
+        # g R_y per px of rows.
+        dd = -p[3] * slope
+        full = np.column_stack([dd * du, dd * dv, dd, warped, np.ones_like(warped), p[3] * drop])
         jac = full[:, free]
         step = np.linalg.lstsq(jac, res, rcond=None)[0]
         p[free] = p[free] + step
-        if abs(p[2] - start[2]) > MAX_MOVE_PX or not np.all(np.isfinite(p)):
+        if abs(p[2] - start[2]) > MAX_MOVE_PX or abs(p[5]) > MAX_ROWS_PX:
             return None
-        if abs(step[free.index(2)]) < CONVERGED_PX:
+        if not np.all(np.isfinite(p)):
+            return None
+        if all(abs(step[free.index(i)]) < CONVERGED_PX for i in (2, 5) if i in free):
             break
     else:
         return None
@@ -189,7 +207,7 @@ def fit_disparity(
     k = [free.index(i) for i in (0, 1, 2) if i in free]
     idx = [i for i in (0, 1, 2) if i in free]
     cov[np.ix_(idx, idx)] = cov_free[np.ix_(k, k)]
-    return PairFit(p[:3].copy(), cov, origin, len(us))
+    return PairFit(p[:3].copy(), cov, origin, len(us), float(p[5]))
 
 
 def _searched(
@@ -274,13 +292,14 @@ class PairPlane:
     """The top plane measured on the IR pair, with its offset's variance along the normal (mm^2)
     and its tilt's covariance about ``basis`` (rad^2), and the ring's height above the skin
     (mm, through the hole or around the ring; None where neither shows enough of it) with the
-    pixels it was measured on."""
+    pixels it was measured on, and the right view's rows offset the face's fit found (px)."""
 
     plane: Plane
     offset_var: float
     tilt_cov: np.ndarray
     height_mm: float | None
     floor_pixels: int
+    rows_px: float = 0.0
 
 
 def _plane_cov(
@@ -335,7 +354,7 @@ def top_from_pair(
     offset_var, tilt_cov = _plane_cov(fit, centre, basis, intr)
     on_top = top.intersect((centre / centre[2])[None, :])[0]
     height, floor_pixels = _height(pair, top, fit, on_top, margin, intr)
-    return PairPlane(top, offset_var, tilt_cov, height, floor_pixels)
+    return PairPlane(top, offset_var, tilt_cov, height, floor_pixels, fit.rows_px)
 
 
 def _height(
@@ -358,7 +377,9 @@ def _height(
         us, vs = _skin_seen(top, centre, intr, inside, margin, pair.box)
         tried = max(tried, len(us))
         start = _affine_of(floor, origin, intr)
-        skin = fit_disparity(pair, us, vs, start, origin, False, MIN_FLOOR, search_px=search)
+        skin = fit_disparity(
+            pair, us, vs, start, origin, False, MIN_FLOOR, search_px=search, rows_px=fit.rows_px
+        )
         if skin is None:
             continue
         seen = plane_of(skin.abc, origin, intr)

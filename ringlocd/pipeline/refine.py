@@ -445,6 +445,7 @@ def _refine(
         depth_rounding_mm=rounding[0],
         depth_step_mm=rounding[1],
         matching_bias_mm=bias,
+        pair_rows_px=round(measured.rows_px, 3) if measured is not None else 0.0,
     )
     radius_sd = float(np.sqrt(max(circles.cov[2, 2], circles.cov[3, 3])))
     reason = _gate(quality, normal, top, radius_sd, intr, limits)

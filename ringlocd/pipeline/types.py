@@ -56,6 +56,10 @@ class Quality:
     # The sigma the stereo matcher's stated bias on the top face adds to it along its normal
     # (Intrinsics.matching_bias_px).
     matching_bias_mm: float = 0.0
+    # How far the IR pair's right view lay off the left's rows at this ring (px, fitted with
+    # the face: pipeline/pair.py); 0 where no pair measured the face. A value that grows over
+    # days says the stereo calibration is moving.
+    pair_rows_px: float = 0.0
 
 
 @dataclass(frozen=True)
