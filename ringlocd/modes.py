@@ -48,6 +48,7 @@ from ringlocd.errors import ConfigError
 
 # The stereo engine's own search covers disparities of 0-95 px; extended disparity adds 96-190.
 EXTENDED_FROM_PX = 96
+SEARCH_PX = (95, 190)  # the largest disparity matched, without and with extended disparity
 
 REFERENCE_EXPOSURE_US = 8000  # the gray exposure that needs no extra gain (static modes)
 REFERENCE_ISO = 400  # the sensor gain at that exposure
@@ -104,7 +105,8 @@ class QualityMode:
         baseline the device divides by (0 where not known: then nothing is known)."""
         f_b = fx / self.depth_scale_px * baseline_mm
         coarse = f_b / EXTENDED_FROM_PX if self.extended_disparity else 0.0
-        return DisparityGrid(f_b * 2.0**self.subpixel_bits, coarse, f_b)
+        nearest = f_b / SEARCH_PX[self.extended_disparity]
+        return DisparityGrid(f_b * 2.0**self.subpixel_bits, coarse, f_b, nearest)
 
 
 @dataclass(frozen=True)
@@ -117,6 +119,9 @@ class DisparityGrid:
     scale_mm: float
     coarse_within_mm: float = 0.0
     focal_baseline_mm: float = 0.0  # f B of the matching grid (px mm; 0: not known)
+    # Nearer than this the disparity is beyond the search (SEARCH_PX) and nothing is matched:
+    # 347 mm on the OAK-D Pro's 800P grid with extended disparity, 174 mm on 400P (0: not known).
+    nearest_mm: float = 0.0
 
     def scale_at(self, z_mm: float) -> float:
         """The grid's constant for depths near ``z_mm``: its steps are z^2 / this, twice as

@@ -7,6 +7,9 @@ from pathlib import Path
 import pytest
 
 from ringlocd.bench import accuracy, latency
+from ringlocd.bench.matching import match_in_reach
+from ringlocd.frames import Intrinsics, MarkerTruth
+from ringlocd.modes import MODES
 from ringlocd.pipeline.learned import OnnxDetector
 
 pytestmark = pytest.mark.slow
@@ -71,3 +74,16 @@ def test_soak_counts_the_faults_it_injected_and_the_poses_it_checked() -> None:
     assert report["worst_pose_error_mm"] < soak.BAD_POSE_MM
     assert report["faults"].get("bad frame", 0) >= 1  # corrupt_every=9 struck at least once
     assert report["tracebacks"] == 0
+
+
+def test_rings_the_modes_stereo_search_cannot_reach_are_counted_apart() -> None:
+    # 880 px x 75 mm / 190 px = 347 mm on 800P; the 400P grid reaches half as near. The top face
+    # (3 mm before the entry point along the normal) is what must be in reach.
+    intr = Intrinsics(1280, 800, 880.0, 880.0, 639.5, 399.5, baseline_mm=75.0)
+    face_on = (0.0, 0.0, -1.0)
+    rings = (MarkerTruth((0.0, 0.0, 349.0), face_on), MarkerTruth((0.0, 0.0, 351.0), face_on))
+    m, kept, nearer = match_in_reach((), rings, MODES["static_balance"], intr)
+    assert kept == rings[1:] and nearer == 1 and m.of_truth == (None,)
+    assert match_in_reach((), rings, MODES["dynamic_fast"], intr)[1:] == (rings, 0)
+    no_baseline = Intrinsics(1280, 800, 880.0, 880.0, 639.5, 399.5)  # nothing known: all count
+    assert match_in_reach((), rings, MODES["static_balance"], no_baseline)[1:] == (rings, 0)

@@ -294,9 +294,10 @@ def test_disparity_steps_are_stated_on_the_grid_of_whole_steps() -> None:
 
 def test_a_face_on_ring_in_whole_millimetre_depth_is_not_published_over_confident() -> None:
     # A take in whole millimetres (an older driver, or another source): the face-on ring's top
-    # face at 315 mm rounds one way, 0.17-0.19 mm off along the ray, where its plane's residuals
-    # alone stated an r95 of 0.057 mm. Now the rounding is stated, and named where it refuses.
-    for distance, refused in ((315.0, True), (315.8, False)):
+    # face rounds one way, off along the ray, where its plane's residuals alone state a small
+    # r95 (at 315 mm, which 800P no longer matches: 0.17-0.19 mm off inside a stated 0.057 mm).
+    # Now the rounding is stated, and named where it refuses.
+    for distance, refused in ((355.0, True), (355.8, False)):
         url = f"sim://?seed=2&rings=1&tilt_deg=0&distance_mm={distance}&clock=virtual"
         with camera_for_url(url, clock=VirtualClock()) as cam:
             gray, depth = cam.acquire("static_quality")
@@ -637,3 +638,28 @@ def test_edge_fattening_leaves_a_steep_face_beside_a_wall_on_its_own_plane() -> 
     assert np.array_equal(out[:, :30], z[:, :30])  # the near face is followed without bias
     assert np.all(out[:, 30:33] < z[:, 30:33] - 2.0)  # the far side takes the near depth
     assert np.array_equal(out[:, 34:], z[:, 34:])
+
+
+def test_rings_nearer_than_the_stereo_search_reaches_get_no_depth_and_a_reason_that_says_so() -> (
+    None
+):
+    """The OAK-D Pro's extended disparity searches 190 px: on the 800P grid nothing nearer than
+    f B / 190 (347 mm) is matched, on 400P's half-size grid nothing nearer than half that. The
+    simulator's depth model delivered depth there until stop 31, which the device would not."""
+    url = "sim://?seed=1&rings=3&distractors=0&distance_mm=320&tilt_deg=10"
+    with camera_for_url(url, clock=VirtualClock()) as cam:
+        far_only = cam.acquire("static_balance")
+        half = cam.acquire("dynamic_fast")
+        intr = cam.intrinsics
+    nearest = MODES["static_balance"].disparity_grid(intr.fx, intr.baseline_mm).nearest_mm
+    assert nearest == pytest.approx(intr.fx * intr.baseline_mm / 190)
+    assert MODES["dynamic_fast"].disparity_grid(intr.fx, intr.baseline_mm).nearest_mm == (
+        pytest.approx(nearest / 2)
+    )
+    z = far_only[1].depth[far_only[1].depth > 0] * intr.mm_per_unit()
+    assert z.min() > nearest - 1.0  # the last matched disparity, plus its noise
+    assert np.mean(half[1].depth > 0) > 0.8  # 400P matches the whole scene
+    result = locate_pair(*far_only, intr)
+    assert not result.markers and len(result.rejected) == 3
+    for r in result.rejected:
+        assert f"finds nothing nearer than {nearest:.0f} mm" in r.reason, r.reason

@@ -44,10 +44,11 @@ def _patch_residual_std(depth: np.ndarray, v0: int, u0: int, half: int = 20) -> 
     return float(np.std(patch[ok] - a @ coef))
 
 
-@pytest.mark.parametrize("distance", [300.0, 400.0, 600.0])
+@pytest.mark.parametrize("distance", [360.0, 400.0, 600.0])
 def test_depth_noise_matches_the_model(distance: float) -> None:
     # A skin patch away from the rings, tilted so the true depth spans several steps: then the
     # rounding to the unit acts as uniform noise of variance step^2 / 12 and adds to the model's.
+    # (Oneshot matches on 800P, which finds nothing nearer than 347 mm: no nearer patch.)
     mode = MODES["oneshot"]
     url = f"sim://?seed=5&rings=0&distance_mm={distance}&tilt_deg=30&clock=virtual"
     with camera_for_url(url) as cam:
@@ -110,15 +111,15 @@ def test_noisy_depth_agrees_with_truth_on_average() -> None:
         assert abs(np.mean(h[top]) - g.RING.height_mm) < 0.3
 
 
-@pytest.mark.parametrize("distance", [315.0, 315.4, 315.8])
+@pytest.mark.parametrize("distance", [355.0, 355.4, 355.8])
 def test_averaged_depth_of_a_face_on_top_face_is_not_rounded_to_whole_millimetres(
     distance: float,
 ) -> None:
-    # A ring face-on at 315 mm: its top face lies at one depth, and 8 averaged frames leave
+    # A ring face-on at 355 mm: its top face lies at one depth, and 8 averaged frames leave
     # about 0.1 mm of noise. The mean of those frames rounded back to whole millimetres put the
-    # whole face 0.18-0.22 mm off at these three distances (the sawtooth of the rounding), each
-    # frame rounded to whole millimetres 0.05-0.07 mm; in the device's 1/8 mm it is 0.010 mm at
-    # all three.
+    # whole face 0.18-0.22 mm off at three such distances (at 315 mm, which 800P no longer
+    # matches; the sawtooth of the rounding), each frame rounded to whole millimetres 0.05-0.07
+    # mm; in the device's 1/8 mm it is within 0.04 mm.
     url = f"sim://?seed=2&rings=1&tilt_deg=0&distance_mm={distance}&clock=virtual"
     with camera_for_url(url) as cam:
         _, depth = cam.acquire("static_quality")

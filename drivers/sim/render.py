@@ -345,6 +345,9 @@ class Renderer:
         sigma = depth_sigma_mm(np.where(valid, z, 0.0), mode, albedo) * im.depth_noise
         per_mm = INTRINSICS.depth_scale / 1000.0
         valid &= z <= oak_settings.MAX_RANGE_MM  # the device's threshold filter
+        # Nearer than the search reaches the device matches nothing (stereo=matched's matcher
+        # finds wrong matches far behind or none); the model delivers none.
+        valid &= z >= mode.disparity_grid(INTRINSICS.fx, INTRINSICS.baseline_mm).nearest_mm
         z0 = np.where(valid, z, 0.0)
         frames = mode.depth_frames
         # Each frame's disparity on the device's sub-pixel grid, its depth rounded to the device's

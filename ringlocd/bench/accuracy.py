@@ -16,9 +16,10 @@ from typing import Any
 
 import numpy as np
 
-from ringlocd.bench.matching import match, normal_error_deg, repeatability
+from ringlocd.bench.matching import match_in_reach, normal_error_deg, repeatability
 from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
+from ringlocd.modes import get_mode
 from ringlocd.pipeline import METHODS, PipelineConfig, locate_pair
 from ringlocd.pipeline.detect import Detector
 from ringlocd.progress import Progress
@@ -83,6 +84,7 @@ def suite() -> list[Condition]:
 def _empty_method() -> dict[str, Any]:
     return {
         "truth_instances": 0,
+        "beyond_reach": 0,
         "detected": 0,
         "false_positives": 0,
         "errors_mm": [],
@@ -110,12 +112,14 @@ def run_condition(
         for _ in range(frames):
             gray, depth = cam.acquire(cond.mode)
             assert depth.truth is not None
-            truth = depth.truth.markers
             for m in METHODS:
                 res = locate_pair(gray, depth, intr, configs[m])
-                mt = match(res.markers, truth)
+                mt, truth, nearer = match_in_reach(
+                    res.markers, depth.truth.markers, get_mode(cond.mode), intr
+                )
                 o = out[m]
                 o["truth_instances"] += len(truth)
+                o["beyond_reach"] += nearer
                 o["false_positives"] += len(mt.false_positives)
                 row: list[list[float] | None] = []
                 for j, i in enumerate(mt.of_truth):
@@ -174,7 +178,7 @@ def summarise(
     """Pool the conditions ``select`` picks, per method."""
     out: dict[str, Any] = {}
     for m in METHODS:
-        truth = det = fp = failures = captures = 0
+        truth = det = fp = failures = captures = beyond = 0
         errs: list[float] = []
         nerrs: list[float] = []
         sigmas: list[list[float]] = []
@@ -184,6 +188,7 @@ def summarise(
                 continue
             o = r["methods"][m]
             truth += o["truth_instances"]
+            beyond += o.get("beyond_reach", 0)
             det += o["detected"]
             fp += o["false_positives"]
             errs += o["errors_mm"]
@@ -197,6 +202,7 @@ def summarise(
         sig = np.array(sigmas) if sigmas else np.zeros((0, 3))
         out[m] = {
             "truth_instances": truth,
+            "beyond_reach": beyond,
             "detected": det,
             "false_positives": fp,
             "recall": det / truth if truth else None,

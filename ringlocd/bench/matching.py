@@ -7,7 +7,9 @@ from math import lgamma
 
 import numpy as np
 
-from ringlocd.frames import MarkerTruth
+from ringlocd.frames import Intrinsics, MarkerTruth
+from ringlocd.geometry import RING
+from ringlocd.modes import QualityMode
 from ringlocd.pipeline.types import RingPose
 
 MATCH_MM = 5.0  # an estimate within this distance of a true ring is that ring
@@ -38,6 +40,22 @@ def match(poses: tuple[RingPose, ...], truth: tuple[MarkerTruth, ...]) -> Match:
         of_truth[j] = i
         used.add(i)
     return Match(tuple(of_truth), tuple(i for i in range(len(poses)) if i not in used))
+
+
+def match_in_reach(
+    poses: tuple[RingPose, ...], truth: tuple[MarkerTruth, ...], mode: QualityMode, intr: Intrinsics
+) -> tuple[Match, tuple[MarkerTruth, ...], int]:
+    """match() for the true rings whose top face the mode's stereo search reaches
+    (DisparityGrid.nearest_mm: 347 mm on the OAK-D Pro's 800P grid, 174 mm on 400P): the match
+    over those rings, the rings, and how many lie nearer. No pipeline measures a ring the camera
+    gives no depth of, so the benches count those apart instead of as misses; a pose on one
+    (a tilted ring whose far side is in reach) is neither a match nor a false one."""
+    nearest = mode.disparity_grid(intr.fx, intr.baseline_mm).nearest_mm
+    reach = [t.entry_point_mm[2] + RING.height_mm * t.normal[2] >= nearest for t in truth]
+    m = match(poses, truth)
+    kept = tuple(t for t, r in zip(truth, reach, strict=True) if r)
+    of_kept = tuple(i for i, r in zip(m.of_truth, reach, strict=True) if r)
+    return Match(of_kept, m.false_positives), kept, len(truth) - len(kept)
 
 
 def normal_error_deg(

@@ -134,6 +134,13 @@ def _recall_rows(s: dict[str, Any]) -> list[str]:
             None if ref["recall"] is None else ref["recall"] >= 0.995,
         ),
         _row(
+            "nearer than stereo reach (left out)",
+            str(ref.get("beyond_reach", 0)),
+            str(tra.get("beyond_reach", 0)),
+            "-",
+            None,
+        ),
+        _row(
             "failures (ring captures not located)",
             f"{ref['failures']}/{ref['captures']}",
             f"{tra['failures']}/{tra['captures']}",

@@ -4,7 +4,9 @@ One cell per level of every variation axis (drivers/sim/variation.py, ``AXES``; 
 ``static_balance``, but in oneshot for the projector's dots, which only it shows), one per quality
 mode family, a nominal cell and a "mixed" cell with every axis drawn at random per scene. Every
 cell holds ``scenes`` static scenes at random distance (300-600 mm) and tilt (0-45 deg), with three
-rings and a look-alike (sticker or electrode), each captured ``frames`` times. Per cell: recall,
+rings and a look-alike (sticker or electrode), each captured ``frames`` times. Rings nearer
+than the mode's stereo search reaches (347 mm in 800P: bench.matching.match_in_reach) give no
+depth on the device, so they are counted apart (``beyond_reach``), not as misses. Per cell: recall,
 false poses, entry error p95, MDM (the paper's mean deviation from the mean, split at 450 mm),
 and the coverage of the stated ``r95_mm`` (the share of true errors inside it).
 
@@ -33,11 +35,12 @@ from urllib.parse import urlencode
 
 import numpy as np
 
-from ringlocd.bench.matching import match, repeatability, share_interval
+from ringlocd.bench.matching import match_in_reach, repeatability, share_interval
 from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
 from ringlocd.drivers.sim.variation import AXES, draw, draw_stereo, shows_in
 from ringlocd.exposure import next_exposure
+from ringlocd.modes import get_mode
 from ringlocd.pipeline import locate_pair
 from ringlocd.progress import Progress
 
@@ -107,7 +110,7 @@ def run_scene(task: tuple[Cell, int, int, bool]) -> dict[str, Any]:
     """Capture one scene ``frames`` times and score every frame against its truth."""
     cell, k, frames, auto_exposure = task
     url, mode, distance = scene_url(cell, k)
-    truth_n = detected = fps = 0
+    truth_n = detected = fps = beyond = 0
     errors: list[float] = []
     along: list[float] = []
     along_z: list[float] = []
@@ -120,12 +123,14 @@ def run_scene(task: tuple[Cell, int, int, bool]) -> dict[str, Any]:
         for _ in range(frames):
             gray, depth = cam.acquire(mode)
             assert depth.truth is not None
-            truth = depth.truth.markers
             res = locate_pair(gray, depth, cam.intrinsics)
             exposures.append(gray.exposure)
             if auto_exposure:
                 asked = cam.set_exposure(next_exposure(gray, res, asked))
-            m = match(res.markers, truth)
+            m, truth, nearer = match_in_reach(
+                res.markers, depth.truth.markers, get_mode(mode), cam.intrinsics
+            )
+            beyond += nearer
             truth_n += len(truth)
             fps += len(m.false_positives)
             for r in res.rejected:
@@ -153,6 +158,7 @@ def run_scene(task: tuple[Cell, int, int, bool]) -> dict[str, Any]:
         "mode": mode,
         "distance_mm": distance,
         "truth": truth_n,
+        "beyond_reach": beyond,
         "detected": detected,
         "false_positives": fps,
         "errors_mm": errors,
@@ -196,6 +202,7 @@ def _summary(scenes: list[dict[str, Any]]) -> dict[str, Any]:
             reasons[r] = reasons.get(r, 0) + n
     out = {
         "truth": truth,
+        "beyond_reach": sum(s.get("beyond_reach", 0) for s in scenes),
         "recall": det / truth if truth else None,
         "false_positives": sum(s["false_positives"] for s in scenes),
         "err_p95_mm": float(np.percentile(errs, 95)) if errs else None,
@@ -298,8 +305,9 @@ def _interval(ci: tuple[float, float] | None) -> str:
 def text(report: dict[str, Any]) -> str:
     """A readable matrix: a row per cell, a mark on every figure short of its target."""
     head = (
-        f"{'cell':<24} {'rings':>5} {'recall':>7} {'FP':>3} {'p95 mm':>7} {'MDM<=450':>8} "
-        f"{'MDM>450':>8} {'cover':>6} {'95% CI':>12} {'along':>6} {'z':>5}  main rejection"
+        f"{'cell':<24} {'rings':>5} {'near':>4} {'recall':>7} {'FP':>3} {'p95 mm':>7} "
+        f"{'MDM<=450':>8} {'MDM>450':>8} {'cover':>6} {'95% CI':>12} {'along':>6} {'z':>5}  "
+        "main rejection"
     )
     lines = [
         f"bench robustness: {report['scenes_per_cell']} scenes x {report['frames_per_scene']} "
@@ -320,7 +328,8 @@ def text(report: dict[str, Any]) -> str:
 
         top = next(iter(c["rejections"].items()), None)
         lines.append(
-            f"{name:<24} {c['truth']:>5} {_fmt(c['recall'], '.3f'):>6}{mark('recall')} "
+            f"{name:<24} {c['truth']:>5} {c.get('beyond_reach', 0):>4} "
+            f"{_fmt(c['recall'], '.3f'):>6}{mark('recall')} "
             f"{c['false_positives']:>2}{mark('false_positives')} "
             f"{_fmt(c['err_p95_mm'], '.3f'):>6}{mark('err_p95_mm')} "
             f"{_fmt(c['mdm_near_mm'], '.3f'):>7}{mark('mdm_near_mm')} "
@@ -336,7 +345,8 @@ def text(report: dict[str, Any]) -> str:
         f"{t['coverage'][1]} (short where its 95 % interval misses that band); ! = short, "
         "? = coverage outside the band but within its interval. along = the error's mean along "
         "the line of sight (mm, - toward the camera), z = its rms z-score against the stated "
-        "sigma there (1 is honest). "
+        "sigma there (1 is honest). near = rings nearer than the mode's stereo search reaches "
+        "(347 mm in 800P), which give no depth on the device: left out of rings and recall. "
         f"{len(report['short'])} of {len(report['cells'])} cells short."
     )
     for f in report.get("plots", []):

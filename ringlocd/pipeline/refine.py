@@ -357,7 +357,29 @@ def refine_ring(
     try:
         return _refine(gray, blob, u, v, z, intr, speckle, limits, lap, motion, grid, pair)
     except _Reject as why:
-        return Rejection(str(why), blob.roi)
+        return Rejection(_beyond_search(str(why), blob, intr, grid), blob.roi)
+
+
+# The outline's size puts a ring's distance within about this factor: the blob's threshold
+# moves its contour by a pixel or two on a 30-40 px radius (rings at 320 mm read 335-347 mm).
+SIZE_RANGE = 1.1
+
+
+def _beyond_search(reason: str, blob: Blob, intr: Intrinsics, grid: DisparityGrid | None) -> str:
+    """``reason``, and why, where a ring without depth is nearer than the mode's stereo search
+    reaches (DisparityGrid.nearest_mm): its distance from its size in the gray image (the
+    outline's major semi-axis, which a tilt does not shorten), so an integrator reads that the
+    mode or the working distance is wrong, not the ring."""
+    if grid is None or grid.nearest_mm <= 0 or not reason.startswith("too few depth points"):
+        return reason
+    z_mm = intr.fx * RING.outer_radius_mm / max(blob.outer.a, blob.outer.b, 1.0)
+    if z_mm >= SIZE_RANGE * grid.nearest_mm:
+        return reason
+    return (
+        f"{reason}: this mode's stereo matching finds nothing nearer than "
+        f"{grid.nearest_mm:.0f} mm, and by its size the ring is about {z_mm:.0f} mm away "
+        "(400P modes reach nearer)"
+    )
 
 
 def _refine(
