@@ -94,6 +94,7 @@ PAIR_AGREE = 0.8  # pass from (share of tiles whose views agree with the depth w
 PAIR_SLOPE_PX = 6.0
 PAIR_ITERATIONS, PAIR_STEP_PX = 15, 1e-3  # the sub-pixel alignment's steps (_aligned)
 PAIR_REACH_PX = 4  # how far it may move from the depth's disparity (beyond PAIR_SLOPE_PX / 2)
+PAIR_KEEP_PX = PAIR_REACH_PX + 2  # the image kept around a tile: that reach, and the kernel's
 PAIR_ROWS_PX = (0.25, 0.5)  # pass up to, warn up to (median row offset, matching grid px)
 PAIR_DISPARITY_PX = (0.5, 1.0)  # pass up to, warn up to (median disparity offset, same px)
 EXPOSURE_DARKER = 0.8  # the mean of a half-exposure gray image, as a share of the full one's
@@ -242,13 +243,14 @@ def pair_item(mode: QualityMode, depth: DepthFrame, intr: Intrinsics) -> Item:
 def pair_offsets(depth: DepthFrame, intr: Intrinsics, scale: int = 1) -> np.ndarray:
     """(disparity, row) offsets, in pixels of the matching grid (the output grid / ``scale``),
     of the right view against the left where each tile's median depth puts it: one row per
-    tile of the central quarter that has depth almost throughout. The pair's disparity is
+    tile of the central quarter that has depth almost throughout (NaN where the views do not
+    match there). The pair's disparity is
     x_left - x_right, so a tile of the right view is read ``fx B / z`` to the left."""
     assert depth.pair is not None
     left, right, z = depth.pair[0], depth.pair[1], depth.depth.astype(np.float64)
     if scale > 1:
-        # 400P modes match on half-size views, which the frame holds upsampled: measured on
-        # the output grid, phase correlation's sub-pixel peak reads half a pixel as 0.1.
+        # 400P modes match on half-size views, which the frame holds upsampled: they are
+        # measured on the grid they were matched on, in its pixels.
         size = (left.shape[1] // scale, left.shape[0] // scale)
         left, right = (cv2.resize(v, size, interpolation=cv2.INTER_AREA) for v in (left, right))
         z = z[::scale, ::scale]
@@ -282,8 +284,8 @@ def _tile_offset(
     if spread[0] - spread[1] > PAIR_SLOPE_PX:
         return None
     d = f_b / float(np.median(z[z > 0]))
-    n, t, reach = round(d), z.shape[0], PAIR_REACH_PX + 2  # the search's, and the kernel's
-    if x - n - reach < 0 or x - n + t + reach > right.shape[1] or y < reach:
+    n, t, keep = round(d), z.shape[0], PAIR_KEEP_PX
+    if x - n - keep < 0 or x - n + t + keep > right.shape[1] or y < keep:
         return None
     a = left[y : y + t, x : x + t].astype(np.float64)
     shift = _aligned(a, right, (x - n, y), window)
@@ -304,13 +306,12 @@ def _aligned(
     do not match there."""
     t, x, y = a.shape[0], at[0], at[1]
     (sx, sy), _ = cv2.phaseCorrelate(a, image[y : y + t, x : x + t].astype(np.float64), window)
-    reach = PAIR_REACH_PX + 2  # the caller keeps this much of the image around the tile
-    x0, y0 = x - reach, y - reach
-    crop = np.ascontiguousarray(image[y0 : y + t + reach, x0 : x + t + reach], np.float32)
+    keep = PAIR_KEEP_PX  # the caller left this much of the image around the tile
+    crop = np.ascontiguousarray(image[y - keep : y + t + keep, x - keep : x + t + keep], np.float32)
     planes = (crop, np.gradient(crop, axis=1), np.gradient(crop, axis=0))
     vv, uu = np.mgrid[0:t, 0:t].astype(np.float32) - np.float32((t - 1) / 2)
     du, dv = uu.ravel().astype(np.float64), vv.ravel().astype(np.float64)
-    centre = reach + (t - 1) / 2
+    centre = keep + (t - 1) / 2
     slope = np.zeros(2)  # the disparity's change per px across the tile (a sloped surface)
     target = a.ravel()
     for _ in range(PAIR_ITERATIONS):

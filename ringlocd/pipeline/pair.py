@@ -163,16 +163,15 @@ def fit_disparity(
     doubled a ring's r95 on the simulator's pair, and 0.4 px refused rings at 470 mm."""
     if len(us) < min_pixels:
         return None
+    held = 0.0 if rows_px is None else rows_px
     right = pair.right
     gx, gy = np.gradient(right, axis=1), np.gradient(right, axis=0)
     (lx, ly), (rx, ry) = pair.left_at, pair.right_at
     target = pair.left[vs - ly, us - lx].astype(np.float64)
     du, dv = us - origin[0], vs - origin[1]
     if search_px is not None:
-        start = _searched(
-            right, target, us - rx, vs + (rows_px or 0.0) - ry, du, dv, start, search_px
-        )
-    p = np.array([*start, 1.0, 0.0, rows_px or 0.0])  # a, b, c, gain, offset, rows
+        start = _searched(right, target, us - rx, vs + held - ry, du, dv, start, search_px)
+    p = np.array([*start, 1.0, 0.0, held])  # a, b, c, gain, offset, rows
     free = ([0, 1] if slopes_free else []) + [2, 3, 4] + ([5] if rows_px is None else [])
     res = np.zeros(len(us))
     jac = np.zeros((len(us), len(free)))

@@ -85,6 +85,15 @@ class _Reject(Exception):
     """Raised inside this module to leave the ROI with a reason; never escapes refine_ring."""
 
 
+class _TooFewTopPoints(_Reject):
+    """The top face has too little depth: refine_ring says why where the stereo search cannot
+    reach the ring (_beyond_search)."""
+
+    def __init__(self, top: np.ndarray, limits: GateLimits) -> None:
+        n = int(top.sum())
+        super().__init__(f"too few depth points on the top face ({n} < {limits.min_top_points})")
+
+
 def _inside(e: Ellipse, u: np.ndarray, v: np.ndarray, margin_px: float) -> np.ndarray:
     return e.level(u, v) < 1.0 - margin_px / max(min(e.a, e.b), 1.0)
 
@@ -286,9 +295,7 @@ def _first_plane(
     assert blob.hole is not None
     top = _inside(blob.outer, u, v, EDGE_MARGIN_PX) & _outside(blob.hole, u, v, EDGE_MARGIN_PX)
     if top.sum() < limits.min_top_points:
-        raise _Reject(
-            f"too few depth points on the top face ({int(top.sum())} < {limits.min_top_points})"
-        )
+        raise _TooFewTopPoints(top, limits)
     plane = fit_plane(pts[top])
     centre = plane.intersect(hint[None, :])[0]
     height, _, _ = _height(plane, pts[_inside(blob.hole, u, v, 1.5)], pts, centre, limits)
@@ -323,9 +330,7 @@ def _reselect(
     band = (radial > TOP_BAND_MM[0]) & (radial < TOP_BAND_MM[1])
     top = band & (np.abs(h) < _top_window_mm(h[band]))
     if top.sum() < limits.min_top_points:
-        raise _Reject(
-            f"too few depth points on the top face ({int(top.sum())} < {limits.min_top_points})"
-        )
+        raise _TooFewTopPoints(top, limits)
     floor = (radial < FLOOR_RADIUS_MM) & (np.abs(h) < 2 * RING.height_mm + 2.0)
     return fit_plane(pts[top]), pts[floor], top
 
@@ -356,8 +361,10 @@ def refine_ring(
     motion = np.asarray(motion_px)
     try:
         return _refine(gray, blob, u, v, z, intr, speckle, limits, lap, motion, grid, pair)
-    except _Reject as why:
+    except _TooFewTopPoints as why:
         return Rejection(_beyond_search(str(why), blob, intr, grid), blob.roi)
+    except _Reject as why:
+        return Rejection(str(why), blob.roi)
 
 
 # The outline's size puts a ring's distance within about this factor: the blob's threshold
@@ -366,11 +373,11 @@ SIZE_RANGE = 1.1
 
 
 def _beyond_search(reason: str, blob: Blob, intr: Intrinsics, grid: DisparityGrid | None) -> str:
-    """``reason``, and why, where a ring without depth is nearer than the mode's stereo search
+    """``reason`` (too few depth points), and why, where the ring is nearer than the stereo search
     reaches (DisparityGrid.nearest_mm): its distance from its size in the gray image (the
     outline's major semi-axis, which a tilt does not shorten), so an integrator reads that the
     mode or the working distance is wrong, not the ring."""
-    if grid is None or grid.nearest_mm <= 0 or not reason.startswith("too few depth points"):
+    if grid is None or grid.nearest_mm <= 0:
         return reason
     z_mm = intr.fx * RING.outer_radius_mm / max(blob.outer.a, blob.outer.b, 1.0)
     if z_mm >= SIZE_RANGE * grid.nearest_mm:
