@@ -27,7 +27,14 @@ from ringlocd.modes import MODES, REFERENCE_EXPOSURE_US, REFERENCE_ISO
 
 from .conftest import camera_attached
 from .daemon_util import client, endpoint, free_port, get_json
-from .fakes.fake_depthai import FLOOD_PX, PROJECTOR_PX, SCENE_MM, SEQUENCE_PX, FakeOak
+from .fakes.fake_depthai import (
+    FLOOD_PX,
+    PROJECTOR_PX,
+    SCENE_MM,
+    SEQUENCE_PX,
+    FakeOak,
+    FakeStereo,
+)
 from .fakes.fake_usb import FakeUsbBackend, FakeUsbDevice
 
 
@@ -89,6 +96,25 @@ def test_each_depth_frame_carries_the_ir_pair_of_its_own_exposures() -> None:
             if mode.oneshot:
                 assert np.array_equal(left, gray.image)  # one exposure: the gray is the left
         assert cam.discarded > 0
+
+
+def test_a_rectified_view_of_another_size_is_a_bad_frame_that_names_it(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # A right view cropped to 1280x720 (another rectification's output size): the pair is
+    # refused with the stream, the frame and both sizes named, and the next capture works.
+    image = FakeStereo.image
+
+    def cropped(self: FakeStereo, stream: str, *args: float) -> np.ndarray:
+        out = image(self, stream, *args)  # type: ignore[arg-type]
+        return out[:720] if stream == "right" else out
+
+    with OakCamera("oak://", backend=FakeOak().backend()) as cam:
+        monkeypatch.setattr(FakeStereo, "image", cropped)
+        with pytest.raises(BadFrame, match=r"rectified-right frame \d+ is 1280x720, expected"):
+            cam.capture_depth("static_fast")
+        monkeypatch.setattr(FakeStereo, "image", image)
+        assert cam.capture_depth("static_fast").pair is not None
 
 
 def test_without_settle_frames_the_light_delay_spoils_the_gray_image(
