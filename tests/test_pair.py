@@ -18,11 +18,13 @@ from ringlocd.pipeline.gate import GateLimits
 from ringlocd.pipeline.pair import (
     PairCrops,
     PairFit,
+    PairPlane,
     _affine_of,
     crops,
     fit_disparity,
     plane_of,
 )
+from ringlocd.pipeline.refine import _better_top
 
 INTR = Intrinsics(1280, 800, 880.0, 880.0, 639.5, 399.5, baseline_mm=75.0)
 
@@ -181,3 +183,57 @@ def test_crops_hold_the_ring_and_where_its_disparities_put_it_in_the_right_image
     x0, _ = c.right_at
     assert x0 <= 600 - 24 - d and x0 + c.right.shape[1] >= 640 + 24 - d
     assert crops((left, right), (600, 380, 40, 40), z, replace(INTR, baseline_mm=0.0)) is None
+
+
+def _tilted(deg: float, d: float) -> Plane:
+    """A plane toward the camera (normal -z), tilted by ``deg`` about x, ``d`` mm off."""
+    t = np.radians(deg)
+    return Plane(np.array([0.0, np.sin(t), -np.cos(t)]), d, 0.3, 500)
+
+
+def test_each_part_of_the_top_plane_comes_from_the_measurement_that_states_it_better() -> None:
+    centre = np.array([10.0, -5.0, 450.0])
+    ray = centre / np.linalg.norm(centre)
+    depth = _tilted(20.0, 420.0)
+    pair_plane = _tilted(22.0, 421.0)
+    tight, loose = np.eye(2) * 1e-5, np.eye(2) * 1e-3
+
+    def pair(offset_var: float, tilt: np.ndarray) -> PairPlane:
+        return PairPlane(pair_plane, offset_var, tilt, 3.0, 40)
+
+    assert _better_top(depth, 0.01, tight, None, centre).plane is depth
+    same = _better_top(depth, 0.01, tight, pair(0.04, loose), centre)
+    assert same.plane is depth and (same.offset_from, same.tilt_from) == ("depth", "depth")
+    whole = _better_top(depth, 0.04, loose, pair(0.01, tight), centre)
+    assert whole.plane is pair_plane and (whole.offset_from, whole.tilt_from) == ("pair", "pair")
+    assert whole.offset_var == 0.01 and whole.tilt_cov is tight
+    # The pair's offset with the depth's tilt: the depth's normal, through the point where the
+    # pair's plane meets the centre's ray; and the other way round.
+    for offset_from, tilt_from, args in (
+        ("pair", "depth", (0.04, tight, pair(0.01, loose))),
+        ("depth", "pair", (0.01, loose, pair(0.04, tight))),
+    ):
+        top = _better_top(depth, *args[:2], args[2], centre)
+        assert (top.offset_from, top.tilt_from) == (offset_from, tilt_from)
+        normal = (pair_plane if tilt_from == "pair" else depth).normal
+        at = (pair_plane if offset_from == "pair" else depth).intersect(ray[None, :])[0]
+        assert np.allclose(top.plane.normal, normal)
+        assert abs(float(top.plane.signed_distance(at[None, :])[0])) < 1e-9
+        assert top.offset_var == 0.01 and top.tilt_cov is tight
+
+
+def test_a_pair_the_depth_measures_better_leaves_the_pose_as_the_depth_alone_gives_it() -> None:
+    # Far and tilted, the face's own dots measure its plane 3-8 times less certainly than the
+    # depth model's six averaged frames. Taken whole, the pair refused these rings as uncertain;
+    # now the depth's plane stands, and the poses are the depth's to the bit.
+    url = "sim://?seed=4&rings=3&distractors=0&distance_mm=560&tilt_deg=35&clock=virtual&pair=1"
+    with camera_for_url(url, clock=VirtualClock()) as cam:
+        gray, depth = cam.acquire("static_balance")
+        intr = cam.intrinsics
+    assert depth.pair is not None
+    with_pair = locate_pair(gray, depth, intr)
+    without = locate_pair(gray, replace(depth, pair=None), intr)
+    assert len(with_pair.markers) == len(without.markers) == 3
+    for a, b in zip(with_pair.markers, without.markers, strict=True):
+        assert (a.quality["offset_from"], a.quality["tilt_from"]) == ("depth", "depth")
+        assert a.entry_point_mm == b.entry_point_mm and a.cov_mm2 == b.cov_mm2

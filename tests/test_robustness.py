@@ -575,6 +575,17 @@ def test_robustness_matrix_covers_every_axis_and_one_cell_runs(tmp_path: Path) -
     assert cell["along_bias_mm"] == pytest.approx(np.mean(along))
     assert cell["along_z_rms"] == pytest.approx(np.sqrt(np.mean(z**2)))
     assert "nominal=-" in robustness.text(report)
+    # Its frames carry the IR pair, as the device's do, and rejections are counted by kind.
+    assert all(s["url"].endswith("&pair=1") for s in scenes)
+    assert all(not any(c.isdigit() for c in k) for s in scenes for k in s["rejections"])
+
+
+def test_rejections_are_counted_by_kind_not_by_their_figures() -> None:
+    key = robustness.reason_key
+    assert key("height 0.19 mm from skin to top face, expected 3.0 ± 1.0") == "height"
+    assert key("uncertain: r95 0.75 mm > 0.50 (edges rms 0.177 mm)") == "uncertain"
+    assert key("too few depth points on the top face (0 < 40)") == "too few depth"
+    assert key("outer radius 12.91 mm, expected 12.0 ± 0.61") == "outer radius"
 
 
 def test_the_along_ray_error_is_signed_away_from_the_camera_and_scored_on_the_ray() -> None:

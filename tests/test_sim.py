@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -272,3 +273,28 @@ def test_a_400p_pair_holds_only_what_its_half_size_images_hold() -> None:
         return float(np.mean(np.abs(np.diff(left, axis=1))) / max(left.mean(), 1.0))
 
     assert finest("dynamic_fast") < 0.6 * finest("dynamic_balance")
+
+
+def test_the_depth_model_carries_the_ir_pair_of_its_depth_step_with_pair_on() -> None:
+    # The OAK driver's frames always carry the pair; pair=1 gives the depth model's frames the
+    # pair the device would have matched, drawn after the depth, so the depth keeps its bits.
+    url = "sim://?seed=2&rings=1&distractors=0&distance_mm=450&tilt_deg=0&clock=virtual"
+    for mode in ("static_balance", "dynamic_fast"):
+        with camera_for_url(url, clock=VirtualClock()) as cam:
+            _, plain = cam.acquire(mode)
+        with camera_for_url(url + "&pair=1", clock=VirtualClock()) as cam:
+            _, paired = cam.acquire(mode)
+        assert plain.pair is None and paired.pair is not None
+        assert np.array_equal(plain.depth, paired.depth)
+        left, right = paired.pair
+        assert left.shape == right.shape == INTRINSICS.shape and left.dtype == np.float32
+        # The right camera sees the ring's dots f B / z to the left (integer part, by phase
+        # correlation of the window round it against the left's).
+        assert paired.truth is not None
+        rows, cols = _ring_window(paired.truth, 11.0)
+        z = paired.truth.markers[0].entry_point_mm[2] - g.RING.height_mm
+        expected = INTRINSICS.fx * BASELINE_MM / z
+        lo = cols.start - round(expected)
+        win = (left[rows, cols].astype(np.float64), right[rows, lo : lo + cols.stop - cols.start])
+        (dx, _), _ = cv2.phaseCorrelate(win[1].astype(np.float64), win[0])
+        assert abs(dx) < 1.0, (mode, dx)

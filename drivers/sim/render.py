@@ -26,6 +26,7 @@ Depth
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -146,7 +147,7 @@ class Renderer:
         self._speckle = _speckle_pattern(self.imaging.dot_sigma_px, self.imaging.dot_density)
         # The last casts (two-step captures reuse one): in stereo=matched the right camera's too.
         self._cache: dict[tuple[float, float, float], Hits] = {}
-        self._cache_size = 2 if self.imaging.stereo == "matched" else 1
+        self._cache_size = 2 if self.imaging.stereo == "matched" or self.imaging.pair else 1
 
     # --- rays ----------------------------------------------------------------------------------
     def _directions(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -258,6 +259,14 @@ class Renderer:
         intensities. ``camera`` is the left camera's position, where the flood and the
         projector are mounted, whichever camera cast ``hits``; ``noise`` is the sensor's noise
         gain (None: the imaging's own)."""
+        radiance = self._radiance(hits, camera, flood_on, dots_on, lux)
+        return self._exposed(radiance, mode, rng, sensor, noise)
+
+    def _radiance(
+        self, hits: Hits, camera: np.ndarray, flood_on: float, dots_on: float, lux: float
+    ) -> np.ndarray:
+        """The light that reaches the sensor from ``hits`` (DN at the reference exposure, after
+        the optics), the same in every exposure of a static scene (``_image``)."""
         im = self.imaging
         flood = hits.radiance_flood
         if im.specular > 0:
@@ -266,7 +275,18 @@ class Renderer:
         radiance = radiance + hits.albedo * AMBIENT_DN_PER_LUX * lux
         if dots_on:
             radiance = radiance + dots_on * self._speckle_term(hits, camera)
-        radiance = self._blur(radiance * im.exposure, hits.z)
+        return self._blur(radiance * im.exposure, hits.z)
+
+    def _exposed(
+        self,
+        radiance: np.ndarray,
+        mode: QualityMode,
+        rng: np.random.Generator,
+        sensor: tuple[int, int] | None,
+        noise: float | None = None,
+    ) -> np.ndarray:
+        """One 8-bit exposure of ``radiance`` (``_radiance``) by the mode's sensor settings."""
+        im = self.imaging
         exposure_us, iso = sensor or (mode.gray_exposure_us, oak_settings.gray_iso(mode))
         # Time collects light, ISO amplifies it. The ratio is exactly 1 at the mode's own ISO,
         # so the mode's exposure renders the same bits as before there was a sensor argument.
@@ -321,9 +341,10 @@ class Renderer:
     ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
         """The uint16 depth map (INTRINSICS.depth_scale units, 0 = invalid) for ``mode``,
         registered to the gray grid: the mean of the mode's frames, each rounded to the unit; and
-        in ``stereo=matched`` the IR pair it was matched from (the mean of the mode's frames,
-        float32: DepthFrame.pair), which the depth model has none of. ``lux`` and ``sensor`` (as
-        for :meth:`gray`) light and expose that pair (stereo.py); the depth model ignores them."""
+        the IR pair of the depth step (the mean of the mode's frames, float32: DepthFrame.pair):
+        in ``stereo=matched`` the one the depth was matched from, with the depth model the one
+        the device would have matched (``pair``; None with ``pair=0``). ``lux`` and ``sensor``
+        (as for :meth:`gray`) light and expose that pair; the depth model ignores them."""
         im = self.imaging
         if im.stereo == "matched":
             return self._matched_depth(hits, origin, mode, rng, lux, sensor)
@@ -359,7 +380,13 @@ class Renderer:
         out = np.where(valid, np.rint(np.asarray(total) / frames), 0.0).astype(np.uint16)
         if s > 1:
             out = np.repeat(np.repeat(out, s, axis=0), s, axis=1)
-        return out, None
+        if not im.pair:
+            return out, None
+        sums = [np.zeros(self.intr.shape), np.zeros(self.intr.shape)]
+        for frame in self._pair_frames(hits, origin, mode, rng, lux, sensor):
+            for total, image in zip(sums, frame, strict=True):
+                total += stereo.as_matched(image, mode)
+        return out, _mean_pair(sums, frames)
 
     def _matched_depth(
         self,
@@ -374,29 +401,45 @@ class Renderer:
         sees in the depth step (projector on; the flood too only in oneshot, whose one exposure
         is also the gray image), then the driver's mean (stereo.py); and the pair's mean."""
         im = self.imaging
-        right = self.hits(origin + np.array([BASELINE_MM, 0.0, 0.0]))
-        flood = mode.flood if mode.oneshot else 0.0
-        # depth_noise scales the matcher's input noise here: the pair's sensor noise.
-        noise = im.noise * im.depth_noise
         per_mm = INTRINSICS.depth_scale / 1000.0
         frames = []
         sums = [np.zeros(self.intr.shape), np.zeros(self.intr.shape)]
-        for _ in range(mode.depth_frames):
-            pair = [
-                self._image(h, origin, mode, flood, mode.projector, lux, rng, sensor, noise)
-                for h in (hits, right)
-            ]
-            z = stereo.depth_mm(pair[0], pair[1], mode, self.intr.fx, BASELINE_MM)
+        for left, right in self._pair_frames(hits, origin, mode, rng, lux, sensor):
+            z = stereo.depth_mm(left, right, mode, self.intr.fx, BASELINE_MM)
             z = np.where(z <= oak_settings.MAX_RANGE_MM, z, 0.0)  # the device's threshold filter
             frames.append(np.rint(z * per_mm).astype(np.uint16))
-            sums[0] += stereo.as_matched(pair[0], mode)
-            sums[1] += stereo.as_matched(pair[1], mode)
+            sums[0] += stereo.as_matched(left, mode)
+            sums[1] += stereo.as_matched(right, mode)
         mean = average_depth(frames).astype(np.float64)
         valid = (mean > 0) & ~var.cluster_mask(mean.shape, im.clusters, rng)
         z, valid = var.misalign(mean, valid, im.misalign_px, rng)
         depth = np.where(valid, np.rint(z), 0.0).astype(np.uint16)
-        n = mode.depth_frames
-        return depth, ((sums[0] / n).astype(np.float32), (sums[1] / n).astype(np.float32))
+        return depth, _mean_pair(sums, mode.depth_frames)
+
+    def _pair_frames(
+        self,
+        hits: Hits,
+        origin: np.ndarray,
+        mode: QualityMode,
+        rng: np.random.Generator,
+        lux: float,
+        sensor: tuple[int, int] | None,
+    ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        """The mode's depth-step exposures of the IR pair, left and right (8-bit, each with its
+        own sensor noise): the projector's dots on the scene, the flood only in oneshot, whose
+        one exposure is also the gray image. The scene holds still within a capture, so its
+        light is rendered once per camera and only the sensor's noise differs frame to frame."""
+        im = self.imaging
+        right = self.hits(origin + np.array([BASELINE_MM, 0.0, 0.0]))
+        flood = mode.flood if mode.oneshot else 0.0
+        # depth_noise scales the pair's sensor noise (the matcher's input noise).
+        noise = im.noise * im.depth_noise
+        light = [self._radiance(h, origin, flood, mode.projector, lux) for h in (hits, right)]
+        for _ in range(mode.depth_frames):
+            yield (
+                self._exposed(light[0], mode, rng, sensor, noise),
+                self._exposed(light[1], mode, rng, sensor, noise),
+            )
 
     def _visible_from(self, hits: Hits, eye: np.ndarray) -> np.ndarray:
         """True where the straight line from the hit point to ``eye`` is free."""
@@ -409,6 +452,12 @@ class Renderer:
             self._rc.test_occlusions(o3d.core.Tensor.from_numpy(rays)).numpy().reshape(hits.z.shape)
         )
         return ~blocked
+
+
+def _mean_pair(sums: list[np.ndarray], frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """The IR pair as the OAK driver delivers it (DepthFrame.pair): the float32 mean of the
+    mode's frames, from their sums."""
+    return (sums[0] / frames).astype(np.float32), (sums[1] / frames).astype(np.float32)
 
 
 def _occluding_edges(z: np.ndarray, valid: np.ndarray) -> np.ndarray:

@@ -73,6 +73,12 @@ class ImagingParams:
     # (stereo.py), whose errors are the matcher's own. Then depth_noise scales the pair's sensor
     # noise, fatten_px does not apply, and the clusters and misalignment apply to its result.
     stereo: str = field(default="model", metadata={"choices": ("model", "matched")})
+    # Whether the depth model's frames carry the IR pair of their depth step (DepthFrame.pair),
+    # as the OAK driver's always do (drivers/oak/camera.py); stereo=matched always has it. Off
+    # by default: rendering it costs two more images per capture, and most tests and the
+    # daemon's demo look at the depth alone. The benches turn it on, so that they measure the
+    # path the device's frames take (pipeline/pair.py; refine._better_top).
+    pair: bool = False
     # The projector's dots, which only oneshot's gray image shows (its depth step has them in
     # every mode: the depth model does not render them, stereo=matched matches them): one dot's
     # Gaussian sigma and how many dots per pixel, both on the projector's grid (close to the

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from ringlocd.bench.matching import match_in_reach, normal_error_deg, repeatability
+from ringlocd.bench.matching import AS_THE_DEVICE, match_in_reach, normal_error_deg, repeatability
 from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
 from ringlocd.modes import get_mode
@@ -53,7 +53,7 @@ class Condition:
         return (
             f"sim://?seed={self.seed}&rings={self.rings}&distance_mm={self.distance_mm}"
             f"&tilt_deg={self.tilt_deg}&lux={self.lux}&surround={int(self.surround)}"
-            f"&distractors={self.distractors}&clock=virtual"
+            f"&distractors={self.distractors}&clock=virtual&{AS_THE_DEVICE}"
         )
 
 

@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from ringlocd.bench.matching import AS_THE_DEVICE
 from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
 from ringlocd.pipeline import PipelineConfig, locate_pair
@@ -16,8 +17,8 @@ from ringlocd.pipeline.workers import ring_processes
 from ringlocd.progress import Progress
 
 SCENES = {
-    "1 ring": "sim://?seed=11&rings=1&tilt_deg=15&clock=virtual",
-    "4 rings": "sim://?seed=12&rings=4&tilt_deg=15&clock=virtual",
+    "1 ring": f"sim://?seed=11&rings=1&tilt_deg=15&clock=virtual&{AS_THE_DEVICE}",
+    "4 rings": f"sim://?seed=12&rings=4&tilt_deg=15&clock=virtual&{AS_THE_DEVICE}",
 }
 CAPTURES = 4  # distinct captures per scene; the frames cycle through them
 

@@ -13,6 +13,9 @@ from ringlocd.modes import QualityMode
 from ringlocd.pipeline.types import RingPose
 
 MATCH_MM = 5.0  # an estimate within this distance of a true ring is that ring
+# The benches' simulated frames carry the IR pair of their depth step, as the OAK driver's do
+# (the sim's ``pair``), so that they measure the path a device's frames take (pipeline/pair.py).
+AS_THE_DEVICE = "pair=1"
 
 
 @dataclass(frozen=True)

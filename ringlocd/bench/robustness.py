@@ -35,7 +35,7 @@ from urllib.parse import urlencode
 
 import numpy as np
 
-from ringlocd.bench.matching import match_in_reach, repeatability, share_interval
+from ringlocd.bench.matching import AS_THE_DEVICE, match_in_reach, repeatability, share_interval
 from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
 from ringlocd.drivers.sim.variation import AXES, draw, draw_stereo, shows_in
@@ -103,7 +103,7 @@ def scene_url(cell: Cell, k: int) -> tuple[str, str, float]:
     elif cell.axis != "nominal":
         params[cell.axis] = cell.level
         mode = shows_in(cell.axis) or mode  # the projector's dots show only in oneshot
-    return "sim://?" + urlencode(params), mode, distance
+    return "sim://?" + urlencode(params) + "&" + AS_THE_DEVICE, mode, distance
 
 
 def run_scene(task: tuple[Cell, int, int, bool]) -> dict[str, Any]:
@@ -134,8 +134,8 @@ def run_scene(task: tuple[Cell, int, int, bool]) -> dict[str, Any]:
             truth_n += len(truth)
             fps += len(m.false_positives)
             for r in res.rejected:
-                key = r.reason.split(":")[0].split(" ")[0:3]
-                reasons[" ".join(key)] = reasons.get(" ".join(key), 0) + 1
+                key = reason_key(r.reason)
+                reasons[key] = reasons.get(key, 0) + 1
             for j, i in enumerate(m.of_truth):
                 if i is None:
                     continue
@@ -169,6 +169,14 @@ def run_scene(task: tuple[Cell, int, int, bool]) -> dict[str, Any]:
         "rejections": reasons,
         "exposures": exposures,
     }
+
+
+def reason_key(reason: str) -> str:
+    """A rejection's kind, to count alike: its first three words before any colon, and none
+    from the first that holds a figure on ("height 0.19 mm from skin ..." is "height")."""
+    words = reason.split(":")[0].split(" ")[0:3]
+    figure = [i for i, w in enumerate(words) if any(c.isdigit() for c in w)]
+    return " ".join(words[: max(figure[0] if figure else 3, 1)])
 
 
 def _along_ray(

@@ -13,9 +13,9 @@ right image by that disparity onto the left over the face's pixels only (clear o
 the blur's reach) and move (a, b, c), with a gain and an offset for the two cameras' different
 view of the dots, until the pair agrees (Gauss-Newton on the photometric residual, Lucas-Kanade
 for an affine disparity). No window crosses a wall and the warp is continuous, so neither habit
-applies. The same fit with the slopes held gives the skin's disparity through the hole (or
-around the ring), from which the ring's height is measured as the matcher's depth cannot (its
-floor is pulled toward the face).
+applies. The same fit with the slopes held gives the skin's disparity through the hole, from
+which the ring's height is measured as the matcher's depth cannot (its floor is pulled toward
+the face).
 
 The parameters' covariance comes from the residuals, inflated for the pixels that share one
 error (the optics' blur and the pre-smoothing correlate neighbours: uncertainty.depth_inflation).
@@ -38,7 +38,6 @@ SMOOTH_PX = 0.7  # both images alike: it keeps the warp's linearisation valid ov
 MARGIN_PX = 0.5  # beyond the blur's 2 sigma (2 % of the step left), half the pixel's own width
 MIN_PIXELS = 60
 MIN_FLOOR = 24  # the hole's skin: fewer pixels, and only one parameter moves there
-SKIN_BAND_MM = 5.0  # the skin around the ring, where the hole shows too little of it
 ITERATIONS = 20
 CONVERGED_PX = 1e-3
 MAX_MOVE_PX = 2.0  # a fit that wanders this far from the matcher's plane has not found it
@@ -49,7 +48,7 @@ SEARCH_STEP_PX = 0.25  # the skin's search grid: finer than the dots' and the bl
 # The skin's fit decides the height check only where it can tell a ring (3 mm) from a flat
 # look-alike (0 mm) by more than three sigma: sigma at most 1 mm / 3.
 MAX_HEIGHT_SD_MM = 1.0 / 3.0
-PAD_PX = 24  # the pair's windows reach this far past the ROI's, to the skin around the ring
+PAD_PX = 24  # the pair's windows reach this far past the ROI's (the face and its hole lie inside)
 _H = 1e-4  # finite-difference step of the plane's parameters (px)
 
 
@@ -254,14 +253,20 @@ def _band(
 
 
 def _skin_seen(
-    top: Plane, centre: np.ndarray, intr: Intrinsics, inside: bool, margin: float, box: tuple
+    top: Plane, centre: np.ndarray, intr: Intrinsics, margin: float, box: tuple
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The pixels of ``box`` that see the skin under the ring's plane (3 mm behind the top face
-    ``top``, whose centre is ``centre``) from both cameras: through the hole (``inside``), or
-    around the ring, out to SKIN_BAND_MM beyond it. Each camera's line of sight to that skin
-    point must cross the top face's plane clear of the ceramic by ``margin`` (mm), so neither
-    the walls nor, at a tilt, the ring itself stand in the way, and no blurred edge of the
-    ceramic reaches the pixel."""
+    """The pixels of ``box`` that see the skin through the ring's hole (3 mm behind the top face
+    ``top``, whose centre is ``centre``) from both cameras: each camera's line of sight to that
+    skin point must cross the top face's plane inside the hole clear of the ceramic by
+    ``margin`` (mm), so neither the walls nor, at a tilt, the ring itself stand in the way, and
+    no blurred edge of the ceramic reaches the pixel.
+
+    Only the hole: the skin around the ring, which the depth's own height falls back to at steep
+    tilts, read heights 2.0-5.4 mm on the pair at a stated sigma of 0.1-0.3 mm (ring captures of
+    the robustness bench's scenes at 430-590 mm, with and without the surround): whether that
+    skin lies parallel to the face 3 mm below it, or the surround's dim dots or the skin's own
+    shape moved it, the fit cannot tell, and its sigma does not say. Under the hole the skin is
+    the entry point's own, and there it read 2.8-3.5 mm."""
     floor = Plane(top.normal, top.d + RING.height_mm, 0.0, 0)
     below = centre - RING.height_mm * top.normal
     us, vs, rays = _box_rays(box, intr)
@@ -273,16 +278,9 @@ def _skin_seen(
     right = np.array([intr.baseline_mm, 0.0, 0.0])
     to_skin = skin - right
     t = -(top.normal @ right + top.d) / (to_skin @ top.normal)
-    crossings = (top.intersect(rays), right + to_skin * t[:, None])
-    r_skin = radius(skin, below)
-    if inside:
-        keep = r_skin < RING.hole_radius_mm - margin
-        for c in crossings:
-            keep &= radius(c, centre) < RING.hole_radius_mm - margin
-    else:
-        keep = r_skin < RING.outer_radius_mm + margin + SKIN_BAND_MM
-        for c in crossings:
-            keep &= radius(c, centre) > RING.outer_radius_mm + margin
+    keep = radius(skin, below) < RING.hole_radius_mm - margin
+    for crossing in (top.intersect(rays), right + to_skin * t[:, None]):
+        keep &= radius(crossing, centre) < RING.hole_radius_mm - margin
     return us[keep], vs[keep]
 
 
@@ -290,8 +288,8 @@ def _skin_seen(
 class PairPlane:
     """The top plane measured on the IR pair, with its offset's variance along the normal (mm^2)
     and its tilt's covariance about ``basis`` (rad^2), and the ring's height above the skin
-    (mm, through the hole or around the ring; None where neither shows enough of it) with the
-    pixels it was measured on, and the right view's rows offset the face's fit found (px)."""
+    (mm, through the hole; None where it shows too little of the skin) with the pixels it was
+    measured on, and the right view's rows offset the face's fit found (px)."""
 
     plane: Plane
     offset_var: float
@@ -359,9 +357,10 @@ def top_from_pair(
 def _height(
     pair: PairCrops, top: Plane, fit: PairFit, centre: np.ndarray, margin: float, intr: Intrinsics
 ) -> tuple[float | None, int]:
-    """The top face's height above the skin (through the hole, else around the ring: _skin_seen),
-    from the skin's disparity fitted parallel to the face, and on how many pixels; None where no
-    fit converges to a sigma that can tell a ring from a flat look-alike."""
+    """The top face's height above the skin seen through the hole (_skin_seen), from the skin's
+    disparity fitted parallel to the face, and on how many pixels; None where the fit does not
+    converge to a sigma that can tell a ring from a flat look-alike (then the depth's own height
+    stands)."""
     floor = Plane(top.normal, top.d + RING.height_mm, 0.0, 0)  # parallel, 3 mm behind
     below = centre - RING.height_mm * top.normal
     origin = fit.origin
@@ -371,20 +370,17 @@ def _height(
     deep = Plane(top.normal, top.d + 2 * RING.height_mm, 0.0, 0)
     twice = float(_affine_of(deep, origin, intr)[2])
     search = (min(top_c, twice), max(top_c, twice))
-    tried = 0
-    for inside in (True, False):  # through the hole, else the skin around the ring
-        us, vs = _skin_seen(top, centre, intr, inside, margin, pair.box)
-        tried = max(tried, len(us))
-        start = _affine_of(floor, origin, intr)
-        skin = fit_disparity(
-            pair, us, vs, start, origin, False, MIN_FLOOR, search_px=search, rows_px=fit.rows_px
-        )
-        if skin is None:
-            continue
-        seen = plane_of(skin.abc, origin, intr)
-        at = below / np.linalg.norm(below)
-        hit = at * (-seen.d / float(at @ seen.normal))
-        sd = float(np.sqrt(skin.cov[2, 2])) * float(below[2]) ** 2 / (intr.fx * intr.baseline_mm)
-        if sd <= MAX_HEIGHT_SD_MM:
-            return float(-(top.normal @ hit + top.d)), skin.pixels
-    return None, tried
+    us, vs = _skin_seen(top, centre, intr, margin, pair.box)
+    start = _affine_of(floor, origin, intr)
+    skin = fit_disparity(
+        pair, us, vs, start, origin, False, MIN_FLOOR, search_px=search, rows_px=fit.rows_px
+    )
+    if skin is None:
+        return None, len(us)
+    seen = plane_of(skin.abc, origin, intr)
+    at = below / np.linalg.norm(below)
+    hit = at * (-seen.d / float(at @ seen.normal))
+    sd = float(np.sqrt(skin.cov[2, 2])) * float(below[2]) ** 2 / (intr.fx * intr.baseline_mm)
+    if sd > MAX_HEIGHT_SD_MM:
+        return None, skin.pixels
+    return float(-(top.normal @ hit + top.d)), skin.pixels

@@ -422,26 +422,27 @@ def _refine(
         top_from_pair(pair, plane, centre, found.blur_px, basis, intr) if pair is not None else None
     )
     height, height_from, floor_points = _checked_top(plane, floor, pts, centre, limits, measured)
-    on = measured.plane if measured is not None else plane
-    top_fit, circles, outline = _circles_on(on, found, centre, intr, limits)
+    offset_var, tilt_cov, rounding, bias = _plane_cov(pts, u, v, top_mask, plane, basis, intr, grid)
+    # The depth's plane and the pair's are two measurements of one face; each of its offset and
+    # its tilt is taken from the one that states it the more precisely (_better_top).
+    best = _better_top(plane, offset_var, tilt_cov, measured, centre)
+    top_fit, circles, outline = _circles_on(best.plane, found, centre, intr, limits)
     lap("fit")
+    on = best.plane
     reg = register(pts, pose_matrix(top_fit - RING.height_mm * on.normal, on.normal, basis[0]))
     icp_normal = reg.pose[:3, 2]
     top_icp = reg.pose[:3, 3] + RING.height_mm * icp_normal
     # The lateral centre comes from the gray edges and ICP contributes the plane it lies on
-    # (the pair's plane, where there is one); the cone fit then refines where on that plane the
-    # centre is and how the plane is tilted.
+    # (or the pair does, where it measured the offset or the tilt the better); the cone fit then
+    # refines where on that plane the centre is and how the plane is tilted.
     ray = top_fit / np.linalg.norm(top_fit)
     lap("register")
-    offset_var, tilt_cov, rounding, bias = _plane_cov(pts, u, v, top_mask, plane, basis, intr, grid)
-    if measured is not None:  # measured on the images: no matcher's disparity, bias or steps
-        depth_normal = measured.plane.normal
-        pivot = measured.plane.intersect(ray[None, :])[0]
-        offset_var, tilt_cov = measured.offset_var, measured.tilt_cov
+    depth_normal = best.plane.normal if best.tilt_from == "pair" else icp_normal
+    through = best.plane.intersect(ray[None, :])[0] if best.offset_from == "pair" else top_icp
+    pivot = ray * float((depth_normal @ through) / (depth_normal @ ray))
+    offset_var, tilt_cov = best.offset_var, best.tilt_cov
+    if best.offset_from == "pair":  # measured on the images: no matcher's disparity, bias or steps
         rounding, bias = (0.0, rounding[1]), 0.0
-    else:
-        depth_normal = icp_normal
-        pivot = ray * float((depth_normal @ top_icp) / (depth_normal @ ray))
     cone = _cone(outline, found, pivot, depth_normal, tilt_cov, basis)
     lap("fit")  # the cone is stage 5 too (the paper's cone and circle fitting)
     # The covariance stays the one of the circles on the depth's plane and of the depth's tilt:
@@ -475,6 +476,8 @@ def _refine(
         depth_step_mm=rounding[1],
         matching_bias_mm=bias,
         pair_rows_px=round(measured.rows_px, 3) if measured is not None else 0.0,
+        offset_from=best.offset_from,
+        tilt_from=best.tilt_from,
     )
     radius_sd = float(np.sqrt(max(circles.cov[2, 2], circles.cov[3, 3])))
     reason = _gate(quality, normal, top, radius_sd, intr, limits)
@@ -482,6 +485,58 @@ def _refine(
     if reason is not None:
         raise _Reject(reason)
     return _pose(entry, normal, top, quality, cov, blob.roi)
+
+
+@dataclass(frozen=True)
+class _Top:
+    """The top plane a pose is built on, its offset's variance along the normal (mm^2) and its
+    tilt's covariance (rad^2), and which measurement ("depth" or "pair") gave each."""
+
+    plane: Plane
+    offset_var: float
+    tilt_cov: np.ndarray
+    offset_from: str
+    tilt_from: str
+
+
+def _better_top(
+    depth: Plane,
+    depth_offset_var: float,
+    depth_tilt_cov: np.ndarray,
+    measured: PairPlane | None,
+    centre: np.ndarray,
+) -> _Top:
+    """The top plane from the depth's and the IR pair's measurements of the face: its offset (at
+    ``centre``'s ray) from the one with the smaller stated variance, its tilt from the one whose
+    stated tilt moves the entry point the less (the smaller trace; both are about one basis).
+
+    Neither always wins. The pair's fit measures the face without the matcher's windows and
+    bias, but only on the face's own few dots: on the simulator's pair, beyond about 500 mm or
+    on the 400P grid, its offset and its tilt were 3-8 times less certain than the averaged
+    depth's, and taking it whole refused 9 of 23 rings the depth placed within 0.5 mm. A device
+    states its matcher's bias in the depth's offset (Intrinsics.matching_bias_px: 0.24 mm at
+    400 mm, 0.55 mm at 600 mm for 0.1 px), so there the pair's offset wins more often. On a
+    device both come from one exposure's images, so they are not combined as if independent:
+    each part is the better one's alone, which states no more than that one measured."""
+    depth_top = _Top(depth, depth_offset_var, depth_tilt_cov, "depth", "depth")
+    if measured is None:
+        return depth_top
+    pair_offset = measured.offset_var < depth_offset_var
+    pair_tilt = float(np.trace(measured.tilt_cov)) < float(np.trace(depth_tilt_cov))
+    if not (pair_offset or pair_tilt):
+        return depth_top
+    if pair_offset and pair_tilt:
+        return _Top(measured.plane, measured.offset_var, measured.tilt_cov, "pair", "pair")
+    ray = centre / np.linalg.norm(centre)
+    normal = measured.plane.normal if pair_tilt else depth.normal
+    at = (measured.plane if pair_offset else depth).intersect(ray[None, :])[0]
+    return _Top(
+        Plane(normal, -float(normal @ at), depth.rms_mm, depth.inliers),
+        measured.offset_var if pair_offset else depth_offset_var,
+        measured.tilt_cov if pair_tilt else depth_tilt_cov,
+        "pair" if pair_offset else "depth",
+        "pair" if pair_tilt else "depth",
+    )
 
 
 def _checked_top(

@@ -34,7 +34,9 @@ class Quality:
     points: int  # ROI cloud points used by the registration
     top_points: int
     floor_points: int  # depth points the height was measured on
-    height_from: str  # "hole" (skin seen through it) or "skin" (around the ring, steep tilts)
+    # "hole" (skin seen through it), "skin" (around the ring, steep tilts) or "pair" (measured
+    # on the IR pair: pipeline/pair.py)
+    height_from: str
     fit_rms_mm: float  # top-face plane fit
     edge_rms_mm: float  # edge points about the fitted circles, in the top plane
     outer_radius_mm: float  # blur-corrected (edges.unblur_radii)
@@ -60,6 +62,10 @@ class Quality:
     # the face: pipeline/pair.py); 0 where no pair measured the face. A value that grows over
     # days says the stereo calibration is moving.
     pair_rows_px: float = 0.0
+    # Which measurement gave the top plane's offset and its tilt: "depth", or "pair" where the
+    # IR pair measured it the more precisely (refine._better_top).
+    offset_from: str = "depth"
+    tilt_from: str = "depth"
 
 
 @dataclass(frozen=True)
