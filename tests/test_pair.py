@@ -13,6 +13,7 @@ from ringlocd.drivers import camera_for_url
 from ringlocd.errors import BadFrame
 from ringlocd.frames import Intrinsics
 from ringlocd.pipeline import PipelineConfig, locate_pair
+from ringlocd.pipeline.cloud import axis_distance
 from ringlocd.pipeline.fit import Plane
 from ringlocd.pipeline.gate import GateLimits
 from ringlocd.pipeline.pair import (
@@ -20,6 +21,7 @@ from ringlocd.pipeline.pair import (
     PairFit,
     PairPlane,
     _affine_of,
+    _around,
     crops,
     fit_disparity,
     plane_of,
@@ -237,3 +239,34 @@ def test_a_pair_the_depth_measures_better_leaves_the_pose_as_the_depth_alone_giv
     for a, b in zip(with_pair.markers, without.markers, strict=True):
         assert (a.quality["offset_from"], a.quality["tilt_from"]) == ("depth", "depth")
         assert a.entry_point_mm == b.entry_point_mm and a.cov_mm2 == b.cov_mm2
+
+
+def test_the_window_part_that_can_see_a_face_holds_every_pixel_that_does() -> None:
+    # _around cuts the pair's window down to where a disc of the plane can project, so that the
+    # face's and the hole's pixels are found on a few thousand pixels instead of every one; it
+    # must never cut one that sees the disc (the fits would then change).
+    rng = np.random.default_rng(5)
+    box = (300, 150, 600, 500)
+    x, y, w, h = box
+    vv, uu = np.mgrid[y : y + h, x : x + w]
+    rays = np.column_stack(
+        [(uu.ravel() - INTR.cx) / INTR.fx, (vv.ravel() - INTR.cy) / INTR.fy, np.ones(uu.size)]
+    )
+    for _ in range(20):
+        n = np.array([*rng.uniform(-0.6, 0.6, 2), -1.0])
+        n /= np.linalg.norm(n)
+        at = np.array(
+            [rng.uniform(-60.0, 60.0), rng.uniform(-40.0, 40.0), rng.uniform(300.0, 600.0)]
+        )
+        plane = Plane(n, -float(n @ at) + rng.uniform(-2.0, 2.0), 0.0, 0)
+        r = rng.uniform(4.0, 14.0)
+        seen = axis_distance(plane.intersect(rays), n, at) < r
+        sx, sy, sw, sh = _around(box, plane, at, r, INTR)
+        inside = (
+            (uu.ravel() >= sx)
+            & (uu.ravel() < sx + sw)
+            & (vv.ravel() >= sy)
+            & (vv.ravel() < sy + sh)
+        )
+        assert seen.any() and not np.any(seen & ~inside)
+        assert sw * sh < 0.25 * w * h  # and it is a small part

@@ -188,7 +188,9 @@ def fit_disparity(
         dd = -p[3] * slope
         full = np.column_stack([dd * du, dd * dv, dd, warped, np.ones_like(warped), p[3] * drop])
         jac = full[:, free]
-        step = np.linalg.lstsq(jac, res, rcond=None)[0]
+        step = _least_squares(jac, res)
+        if step is None:
+            return None
         p[free] = p[free] + step
         if abs(p[2] - start[2]) > MAX_MOVE_PX or abs(p[5]) > MAX_ROWS_PX:
             return None
@@ -208,6 +210,16 @@ def fit_disparity(
     return PairFit(p[:3].copy(), cov, origin, len(us), float(p[5]))
 
 
+def _least_squares(jac: np.ndarray, res: np.ndarray) -> np.ndarray | None:
+    """The Gauss-Newton step of ``jac`` for ``res`` by its normal equations (a few columns over
+    hundreds of pixels: solving them is a tenth of an SVD's cost per step); None where they are
+    singular (a window without texture)."""
+    try:
+        return np.asarray(np.linalg.solve(jac.T @ jac, jac.T @ res))
+    except np.linalg.LinAlgError:
+        return None
+
+
 def _searched(
     right: np.ndarray,
     target: np.ndarray,
@@ -225,9 +237,11 @@ def _searched(
         d = start[0] * du + start[1] * dv + c
         mx, my = (ur - d).astype(np.float32)[None, :], vr.astype(np.float32)[None, :]
         warped = cv2.remap(right, mx, my, cv2.INTER_CUBIC).ravel().astype(np.float64)
-        design = np.column_stack([warped, np.ones_like(warped)])
-        coef = np.linalg.lstsq(design, target, rcond=None)[0]
-        cost = float(np.sum((target - design @ coef) ** 2))
+        # The best gain and offset of the warped window, in closed form: the cost left is the
+        # target's variance not explained by its correlation with the warped window.
+        w, t = warped - warped.mean(), target - target.mean()
+        ww = float(w @ w)
+        cost = float(t @ t) - (float(w @ t) ** 2 / ww if ww > 0 else 0.0)
         if cost < best:
             best, best_c = cost, float(c)
     return np.array([start[0], start[1], best_c])
@@ -241,12 +255,31 @@ def _box_rays(box: tuple, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray, np.
     return us, vs, pixel_rays(us.astype(float), vs.astype(float), intr)
 
 
+def _around(box: tuple, plane: Plane, at: np.ndarray, r_mm: float, intr: Intrinsics) -> tuple:
+    """The part of ``box`` that can see a point of ``plane`` within ``r_mm`` of the axis through
+    ``at`` along the plane's normal (a ring's face or its hole, a few hundred of the window's
+    tens of thousands of pixels): those points lie within r_mm of the axis's foot on the plane,
+    and a point within r of p (depth z) projects within f r (1 + |p_x| / z) / (z - r) of it
+    across (and likewise down). Its pixels keep their order, so a fit on them is unchanged."""
+    foot = at - float(plane.signed_distance(at[None, :])[0]) * plane.normal
+    z = float(foot[2]) - r_mm
+    if z <= 1.0:
+        return box
+    u, v = intr.project(foot[None, :])[0]
+    half_u = intr.fx * r_mm * (1.0 + abs(float(foot[0])) / float(foot[2])) / z + 1.0
+    half_v = intr.fy * r_mm * (1.0 + abs(float(foot[1])) / float(foot[2])) / z + 1.0
+    x, y, w, h = box
+    x0, x1 = max(x, int(np.floor(u - half_u))), min(x + w, int(np.ceil(u + half_u)) + 1)
+    y0, y1 = max(y, int(np.floor(v - half_v))), min(y + h, int(np.ceil(v + half_v)) + 1)
+    return (x0, y0, max(x1 - x0, 0), max(y1 - y0, 0))
+
+
 def _band(
     plane: Plane, centre: np.ndarray, intr: Intrinsics, r_lo: float, r_hi: float, box: tuple
 ) -> tuple[np.ndarray, np.ndarray]:
     """The pixels of ``box`` whose ray meets ``plane`` between radii r_lo and r_hi (mm) of
     ``centre``."""
-    us, vs, rays = _box_rays(box, intr)
+    us, vs, rays = _box_rays(_around(box, plane, centre, r_hi, intr), intr)
     r = axis_distance(plane.intersect(rays), plane.normal, centre)
     keep = (r > r_lo) & (r < r_hi)
     return us[keep], vs[keep]
@@ -269,7 +302,7 @@ def _skin_seen(
     the entry point's own, and there it read 2.8-3.5 mm."""
     floor = Plane(top.normal, top.d + RING.height_mm, 0.0, 0)
     below = centre - RING.height_mm * top.normal
-    us, vs, rays = _box_rays(box, intr)
+    us, vs, rays = _box_rays(_around(box, floor, below, RING.hole_radius_mm, intr), intr)
     skin = floor.intersect(rays)
 
     def radius(points: np.ndarray, at: np.ndarray) -> np.ndarray:
