@@ -18,6 +18,7 @@ from ringlocd.drivers import camera_for_url
 from ringlocd.drivers.oak import camera as oak_camera
 from ringlocd.drivers.oak import depthai_backend
 from ringlocd.drivers.oak import settings as oak_settings
+from ringlocd.drivers.oak.backend import RawFrame
 from ringlocd.drivers.oak.camera import OakCamera, average_depth
 from ringlocd.drivers.oak.depthai_backend import prepare_pipeline
 from ringlocd.drivers.oak.settings import DEPTH_UNITS_PER_M, gray_iso, stream_settings
@@ -77,9 +78,10 @@ def _row_shift(left: np.ndarray, right: np.ndarray, search: range) -> int:
 def test_each_depth_frame_carries_the_ir_pair_of_its_own_exposures() -> None:
     # The pipeline measures each ring's face on the pair (pipeline/pair.py), so it must be the
     # projector-lit pair the depth was matched from, registered as the device rectified it. The
-    # fake's right queue loses every third frame and numbers its frames one off the others'.
+    # fake's right queue loses every third frame and numbers its frames one off the others', and
+    # its depth queue loses every fifth.
     assert {"rectifiedLeft", "rectifiedRight", "depth"} <= set(dir(dai.node.StereoDepth))
-    oak = FakeOak(drop_right_every=3, right_sequence_offset=1)
+    oak = FakeOak(drop_right_every=3, right_sequence_offset=1, drop_depth_every=5)
     with OakCamera("oak://", backend=oak.backend()) as cam:
         for name in ("static_quality", "dynamic_fast", "oneshot"):  # 8 frames; 400P; one shot
             mode = MODES[name]
@@ -95,7 +97,25 @@ def test_each_depth_frame_carries_the_ir_pair_of_its_own_exposures() -> None:
             assert abs(_row_shift(left, right, range(150, 180)) - disparity) < 0.5
             if mode.oneshot:
                 assert np.array_equal(left, gray.image)  # one exposure: the gray is the left
+        assert oak.lost["right"] > 0 and oak.lost["depth"] > 0  # both habits were met
         assert cam.discarded > 0
+
+
+def test_frames_of_an_exposure_whose_depth_was_lost_are_passed_and_counted() -> None:
+    # One stream read for the exposures its depth frames name: a frame of a later exposure is
+    # held for it, one of an exposure whose depth the depth queue lost is read past, counted.
+    period = 1 / 30
+    frames = iter(
+        RawFrame(np.zeros((2, 2), np.uint8), k, k * period, k * period, 100.0 + k * period)
+        for k in range(10)
+    )
+    stream = oak_camera._InOrder(lambda: next(frames), 0.25 * period)
+    assert stream.at(100.0).sequence == 0  # type: ignore[union-attr]
+    assert stream.at(100.0 + 3 * period + 1e-5).sequence == 3  # type: ignore[union-attr]
+    assert stream.passed == 2  # exposures 1 and 2: their depth frames never came
+    assert stream.at(100.0 + 3.5 * period) is None  # no frame of that exposure: held, not lost
+    assert stream.at(100.0 + 4 * period).sequence == 4  # type: ignore[union-attr]
+    assert stream.passed == 2
 
 
 def test_a_rectified_view_of_another_size_is_a_bad_frame_that_names_it(

@@ -392,6 +392,8 @@ class OakCamera(Camera):
                 self.discarded += 1
                 continue
             shots.append(_Shot(depth, pair[0], pair[1]))
+        # The left and right frames of exposures whose depth frame the depth queue lost.
+        self.discarded += left.passed + right.passed
         return shots
 
     def _pair(self, shots: list[_Shot]) -> tuple[np.ndarray, np.ndarray]:
@@ -455,12 +457,14 @@ class _Shot:
 
 class _InOrder:
     """One stream read in order for the frames of given exposures. A frame read past the one
-    asked for belongs to a later exposure, so it is held for that one."""
+    asked for belongs to a later exposure, so it is held for that one; one older than it
+    belongs to an exposure whose depth frame was lost, and is counted in ``passed``."""
 
     def __init__(self, read: Callable[[], RawFrame], tolerance_s: float) -> None:
         self._read = read
         self._tolerance_s = tolerance_s
         self._held: RawFrame | None = None
+        self.passed = 0
 
     def at(self, stamp_s: float) -> RawFrame | None:
         """The frame of the exposure stamped ``stamp_s`` (RawFrame.stamp_device_s); None where
@@ -473,6 +477,7 @@ class _InOrder:
             if frame.stamp_device_s > stamp_s:
                 self._held = frame
                 return None
+            self.passed += 1
 
 
 def _mean(frames: list[RawFrame]) -> np.ndarray:

@@ -30,7 +30,8 @@ from what we meant shows up here as it would on the device:
 - **the rectified pair**: ``rectifiedLeft`` and ``rectifiedRight`` show the projector's dots on
   the scene's plane, the right one shifted by the plane's disparity (from the calibrated
   baseline, whatever depthai divides by); each stream has its own queue, which drops its own
-  frames (every ``drop_right_every``-th right frame never arrives, as under a loaded link); the
+  frames (every ``drop_right_every``-th right frame never arrives, as under a loaded link, and
+  every ``drop_depth_every``-th depth frame; ``lost`` counts them); the
   right camera's sequence numbers may run ``right_sequence_offset`` off the others' and its
   stamps are 12 us late; both rectified images show their exposure's index at SEQUENCE_PX;
   ``rectify_rows_px`` puts the right view's rows that far (of 800P) below the left's (a stale
@@ -106,6 +107,7 @@ class FakeOak:
         custom_depth_unit: bool = True,
         calibrated_baseline: bool = True,
         drop_right_every: int = 0,
+        drop_depth_every: int = 0,
         right_sequence_offset: int = 0,
         rectify_rows_px: float = 0.0,
     ) -> None:
@@ -114,6 +116,8 @@ class FakeOak:
         # below the left's, which neither the matcher nor the stored calibration knows.
         self.rectify_rows_px = rectify_rows_px
         self.drop_right_every = drop_right_every  # 0: the right queue loses nothing on its own
+        self.drop_depth_every = drop_depth_every  # ... nor the depth queue
+        self.lost = {"right": 0, "depth": 0}  # frames those two queues lost so far
         self.right_sequence_offset = right_sequence_offset
         self.custom_depth_unit = custom_depth_unit  # False: firmware that sends mm, asked or not
         self.calibrated_baseline = calibrated_baseline  # False: no stereo link in the EEPROM
@@ -571,9 +575,11 @@ class FakeQueue:
         now = time.monotonic()
         newest = int((now - epoch) / period) - 1  # frame k's exposure ends at epoch + (k+1)/fps
         k = max(self._cursor, newest - self.size + 1)
-        every = dev.oak.drop_right_every
-        while self.stream == "right" and every and k % every == 0:
+        every = {"right": dev.oak.drop_right_every, "depth": dev.oak.drop_depth_every}
+        skipped = 0
+        while every.get(self.stream) and k % every[self.stream] == 0:
             k += 1  # lost on the way: the next one is all this queue will get
+            skipped += 1
         end = epoch + (k + 1) * period
         if end > now + wait:
             time.sleep(wait)
@@ -583,6 +589,8 @@ class FakeQueue:
         if dev._state() == "closed":
             raise _closed()
         self._cursor = k + 1
+        if skipped:
+            dev.oak.lost[self.stream] += skipped
         return self._frame(k, end, period)
 
     def _frame(self, k: int, end: float, period: float) -> dai.ImgFrame:
