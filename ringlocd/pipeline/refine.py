@@ -13,8 +13,10 @@ Order of work, and why:
    the outline seen (tilted rings), that stretch of the edge is left out.
 4. Depth reselected in 3D around that centre (radial bands stay clear of the walls at any tilt),
    the plane refitted, the edges back-projected again, the height measured again. Where the
-   frame carries the IR pair the depth was matched from, the top plane and the height are
-   measured on the images instead (pair.py), and the matcher's disparities drop out of both.
+   frame carries the IR pair the depth was matched from, the top plane is measured on the
+   images too (pair.py), and its offset and its tilt each come from whichever of the two
+   measurements states it the more precisely (_better_top); the height is measured on the
+   images through the hole, where they show enough of it.
 5. ICP against the template, started from the fit; it gives the plane's distance and a first
    normal, which the outline then refines (the cone fit, cone.py); the lateral centre is the
    cone's.
@@ -426,9 +428,9 @@ def _refine(
     # The depth's plane and the pair's are two measurements of one face; each of its offset and
     # its tilt is taken from the one that states it the more precisely (_better_top).
     best = _better_top(plane, offset_var, tilt_cov, measured, centre)
-    top_fit, circles, outline = _circles_on(best.plane, found, centre, intr, limits)
-    lap("fit")
     on = best.plane
+    top_fit, circles, outline = _circles_on(on, found, centre, intr, limits)
+    lap("fit")
     reg = register(pts, pose_matrix(top_fit - RING.height_mm * on.normal, on.normal, basis[0]))
     icp_normal = reg.pose[:3, 2]
     top_icp = reg.pose[:3, 3] + RING.height_mm * icp_normal
