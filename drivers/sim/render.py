@@ -145,7 +145,8 @@ class Renderer:
         u, v = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
         self._dirs = self._directions(u, v)
         self._speckle = _speckle_pattern(self.imaging.dot_sigma_px, self.imaging.dot_density)
-        # The last casts (two-step captures reuse one): in stereo=matched the right camera's too.
+        # The last casts (two-step captures reuse one): with the pair (stereo=matched, pair=1) the
+        # right camera's too.
         self._cache: dict[tuple[float, float, float], Hits] = {}
         self._cache_size = 2 if self.imaging.stereo == "matched" or self.imaging.pair else 1
 
