@@ -383,11 +383,7 @@ class Renderer:
             out = np.repeat(np.repeat(out, s, axis=0), s, axis=1)
         if not im.pair:
             return out, None
-        sums = [np.zeros(self.intr.shape), np.zeros(self.intr.shape)]
-        for frame in self._pair_frames(hits, origin, mode, rng, lux, sensor):
-            for total, image in zip(sums, frame, strict=True):
-                total += stereo.as_matched(image, mode)
-        return out, _mean_pair(sums, frames)
+        return out, _mean_pair(list(self._pair_frames(hits, origin, mode, rng, lux, sensor)), mode)
 
     def _matched_depth(
         self,
@@ -404,18 +400,16 @@ class Renderer:
         im = self.imaging
         per_mm = INTRINSICS.depth_scale / 1000.0
         frames = []
-        sums = [np.zeros(self.intr.shape), np.zeros(self.intr.shape)]
-        for left, right in self._pair_frames(hits, origin, mode, rng, lux, sensor):
+        pairs = list(self._pair_frames(hits, origin, mode, rng, lux, sensor))
+        for left, right in pairs:
             z = stereo.depth_mm(left, right, mode, self.intr.fx, BASELINE_MM)
             z = np.where(z <= oak_settings.MAX_RANGE_MM, z, 0.0)  # the device's threshold filter
             frames.append(np.rint(z * per_mm).astype(np.uint16))
-            sums[0] += stereo.as_matched(left, mode)
-            sums[1] += stereo.as_matched(right, mode)
         mean = average_depth(frames).astype(np.float64)
         valid = (mean > 0) & ~var.cluster_mask(mean.shape, im.clusters, rng)
         z, valid = var.misalign(mean, valid, im.misalign_px, rng)
         depth = np.where(valid, np.rint(z), 0.0).astype(np.uint16)
-        return depth, _mean_pair(sums, mode.depth_frames)
+        return depth, _mean_pair(pairs, mode)
 
     def _pair_frames(
         self,
@@ -455,10 +449,18 @@ class Renderer:
         return ~blocked
 
 
-def _mean_pair(sums: list[np.ndarray], frames: int) -> tuple[np.ndarray, np.ndarray]:
+def _mean_pair(
+    pairs: list[tuple[np.ndarray, np.ndarray]], mode: QualityMode
+) -> tuple[np.ndarray, np.ndarray]:
     """The IR pair as the OAK driver delivers it (DepthFrame.pair): the float32 mean of the
-    mode's frames, from their sums."""
-    return (sums[0] / frames).astype(np.float32), (sums[1] / frames).astype(np.float32)
+    mode's frames, each as its matching grid holds it (stereo.as_matched)."""
+    out = []
+    for side in (0, 1):
+        total = np.zeros(pairs[0][side].shape)
+        for pair in pairs:
+            total += stereo.as_matched(pair[side], mode)
+        out.append((total / len(pairs)).astype(np.float32))
+    return out[0], out[1]
 
 
 def _occluding_edges(z: np.ndarray, valid: np.ndarray) -> np.ndarray:
