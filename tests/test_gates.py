@@ -15,7 +15,13 @@ from ringlocd.frames import DepthFrame, GrayFrame, Intrinsics
 from ringlocd.geometry import RING
 from ringlocd.pipeline import PipelineConfig, locate_pair
 from ringlocd.pipeline.detect import make_detector
-from ringlocd.pipeline.gate import GateLimits, check_height, check_radii, check_registration
+from ringlocd.pipeline.gate import (
+    GateLimits,
+    check_height,
+    check_radii,
+    check_registration,
+    height_decides,
+)
 from ringlocd.pipeline.mask import Blob, Ellipse
 from ringlocd.pipeline.refine import refine_ring
 from ringlocd.pipeline.types import Rejection
@@ -72,6 +78,19 @@ def test_icp_gates_as_units() -> None:
     assert check_registration(0.9, 1.19, 0.1, 0.1, lim) is None
     assert "ICP rmse 1.30 mm > 1.25" in (check_registration(0.9, 1.3, 0.5, 0.1, lim) or "")
     assert "moved the top plane 0.60" in (check_registration(0.9, 0.5, 0.3, 0.6, lim) or "")
+
+
+def test_a_height_with_a_sigma_must_stand_four_sigma_above_a_flat_look_alike() -> None:
+    lim = GateLimits()
+    # 0.5 mm + 4 x 0.35 = 1.9: 2.2 mm passes, as without a sigma; at 0.45 the bound is 2.3.
+    assert check_height(2.2, lim, 0.35) is None and check_height(2.2, lim) is None
+    reason = check_height(2.2, lim, 0.45) or ""
+    assert "2.20 ± 0.45 mm" in reason and "needs 2.30" in reason
+    # A sticker the pair reads high on a few pixels is refused by the bound, not the tolerance.
+    assert "not 4 sigma above" in (check_height(2.1, lim, 0.5) or "")
+    assert check_height(4.1, lim, 0.01) is not None  # the ring's own tolerance still holds
+    # A sigma decides while a perfect ring could pass: 0.5 + 4 sd <= 3.
+    assert height_decides(0.62, lim) and not height_decides(0.63, lim)
 
 
 def test_radius_and_height_gates_as_units() -> None:

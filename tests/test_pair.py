@@ -166,6 +166,27 @@ def test_a_flat_look_alike_stands_no_height_in_the_pair() -> None:
     assert flat and all(abs(float(r.split()[1])) < 0.5 for r in flat)
 
 
+def test_a_far_ring_stands_on_a_pair_height_whose_sigma_clears_a_flat_look_alike() -> None:
+    # At 540 mm the hole shows the pair some 40 pixels: the height's sigma is over the 1/3 mm
+    # the gate once asked for, but 4 of it above a 0.5 mm look-alike still leaves a ring's 3 mm
+    # room. Where the pair cannot decide, the matcher's floor (about 1 mm here) refuses the ring.
+    gray, depth, intr = _matched("sim://?seed=7&rings=3&distractors=1&distance_mm=540&tilt_deg=15")
+    assert depth.truth is not None
+    res = locate_pair(gray, depth, intr)
+    lim = GateLimits()
+    on_pair = [p for p in res.markers if p.quality["height_from"] == "pair"]
+    assert any(p.quality["height_sd_mm"] > 1.0 / 3.0 for p in on_pair)
+    for p in on_pair:
+        q = p.quality
+        assert q["height_mm"] >= lim.flat_lookalike_mm + lim.flat_sigmas * q["height_sd_mm"]
+        err = min(
+            np.linalg.norm(np.subtract(t.entry_point_mm, p.entry_point_mm))
+            for t in depth.truth.markers
+        )
+        assert err <= p.r95_mm
+    assert all(r.reason.startswith("height") for r in res.rejected)
+
+
 def test_a_pair_that_breaks_the_frame_contract_is_a_bad_frame() -> None:
     gray, depth, intr = _matched("sim://?seed=7&rings=1&distractors=0&distance_mm=400")
     assert depth.pair is not None
@@ -201,7 +222,7 @@ def test_each_part_of_the_top_plane_comes_from_the_measurement_that_states_it_be
     tight, loose = np.eye(2) * 1e-5, np.eye(2) * 1e-3
 
     def pair(offset_var: float, tilt: np.ndarray) -> PairPlane:
-        return PairPlane(pair_plane, offset_var, tilt, 3.0, 40)
+        return PairPlane(pair_plane, offset_var, tilt, 3.0, 0.1, 40)
 
     assert _better_top(depth, 0.01, tight, None, centre).plane is depth
     same = _better_top(depth, 0.01, tight, pair(0.04, loose), centre)

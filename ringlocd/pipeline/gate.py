@@ -30,6 +30,15 @@ class GateLimits:
     radius_allowance_mm: float = 0.5
     radius_model_px: float = 0.2
     height_tolerance_mm: float = 1.0  # 400P smooths the hole floor up by ~0.3 mm; noise adds
+    # A height with a stated sigma (the IR pair's, pipeline/pair.py) must also lie this many
+    # sigma above the thickest flat look-alike guarded against: a sticker is 0.2 mm
+    # (geometry.STICKER_THICKNESS_MM), 0.5 leaves room for thicker labels and tape. One-sided,
+    # 4 sigma lets a flat one through about once in 30 000 frames, and only where its radii also
+    # pass. The old rule, sigma at most 1/3 mm and the 1 mm tolerance, implied the same 4 sigma
+    # for look-alikes up to 0.67 mm, but refused every ring whose hole showed the pair too few
+    # pixels for 1/3 mm (most rings at 500-600 mm in stereo=matched).
+    flat_lookalike_mm: float = 0.5
+    flat_sigmas: float = 4.0
     max_tilt_deg: float = 65.0
     min_icp_fitness: float = 0.6
     max_icp_rmse_ratio: float = 2.5  # ICP rmse over the top plane rms: both are mostly noise
@@ -50,15 +59,33 @@ def check_radii(
     return None
 
 
-def check_height(height_mm: float, limits: GateLimits) -> str | None:
-    """A reason if the top face is not the ring's height above the skin seen through the hole."""
+def check_height(height_mm: float, limits: GateLimits, sd_mm: float | None = None) -> str | None:
+    """A reason if the top face is not the ring's height above the skin seen through the hole;
+    where the height states its sigma ``sd_mm``, also if it does not lie ``flat_sigmas`` of it
+    above a flat look-alike."""
     tol = limits.height_tolerance_mm
     if abs(height_mm - RING.height_mm) > tol:
         return (
             f"height {height_mm:.2f} mm from skin to top face, "
             f"expected {RING.height_mm:.1f} ± {tol:.1f}"
         )
+    if sd_mm is not None and height_mm < _flat_bound(sd_mm, limits):
+        return (
+            f"height {height_mm:.2f} ± {sd_mm:.2f} mm from skin to top face, not "
+            f"{limits.flat_sigmas:.0f} sigma above a flat look-alike "
+            f"({limits.flat_lookalike_mm:.1f} mm): needs {_flat_bound(sd_mm, limits):.2f}"
+        )
     return None
+
+
+def height_decides(sd_mm: float, limits: GateLimits) -> bool:
+    """Whether a height measured to ``sd_mm`` can pass check_height for a ring at its nominal
+    height: beyond that sigma even a perfect ring could not be told from a flat look-alike."""
+    return _flat_bound(sd_mm, limits) <= RING.height_mm
+
+
+def _flat_bound(sd_mm: float, limits: GateLimits) -> float:
+    return limits.flat_lookalike_mm + limits.flat_sigmas * sd_mm
 
 
 def check_registration(

@@ -45,9 +45,6 @@ MAX_MOVE_PX = 2.0  # a fit that wanders this far from the matcher's plane has no
 # either (the matcher's windows then compare different rows), so the fit gives up.
 MAX_ROWS_PX = 1.0
 SEARCH_STEP_PX = 0.25  # the skin's search grid: finer than the dots' and the blur's reach
-# The skin's fit decides the height check only where it can tell a ring (3 mm) from a flat
-# look-alike (0 mm) by more than three sigma: sigma at most 1 mm / 3.
-MAX_HEIGHT_SD_MM = 1.0 / 3.0
 PAD_PX = 24  # the pair's windows reach this far past the ROI's (the face and its hole lie inside)
 _H = 1e-4  # finite-difference step of the plane's parameters (px)
 
@@ -321,13 +318,14 @@ def _skin_seen(
 class PairPlane:
     """The top plane measured on the IR pair, with its offset's variance along the normal (mm^2)
     and its tilt's covariance about ``basis`` (rad^2), and the ring's height above the skin
-    (mm, through the hole; None where it shows too little of the skin) with the pixels it was
-    measured on, and the right view's rows offset the face's fit found (px)."""
+    (mm, through the hole; None where it shows too little of the skin) with its sigma (mm) and
+    the pixels it was measured on, and the right view's rows offset the face's fit found (px)."""
 
     plane: Plane
     offset_var: float
     tilt_cov: np.ndarray
     height_mm: float | None
+    height_sd_mm: float | None
     floor_pixels: int
     rows_px: float = 0.0
 
@@ -365,7 +363,8 @@ def top_from_pair(
     """The top plane from the IR pair, started from the depth's ``plane`` about the gray edges'
     ``centre`` (mm), over the face's pixels in the pair's left window, clear of the walls by
     the blur's reach (``blur_px``, the rim's own); None where the source's baseline is not
-    known or the fit does not converge."""
+    known or the fit does not converge. Whether the height it states decides the height check
+    is the gate's to say, from its sigma (gate.height_decides)."""
     if intr.baseline_mm <= 0:
         return None
     z = float(centre[2])
@@ -383,17 +382,18 @@ def top_from_pair(
     top = plane_of(fit.abc, origin, intr)
     offset_var, tilt_cov = _plane_cov(fit, centre, basis, intr)
     on_top = top.intersect((centre / centre[2])[None, :])[0]
-    height, floor_pixels = _height(pair, top, fit, on_top, margin, intr)
-    return PairPlane(top, offset_var, tilt_cov, height, floor_pixels, fit.rows_px)
+    height, skin_sd, floor_pixels = _height(pair, top, fit, on_top, margin, intr)
+    # The height is the skin's depth less the face's: both fits' errors are in it.
+    height_sd = None if skin_sd is None else float(np.hypot(skin_sd, np.sqrt(offset_var)))
+    return PairPlane(top, offset_var, tilt_cov, height, height_sd, floor_pixels, fit.rows_px)
 
 
 def _height(
     pair: PairCrops, top: Plane, fit: PairFit, centre: np.ndarray, margin: float, intr: Intrinsics
-) -> tuple[float | None, int]:
+) -> tuple[float | None, float | None, int]:
     """The top face's height above the skin seen through the hole (_skin_seen), from the skin's
-    disparity fitted parallel to the face, and on how many pixels; None where the fit does not
-    converge to a sigma that can tell a ring from a flat look-alike (then the depth's own height
-    stands)."""
+    disparity fitted parallel to the face, its sigma (mm), and on how many pixels; None and None
+    where the fit does not converge."""
     floor = Plane(top.normal, top.d + RING.height_mm, 0.0, 0)  # parallel, 3 mm behind
     below = centre - RING.height_mm * top.normal
     origin = fit.origin
@@ -409,11 +409,9 @@ def _height(
         pair, us, vs, start, origin, False, MIN_FLOOR, search_px=search, rows_px=fit.rows_px
     )
     if skin is None:
-        return None, len(us)
+        return None, None, len(us)
     seen = plane_of(skin.abc, origin, intr)
     at = below / np.linalg.norm(below)
     hit = at * (-seen.d / float(at @ seen.normal))
     sd = float(np.sqrt(skin.cov[2, 2])) * float(below[2]) ** 2 / (intr.fx * intr.baseline_mm)
-    if sd > MAX_HEIGHT_SD_MM:
-        return None, skin.pixels
-    return float(-(top.normal @ hit + top.d)), skin.pixels
+    return float(-(top.normal @ hit + top.d)), sd, skin.pixels

@@ -52,6 +52,7 @@ from ringlocd.pipeline.fit import (
     robust_mean,
 )
 from ringlocd.pipeline.gate import GateLimits, check_height, check_radii, check_registration
+from ringlocd.pipeline.height import Height, decide, hole_sd
 from ringlocd.pipeline.mask import Blob, Ellipse, despeckle_disc_px
 from ringlocd.pipeline.numeric import norms
 from ringlocd.pipeline.pair import PairCrops, PairPlane, top_from_pair
@@ -423,8 +424,10 @@ def _refine(
     measured = (
         top_from_pair(pair, plane, centre, found.blur_px, basis, intr) if pair is not None else None
     )
-    height, height_from, floor_points = _checked_top(plane, floor, pts, centre, limits, measured)
+    _check_flat(plane, limits)
     offset_var, tilt_cov, rounding, bias = _plane_cov(pts, u, v, top_mask, plane, basis, intr, grid)
+    depth_height = _depth_height(plane, floor, pts, centre, limits, intr, offset_var, rounding[0])
+    height = _checked_height(depth_height, measured, limits)
     # The depth's plane and the pair's are two measurements of one face; each of its offset and
     # its tilt is taken from the one that states it the more precisely (_better_top).
     best = _better_top(plane, offset_var, tilt_cov, measured, centre)
@@ -459,15 +462,16 @@ def _refine(
         method="refined",
         points=reg.points,
         top_points=top_points,
-        floor_points=floor_points,
-        height_from=height_from,
+        floor_points=height.points,
+        height_from=height.source,
         fit_rms_mm=plane.rms_mm,
         edge_rms_mm=circles.rms_mm,
         outer_radius_mm=radii[0],
         hole_radius_mm=radii[1],
         blur_px=found.blur_px,
         r95_mm=r95(cov),
-        height_mm=height,
+        height_mm=height.mm,
+        height_sd_mm=round(height.sd_mm or 0.0, 4),
         icp_fitness=reg.fitness,
         icp_rmse_mm=reg.rmse_mm,
         # ICP may slide along the annulus (reported), but must agree on the height.
@@ -541,28 +545,44 @@ def _better_top(
     )
 
 
-def _checked_top(
+def _check_flat(plane: Plane, limits: GateLimits) -> None:
+    """Refuse a reselected top face that is not flat."""
+    if plane.rms_mm > limits.max_plane_rms_mm:
+        raise _Reject(
+            f"top face not flat: plane rms {plane.rms_mm:.2f} mm > {limits.max_plane_rms_mm:.2f}"
+        )
+
+
+def _depth_height(
     plane: Plane,
     floor: np.ndarray,
     pts: np.ndarray,
     centre: np.ndarray,
     limits: GateLimits,
-    measured: PairPlane | None,
-) -> tuple[float, str, int]:
-    """The reselected top face's flatness and height checks; its height, where it was measured
-    from ("pair" where the IR pair measured it), and on how many points (pixels)."""
-    if plane.rms_mm > limits.max_plane_rms_mm:
-        raise _Reject(
-            f"top face not flat: plane rms {plane.rms_mm:.2f} mm > {limits.max_plane_rms_mm:.2f}"
-        )
+    intr: Intrinsics,
+    face_var: float,
+    rounding_sd: float,
+) -> Height:
+    """The depth's height (_height), with a sigma where it was measured through the hole on a
+    depth no matcher made (height.py says why only there); ``face_var`` and ``rounding_sd`` are
+    the face's offset variance and rounding sigma (_plane_cov)."""
+    value, source, points = _height(plane, floor, pts, centre, limits)
+    sd = None
+    if source == "hole" and intr.matching_bias_px == 0.0:
+        sd = hole_sd(plane, floor, intr, face_var, rounding_sd)
+    return Height(value, sd, source, points)
+
+
+def _checked_height(depth: Height, measured: PairPlane | None, limits: GateLimits) -> Height:
+    """The height that decides the height check (height.decide) of the depth's and the pair's,
+    where it measured one; refused where it fails."""
+    pair = None
     if measured is not None and measured.height_mm is not None:
-        height, height_from, floor_points = measured.height_mm, "pair", measured.floor_pixels
-    else:
-        height, height_from, floor_points = _height(plane, floor, pts, centre, limits)
-    reason = check_height(height, limits)
+        pair = Height(measured.height_mm, measured.height_sd_mm, "pair", measured.floor_pixels)
+    decided, reason = decide(depth, pair, limits)
     if reason:
         raise _Reject(reason)
-    return height, height_from, floor_points
+    return decided
 
 
 def _pose(

@@ -44,6 +44,9 @@ class Quality:
     blur_px: float  # the blur sigma the rim's gray profiles show (optics and pre-blur)
     r95_mm: float  # radius holding the true entry point with 95 % probability
     height_mm: float  # top face above the skin seen through the hole
+    # Its sigma, where the measurement that decided states one (pipeline/height.py; the flat
+    # look-alike bound of gate.check_height uses it); 0 where none did.
+    height_sd_mm: float
     icp_fitness: float
     icp_rmse_mm: float
     icp_shift_mm: float  # how far registration moved the fit's top plane along the normal
