@@ -22,6 +22,7 @@ from ringlocd.pipeline.gate import (
     check_registration,
     height_decides,
 )
+from ringlocd.pipeline.height import Height, decide
 from ringlocd.pipeline.mask import Blob, Ellipse
 from ringlocd.pipeline.refine import refine_ring
 from ringlocd.pipeline.types import Rejection
@@ -91,6 +92,26 @@ def test_a_height_with_a_sigma_must_stand_four_sigma_above_a_flat_look_alike() -
     assert check_height(4.1, lim, 0.01) is not None  # the ring's own tolerance still holds
     # A sigma decides while a perfect ring could pass: 0.5 + 4 sd <= 3.
     assert height_decides(0.62, lim) and not height_decides(0.63, lim)
+
+
+def test_the_most_precise_deciding_height_decides_and_a_noisier_one_never_passes_easier() -> None:
+    lim = GateLimits()
+    model = Height(2.6, 0.1, "hole", 80)  # the depth model's hole: a sigma of its own
+    matcher = Height(2.6, None, "hole", 80)  # a matcher's floor: no sigma
+    # The pair's 0.3 mm is the less precise: the depth decides and passes.
+    chosen, reason = decide(model, Height(3.1, 0.3, "pair", 40), lim)
+    assert chosen.source == "hole" and reason is None
+    # A pair height that can decide replaces a matcher's, and its bound (0.5 + 4 x 0.6) holds.
+    chosen, reason = decide(matcher, Height(2.7, 0.6, "pair", 12), lim)
+    assert chosen.source == "pair" and "needs 2.90" in (reason or "")
+    # One that cannot (sd > 0.625) leaves the matcher's on the tolerance alone, as before.
+    chosen, reason = decide(matcher, Height(0.2, 0.9, "pair", 6), lim)
+    assert chosen is matcher and reason is None
+    # A depth height at 0.7 mm cannot decide, but it keeps its own bound: 2.6 mm passed the
+    # tolerance alone, where a 0.5 mm look-alike read at that sigma passes 1.7 % of the frames.
+    noisy = Height(2.6, 0.7, "hole", 40)
+    assert "not 4 sigma above" in (decide(noisy, None, lim)[1] or "")
+    assert decide(Height(3.4, 0.7, "hole", 40), None, lim)[1] is None  # 4.1 sigma above
 
 
 def test_radius_and_height_gates_as_units() -> None:

@@ -12,9 +12,12 @@ one does. The depth's height states a sigma only through the hole and only where
 matcher made the depth (the source states no matcher bias: the simulator's depth model, another
 sensor's take): a matcher pulls the hole's small floor toward the face by far more than its
 stated bias (1-2.8 mm at 500-600 mm on the simulator's matcher), and the skin around the ring
-need not lie where the ring's base does. Where nothing with a sigma can decide, the depth's
-height decides on the tolerance alone, as before the pair existed: its errors lean toward a flat
-look-alike's reading, so they refuse rings rather than publish look-alikes.
+need not lie where the ring's base does. Where nothing can decide, the depth's height does, with
+its own sigma where it states one: a noisier height must not pass more easily than a precise
+one (on the tolerance alone a flat 0.5 mm look-alike read at sigma 0.7 mm passes 1.7 % of the
+frames). A height stating none, a matcher's, decides on the tolerance alone, as before the
+pair existed: its errors lean toward a flat look-alike's reading, so they refuse rings rather
+than publish look-alikes.
 """
 
 from __future__ import annotations
@@ -59,13 +62,11 @@ def hole_sd(
 
 def decide(depth: Height, pair: Height | None, limits: GateLimits) -> tuple[Height, str | None]:
     """The measurement that decides the height check, and the check's reason to refuse (None
-    to pass)."""
+    to pass): the most precise of those whose sigma can decide, else the depth's."""
     stated = [
         m
         for m in (depth, pair)
         if m is not None and m.sd_mm is not None and height_decides(m.sd_mm, limits)
     ]
-    if not stated:
-        return depth, check_height(depth.mm, limits)
-    best = min(stated, key=lambda m: float(m.sd_mm or 0.0))
+    best = min(stated, key=lambda m: float(m.sd_mm or 0.0)) if stated else depth
     return best, check_height(best.mm, limits, best.sd_mm)
