@@ -92,6 +92,9 @@ def test_a_height_with_a_sigma_must_stand_four_sigma_above_a_flat_look_alike() -
     assert check_height(4.1, lim, 0.01) is not None  # the ring's own tolerance still holds
     # A sigma decides while a perfect ring could pass: 0.5 + 4 sd <= 3.
     assert height_decides(0.62, lim) and not height_decides(0.63, lim)
+    # A height no comparison holds for is refused, with or without a sigma.
+    assert check_height(float("nan"), lim) is not None
+    assert check_height(float("nan"), lim, 0.1) is not None
 
 
 def test_the_most_precise_deciding_height_decides_and_a_noisier_one_never_passes_easier() -> None:
@@ -108,7 +111,7 @@ def test_the_most_precise_deciding_height_decides_and_a_noisier_one_never_passes
     chosen, reason = decide(matcher, Height(0.2, 0.9, "pair", 6), lim)
     assert chosen is matcher and reason is None
     # A depth height at 0.7 mm cannot decide, but it keeps its own bound: 2.6 mm passed the
-    # tolerance alone, where a 0.5 mm look-alike read at that sigma passes 1.7 % of the frames.
+    # tolerance alone, where a 0.5 mm look-alike read at that sigma passes 1.6 % of the frames.
     noisy = Height(2.6, 0.7, "hole", 40)
     assert "not 4 sigma above" in (decide(noisy, None, lim)[1] or "")
     assert decide(Height(3.4, 0.7, "hole", 40), None, lim)[1] is None  # 4.1 sigma above

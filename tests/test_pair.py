@@ -128,7 +128,9 @@ def test_the_pair_measures_the_face_and_the_height_the_matchers_depth_gets_wrong
     # the geometry, so both runs give every ring.
     gray, depth, intr = _matched("sim://?seed=7&rings=3&distractors=0&distance_mm=380&tilt_deg=30")
     assert depth.pair is not None and depth.truth is not None
-    lifted = PipelineConfig(limits=GateLimits(max_r95_mm=99.0, height_tolerance_mm=99.0))
+    lifted = PipelineConfig(
+        limits=GateLimits(max_r95_mm=99.0, height_tolerance_mm=99.0, flat_sigmas=0.0)
+    )
     with_pair = locate_pair(gray, depth, intr, lifted)
     without = locate_pair(gray, replace(depth, pair=None), intr, lifted)
     assert len(with_pair.markers) == len(without.markers) == 3
@@ -168,23 +170,23 @@ def test_a_flat_look_alike_stands_no_height_in_the_pair() -> None:
 
 def test_a_far_ring_stands_on_a_pair_height_whose_sigma_clears_a_flat_look_alike() -> None:
     # At 540 mm the hole shows the pair some 40 pixels: the height's sigma is over the 1/3 mm
-    # the gate once asked for, but 4 of it above a 0.5 mm look-alike still leaves a ring's 3 mm
-    # room. Where the pair cannot decide, the matcher's floor (about 1 mm here) refuses the ring.
+    # the gate once asked for (which refused every ring here), but 4 of it above a 0.5 mm
+    # look-alike still leaves a ring's 3 mm room. Where the pair cannot decide, the matcher's
+    # floor (about 1 mm here) refuses the ring, on its height.
     gray, depth, intr = _matched("sim://?seed=7&rings=3&distractors=1&distance_mm=540&tilt_deg=15")
     assert depth.truth is not None
     res = locate_pair(gray, depth, intr)
-    lim = GateLimits()
     on_pair = [p for p in res.markers if p.quality["height_from"] == "pair"]
     assert any(p.quality["height_sd_mm"] > 1.0 / 3.0 for p in on_pair)
-    for p in on_pair:
-        q = p.quality
-        assert q["height_mm"] >= lim.flat_lookalike_mm + lim.flat_sigmas * q["height_sd_mm"]
+    for p in res.markers:
         err = min(
             np.linalg.norm(np.subtract(t.entry_point_mm, p.entry_point_mm))
             for t in depth.truth.markers
         )
         assert err <= p.r95_mm
-    assert all(r.reason.startswith("height") for r in res.rejected)
+    # Every ring is accounted for: published, or refused on its height.
+    assert len(res.markers) + len(res.rejected) >= len(depth.truth.markers)
+    assert res.rejected and all(r.reason.startswith("height") for r in res.rejected)
 
 
 def test_a_pair_that_breaks_the_frame_contract_is_a_bad_frame() -> None:

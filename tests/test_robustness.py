@@ -368,7 +368,9 @@ def test_a_matchers_bias_on_the_top_face_is_stated_along_the_line_of_sight() -> 
     gray, depth, intr = _pair(url + "&stereo=matched")
     assert depth.truth is not None and intr.matching_bias_px == MATCHED_BIAS_PX  # type: ignore[attr-defined]
     depth = replace(depth, pair=None)  # as the OAK driver and takes deliver it (test_pair.py)
-    lifted = PipelineConfig(limits=GateLimits(max_r95_mm=99.0, height_tolerance_mm=99.0))
+    lifted = PipelineConfig(
+        limits=GateLimits(max_r95_mm=99.0, height_tolerance_mm=99.0, flat_sigmas=0.0)
+    )
     stated = locate_pair(gray, depth, intr, lifted)
     blind = locate_pair(gray, depth, replace(intr, matching_bias_px=0.0), lifted)  # type: ignore[type-var]
     assert len(stated.markers) == len(blind.markers) == 3
@@ -403,7 +405,10 @@ def test_a_matchers_bias_on_the_top_face_is_stated_along_the_line_of_sight() -> 
     gray, depth, intr = _pair(far_url)
     depth = replace(depth, pair=None)
     res = locate_pair(
-        gray, depth, intr, PipelineConfig(limits=GateLimits(height_tolerance_mm=99.0))
+        gray,
+        depth,
+        intr,
+        PipelineConfig(limits=GateLimits(height_tolerance_mm=99.0, flat_sigmas=0.0)),
     )
     assert not res.markers
     uncertain = [r.reason for r in res.rejected if r.reason.startswith("uncertain")]

@@ -30,8 +30,9 @@ class GateLimits:
     radius_allowance_mm: float = 0.5
     radius_model_px: float = 0.2
     height_tolerance_mm: float = 1.0  # 400P smooths the hole floor up by ~0.3 mm; noise adds
-    # A height with a stated sigma (the IR pair's, pipeline/pair.py) must also lie this many
-    # sigma above the thickest flat look-alike guarded against: a sticker is 0.2 mm
+    # A height with a stated sigma (the IR pair's, or the depth model's through the hole:
+    # pipeline/height.py) must also lie this many sigma above the thickest flat look-alike
+    # guarded against: a sticker is 0.2 mm
     # (geometry.STICKER_THICKNESS_MM), 0.5 leaves room for thicker labels and tape. One-sided,
     # 4 sigma lets a flat one through about once in 30 000 frames, and only where its radii also
     # pass. The old rule, sigma at most 1/3 mm and the 1 mm tolerance, implied the same 4 sigma
@@ -64,12 +65,13 @@ def check_height(height_mm: float, limits: GateLimits, sd_mm: float | None = Non
     where the height states its sigma ``sd_mm``, also if it does not lie ``flat_sigmas`` of it
     above a flat look-alike."""
     tol = limits.height_tolerance_mm
-    if abs(height_mm - RING.height_mm) > tol:
+    # Written as "not within" so that a NaN height (no comparison holds) is refused, not passed.
+    if not abs(height_mm - RING.height_mm) <= tol:
         return (
             f"height {height_mm:.2f} mm from skin to top face, "
             f"expected {RING.height_mm:.1f} ± {tol:.1f}"
         )
-    if sd_mm is not None and height_mm < _flat_bound(sd_mm, limits):
+    if sd_mm is not None and not height_mm >= _flat_bound(sd_mm, limits):
         return (
             f"height {height_mm:.2f} ± {sd_mm:.2f} mm from skin to top face, not "
             f"{limits.flat_sigmas:.0f} sigma above a flat look-alike "

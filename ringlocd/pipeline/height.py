@@ -14,7 +14,7 @@ sensor's take): a matcher pulls the hole's small floor toward the face by far mo
 stated bias (1-2.8 mm at 500-600 mm on the simulator's matcher), and the skin around the ring
 need not lie where the ring's base does. Where nothing can decide, the depth's height does, with
 its own sigma where it states one: a noisier height must not pass more easily than a precise
-one (on the tolerance alone a flat 0.5 mm look-alike read at sigma 0.7 mm passes 1.7 % of the
+one (on the tolerance alone a flat 0.5 mm look-alike read at sigma 0.7 mm passes 1.6 % of the
 frames). A height stating none, a matcher's, decides on the tolerance alone, as before the
 pair existed: its errors lean toward a flat look-alike's reading, so they refuse rings rather
 than publish look-alikes.
