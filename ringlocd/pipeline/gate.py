@@ -32,12 +32,12 @@ class GateLimits:
     height_tolerance_mm: float = 1.0  # 400P smooths the hole floor up by ~0.3 mm; noise adds
     # A height with a stated sigma (the IR pair's, or the depth model's through the hole:
     # pipeline/height.py) must also lie this many sigma above the thickest flat look-alike
-    # guarded against: a sticker is 0.2 mm
-    # (geometry.STICKER_THICKNESS_MM), 0.5 leaves room for thicker labels and tape. One-sided,
-    # 4 sigma lets a flat one through about once in 30 000 frames, and only where its radii also
-    # pass. The old rule, sigma at most 1/3 mm and the 1 mm tolerance, implied the same 4 sigma
-    # for look-alikes up to 0.67 mm, but refused every ring whose hole showed the pair too few
-    # pixels for 1/3 mm (most rings at 500-600 mm in stereo=matched).
+    # guarded against: a sticker is 0.2 mm (geometry.STICKER_THICKNESS_MM), 0.5 leaves room for
+    # thicker labels and tape. One-sided, 4 sigma lets a flat one through about once in 30 000
+    # frames, and only where its radii also pass. The old rule, sigma at most 1/3 mm and the
+    # 1 mm tolerance, implied the same 4 sigma for look-alikes up to 0.67 mm, but refused every
+    # ring whose hole showed the pair too few pixels for 1/3 mm (most rings at 500-600 mm in
+    # stereo=matched).
     flat_lookalike_mm: float = 0.5
     flat_sigmas: float = 4.0
     max_tilt_deg: float = 65.0
