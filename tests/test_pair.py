@@ -16,6 +16,7 @@ from ringlocd.pipeline import PipelineConfig, locate_pair
 from ringlocd.pipeline.cloud import axis_distance
 from ringlocd.pipeline.fit import Plane
 from ringlocd.pipeline.gate import GateLimits
+from ringlocd.pipeline.height import Height
 from ringlocd.pipeline.pair import (
     PairCrops,
     PairFit,
@@ -224,7 +225,7 @@ def test_each_part_of_the_top_plane_comes_from_the_measurement_that_states_it_be
     tight, loose = np.eye(2) * 1e-5, np.eye(2) * 1e-3
 
     def pair(offset_var: float, tilt: np.ndarray) -> PairPlane:
-        return PairPlane(pair_plane, offset_var, tilt, 3.0, 0.1, 40)
+        return PairPlane(pair_plane, offset_var, tilt, Height(3.0, 0.1, "pair", 40))
 
     assert _better_top(depth, 0.01, tight, None, centre).plane is depth
     same = _better_top(depth, 0.01, tight, pair(0.04, loose), centre)

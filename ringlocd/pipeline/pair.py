@@ -32,6 +32,7 @@ from ringlocd.frames import Intrinsics
 from ringlocd.geometry import RING
 from ringlocd.pipeline.cloud import axis_distance, pixel_rays
 from ringlocd.pipeline.fit import Plane
+from ringlocd.pipeline.height import Height
 from ringlocd.pipeline.uncertainty import depth_inflation
 
 SMOOTH_PX = 0.7  # both images alike: it keeps the warp's linearisation valid over a dot
@@ -318,15 +319,13 @@ def _skin_seen(
 class PairPlane:
     """The top plane measured on the IR pair, with its offset's variance along the normal (mm^2)
     and its tilt's covariance about ``basis`` (rad^2), and the ring's height above the skin
-    (mm, through the hole; None where it shows too little of the skin) with its sigma (mm) and
-    the pixels it was measured on, and the right view's rows offset the face's fit found (px)."""
+    (through the hole, with its sigma; None where it shows too little of the skin), and the
+    right view's rows offset the face's fit found (px)."""
 
     plane: Plane
     offset_var: float
     tilt_cov: np.ndarray
-    height_mm: float | None
-    height_sd_mm: float | None
-    floor_pixels: int
+    height: Height | None
     rows_px: float = 0.0
 
 
@@ -382,18 +381,22 @@ def top_from_pair(
     top = plane_of(fit.abc, origin, intr)
     offset_var, tilt_cov = _plane_cov(fit, centre, basis, intr)
     on_top = top.intersect((centre / centre[2])[None, :])[0]
-    height, skin_sd, floor_pixels = _height(pair, top, fit, on_top, margin, intr)
-    # The height is the skin's depth less the face's: both fits' errors are in it.
-    height_sd = None if skin_sd is None else float(np.hypot(skin_sd, np.sqrt(offset_var)))
-    return PairPlane(top, offset_var, tilt_cov, height, height_sd, floor_pixels, fit.rows_px)
+    height = _height(pair, top, fit, on_top, margin, intr, offset_var)
+    return PairPlane(top, offset_var, tilt_cov, height, fit.rows_px)
 
 
 def _height(
-    pair: PairCrops, top: Plane, fit: PairFit, centre: np.ndarray, margin: float, intr: Intrinsics
-) -> tuple[float | None, float | None, int]:
+    pair: PairCrops,
+    top: Plane,
+    fit: PairFit,
+    centre: np.ndarray,
+    margin: float,
+    intr: Intrinsics,
+    offset_var: float,
+) -> Height | None:
     """The top face's height above the skin seen through the hole (_skin_seen), from the skin's
-    disparity fitted parallel to the face, its sigma (mm), and on how many pixels; None and None
-    where the fit does not converge."""
+    disparity fitted parallel to the face, with its sigma (the skin's fit and the face's offset
+    variance ``offset_var``) and on how many pixels; None where the fit does not converge."""
     floor = Plane(top.normal, top.d + RING.height_mm, 0.0, 0)  # parallel, 3 mm behind
     below = centre - RING.height_mm * top.normal
     origin = fit.origin
@@ -409,9 +412,11 @@ def _height(
         pair, us, vs, start, origin, False, MIN_FLOOR, search_px=search, rows_px=fit.rows_px
     )
     if skin is None:
-        return None, None, len(us)
+        return None
     seen = plane_of(skin.abc, origin, intr)
     at = below / np.linalg.norm(below)
     hit = at * (-seen.d / float(at @ seen.normal))
-    sd = float(np.sqrt(skin.cov[2, 2])) * float(below[2]) ** 2 / (intr.fx * intr.baseline_mm)
-    return float(-(top.normal @ hit + top.d)), sd, skin.pixels
+    skin_sd = float(np.sqrt(skin.cov[2, 2])) * float(below[2]) ** 2 / (intr.fx * intr.baseline_mm)
+    # The height is the skin's depth less the face's: both fits' errors are in it.
+    sd = float(np.hypot(skin_sd, np.sqrt(offset_var)))
+    return Height(float(-(top.normal @ hit + top.d)), sd, "pair", skin.pixels)

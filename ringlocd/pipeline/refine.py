@@ -576,10 +576,7 @@ def _depth_height(
 def _checked_height(depth: Height, measured: PairPlane | None, limits: GateLimits) -> Height:
     """The height that decides the height check (height.decide) of the depth's and the pair's,
     where it measured one; refused where it fails."""
-    pair = None
-    if measured is not None and measured.height_mm is not None:
-        pair = Height(measured.height_mm, measured.height_sd_mm, "pair", measured.floor_pixels)
-    decided, reason = decide(depth, pair, limits)
+    decided, reason = decide(depth, measured.height if measured is not None else None, limits)
     if reason:
         raise _Reject(reason)
     return decided
