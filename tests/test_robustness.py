@@ -17,7 +17,7 @@ from ringlocd.bench import robustness
 from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
 from ringlocd.drivers.sim.stereo import MATCHED_BIAS_PX
-from ringlocd.drivers.sim.variation import AXES, ImagingParams, draw, psf_kernel
+from ringlocd.drivers.sim.variation import AXES, ImagingParams, draw, draw_skin, psf_kernel
 from ringlocd.errors import BadFrame, ConfigError
 from ringlocd.frames import DepthFrame, GrayFrame
 from ringlocd.modes import MODES
@@ -52,7 +52,7 @@ def test_every_axis_is_a_url_parameter_and_draw_stays_in_range() -> None:
     assert set(AXES) <= names
     rng = np.random.default_rng(0)
     for _ in range(20):
-        values = draw(rng)
+        values = {**draw(rng), "skin_albedo": draw_skin(rng)}
         assert set(values) <= names
         url = "sim://?" + "&".join(f"{k}={v}" for k, v in values.items())
         camera_for_url(url)  # parses and range-checks every drawn value
@@ -102,6 +102,20 @@ def test_the_projectors_dots_are_axes_that_show_in_oneshot_alone() -> None:
     url, mode, _ = robustness.scene_url(robustness.Cell("dot_density", 0.015), 0)
     assert mode == "oneshot" and "dot_density=0.015" in url
     assert robustness.scene_url(robustness.Cell("psf_px", 0.5), 0)[1] == "static_balance"
+
+
+def test_the_skins_reflectance_is_an_axis_that_leaves_the_ceramic_and_the_depth_alone() -> None:
+    """Fair skin reflects about twice what the darkest does at 850 nm: the skin's pixels scale
+    with skin_albedo, the ceramic's and the depth do not."""
+    bare = SCENE + "&surround=0"
+    dark, d0, _ = _pair(bare + "&skin_albedo=0.3")
+    fair, d1, _ = _pair(bare + "&skin_albedo=0.7")
+    assert np.array_equal(d0.depth, d1.depth)
+    # Most of the view is skin; the top 0.1 % is the ceramic (albedo 0.9 in both).
+    skin = [float(np.percentile(g.image, 90)) for g in (dark, fair)]
+    ceramic = [float(np.percentile(g.image, 99.9)) for g in (dark, fair)]
+    assert skin[1] / skin[0] == pytest.approx(0.7 / 0.3, rel=0.1)
+    assert ceramic[1] == pytest.approx(ceramic[0], rel=0.03)
 
 
 # --- blur-proof radii ---------------------------------------------------------------------------

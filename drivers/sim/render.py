@@ -128,7 +128,11 @@ class Renderer:
         self._rc = o3d.t.geometry.RaycastingScene()
         albedo: list[float] = []
         materials: list[str] = []
-        table = {**ALBEDO, "matte_black": self.imaging.surround_albedo}
+        table = {
+            **ALBEDO,
+            "skin": self.imaging.skin_albedo,
+            "matte_black": self.imaging.surround_albedo,
+        }
         for mesh in scene.meshes:
             t = o3d.t.geometry.TriangleMesh()
             t.vertex.positions = o3d.core.Tensor.from_numpy(mesh.vertices.astype(np.float32))

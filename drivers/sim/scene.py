@@ -22,9 +22,9 @@ from ringlocd.drivers.sim.params import SimParams
 from ringlocd.errors import ConfigError
 from ringlocd.frames import DistractorTruth, MarkerTruth, Truth
 
-# Near-infrared reflectance (the OAK-D Pro monos see the 850 nm flood and ambient light).
+# Near-infrared reflectance (the OAK-D Pro monos see the 850 nm flood and ambient light). The
+# skin's is an axis of the variation layer (variation.ImagingParams.skin_albedo, 0.5 nominal).
 ALBEDO = {
-    "skin": 0.50,
     "bed": 0.30,
     "ceramic": 0.90,
     "matte_black": 0.04,

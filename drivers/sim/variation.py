@@ -59,6 +59,9 @@ class ImagingParams:
     surround_mm: float = field(default=SURROUND_OUTER_RADIUS_MM, metadata={"range": (13.0, 30.0)})
     surround_albedo: float = field(default=0.04, metadata={"range": (0.01, 0.4)})
     texture: float = field(default=0.0, metadata={"range": (0.0, 1.0)})
+    # The skin's near-infrared reflectance at 850 nm: about 0.35 for the darkest skin, 0.65 for
+    # fair skin (melanin absorbs far less there than in visible light).
+    skin_albedo: float = field(default=0.5, metadata={"range": (0.2, 0.8)})
     # Depth.
     depth_noise: float = field(default=1.0, metadata={"range": (0.0, 5.0)})
     fatten_px: int = field(default=0, metadata={"range": (0, 4)})
@@ -105,6 +108,7 @@ AXES: dict[str, tuple[Any, ...]] = {
     "surround_albedo": (0.04, 0.15, 0.3),
     "surround_mm": (14.0, 18.0, 26.0),
     "texture": (0.0, 0.5, 1.0),
+    "skin_albedo": (0.5, 0.3, 0.7),
     "depth_noise": (0.5, 1.0, 2.0, 3.0),
     "fatten_px": (0, 1, 2, 3),
     "clusters": (0.0, 0.5, 1.0),
@@ -148,6 +152,13 @@ def draw(rng: np.random.Generator) -> dict[str, Any]:
         "dot_sigma_px": round(float(rng.uniform(0.5, 2.0)), 3),
         "dot_density": round(float(np.exp(rng.uniform(np.log(0.012), np.log(0.08)))), 4),
     }
+
+
+def draw_skin(rng: np.random.Generator) -> float:
+    """A random scene's skin reflectance (``skin_albedo``). Drawn apart from :func:`draw`, after
+    the scene's other draws, so the bench's mixed scenes drawn before this axis existed keep
+    every other value they had."""
+    return round(float(rng.uniform(0.3, 0.7)), 3)
 
 
 def draw_stereo(rng: np.random.Generator) -> str:
