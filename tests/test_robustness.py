@@ -17,7 +17,7 @@ from ringlocd.bench import robustness
 from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
 from ringlocd.drivers.sim.stereo import MATCHED_BIAS_PX
-from ringlocd.drivers.sim.variation import AXES, ImagingParams, draw, draw_skin, psf_kernel
+from ringlocd.drivers.sim.variation import AXES, ImagingParams, draw, draw_later, psf_kernel
 from ringlocd.errors import BadFrame, ConfigError
 from ringlocd.frames import DepthFrame, GrayFrame
 from ringlocd.modes import MODES
@@ -52,7 +52,7 @@ def test_every_axis_is_a_url_parameter_and_draw_stays_in_range() -> None:
     assert set(AXES) <= names
     rng = np.random.default_rng(0)
     for _ in range(20):
-        values = {**draw(rng), "skin_albedo": draw_skin(rng)}
+        values = {**draw(rng), **draw_later(rng)}
         assert set(values) <= names
         url = "sim://?" + "&".join(f"{k}={v}" for k, v in values.items())
         camera_for_url(url)  # parses and range-checks every drawn value
@@ -116,6 +116,27 @@ def test_the_skins_reflectance_is_an_axis_that_leaves_the_ceramic_and_the_depth_
     ceramic = [float(np.percentile(g.image, 99.9)) for g in (dark, fair)]
     assert skin[1] / skin[0] == pytest.approx(0.7 / 0.3, rel=0.1)
     assert ceramic[1] == pytest.approx(ceramic[0], rel=0.03)
+
+
+def test_a_ring_with_a_needle_in_its_hole_is_still_located_within_its_r95() -> None:
+    """During the puncture the needle's tip sits on the entry point: the ring it stands in is
+    located as without it, the needle changes only that ring's neighbourhood, and the truth
+    stays the ring's."""
+    base = "sim://?seed=4&rings=3&distractors=0&tilt_deg=20&distance_mm=450&clock=virtual"
+    g0, d0, intr = _pair(base)
+    g1, d1, _ = _pair(base + "&needle_mm=2.0&needle_deg=25")
+    assert d0.truth == d1.truth and d1.truth is not None
+    changed = np.argwhere(g0.image != g1.image)
+    first = intr.project(np.array([d1.truth.markers[0].entry_point_mm]))[0]  # type: ignore[attr-defined]
+    assert len(changed) > 0 and np.all(np.hypot(*(changed[:, ::-1] - first).T) < 200)
+    res = locate_pair(g1, d1, intr)  # type: ignore[arg-type]
+    assert len(res.markers) == 3, [r.reason for r in res.rejected]
+    for m in res.markers:
+        near = min(
+            np.linalg.norm(np.subtract(m.entry_point_mm, t.entry_point_mm))
+            for t in d1.truth.markers
+        )
+        assert near <= m.quality["r95_mm"]
 
 
 # --- blur-proof radii ---------------------------------------------------------------------------

@@ -155,6 +155,37 @@ def test_a_merged_blob_that_still_fits_the_box_loses_to_a_true_ellipse() -> None
     assert abs(blob.outer.cx - 100.0) < 0.5 and abs(blob.outer.a - blob.outer.b) < 1.0
 
 
+def test_a_needle_across_the_annulus_leaves_the_ring_its_hole() -> None:
+    """A needle in the hole, its tip on the centre and seen running out over the ceramic, cuts
+    the white ring open: its hole runs out into the skin at every level, and the centre shows
+    the needle, darker than the skin through the hole. The blob is found again with the skin's
+    level read off a wider centre and the cut closed: concentric, and close enough to a ring's
+    hole's size to seed the edge search (+-5 px here). A sliver is no ring's hole."""
+    img = np.full((200, 200), 70, np.uint8)
+    yy, xx = np.mgrid[0:200, 0:200]
+    rr = np.hypot(xx - 100.0, yy - 100.0)
+    img[(rr <= 24) & (rr >= 10)] = 235
+    # 4 px across (2.5 mm at about 500 mm), from the hole's centre out past the rim at 30 deg.
+    along = (xx - 100.0) * np.cos(0.52) + (yy - 100.0) * np.sin(0.52)
+    across = -(xx - 100.0) * np.sin(0.52) + (yy - 100.0) * np.cos(0.52)
+    img[(np.abs(across) <= 2.0) & (along > -2.0) & (along < 60)] = 30
+    img = cv2.GaussianBlur(img, (0, 0), 1.0)
+    sliver = mask.Blob(
+        RING_DET.box,
+        mask.Ellipse(100, 100, 24, 24, 0),
+        mask.Ellipse(117, 108, 1.5, 1, 0),
+        np.zeros((5, 1, 2), np.int32),
+    )
+    assert not mask.plausible(sliver, RING_DET.box)
+    blob = mask.analyse_blob(img, RING_DET)
+    assert (
+        isinstance(blob, mask.Blob) and blob.hole is not None and mask.plausible(blob, RING_DET.box)
+    )
+    assert abs(blob.outer.cx - 100.0) < 1.0 and abs(blob.outer.cy - 100.0) < 1.0
+    assert abs(max(blob.outer.a, blob.outer.b) - 24.0) < 2.0
+    assert abs(blob.hole.cx - 100.0) < 1.0 and abs(max(blob.hole.a, blob.hole.b) - 10.0) < 2.0
+
+
 def test_a_clipped_ring_is_refused_with_the_exposure_named() -> None:
     """Ceramic and the skin through its hole both at full scale: nothing parts them, and the
     reason says so (an ops engineer can act on it), as does a box with nothing in it."""

@@ -31,7 +31,9 @@ ALBEDO = {
     "sticker": 0.85,
     "foam": 0.80,
     "snap": 0.35,
+    "needle": 0.35,  # steel: its glints aside, a dull grey to a diffuse flood
 }
+_NEEDLE_LENGTH_MM = 100.0  # what the view holds of it short of the hub and the hand
 
 _SEGMENTS = 256  # chord error on the 12 mm rim: 12 * (1 - cos(pi / 256)) < 0.001 mm
 _BODY_STEP_MM = 1.5
@@ -57,7 +59,7 @@ class Mesh:
 class Placement:
     """Where an object sits: centre of its skin-side face, its axis toward the camera, a basis."""
 
-    kind: str  # ring, sticker, electrode
+    kind: str  # ring, sticker, electrode (a needle is placed too, but is no object on the skin)
     centre: np.ndarray  # (3,)
     axis: np.ndarray  # (3,) unit, from the skin toward the camera
     e1: np.ndarray  # (3,) unit, in the skin plane
@@ -258,6 +260,18 @@ def _object_meshes(p: Placement, params: SimParams) -> list[Mesh]:
     return [_place(p, foam, "foam"), _place(p, snap, "snap")]
 
 
+def _needle(ring: Placement, params: SimParams, azimuth: float) -> Mesh:
+    """A needle of ``params.needle_mm`` across, its tip on ``ring``'s entry point, leaning
+    ``params.needle_deg`` from the ring's axis toward ``azimuth`` in the ring's plane."""
+    lean = np.deg2rad(params.needle_deg)
+    side = np.cos(azimuth) * ring.e1 + np.sin(azimuth) * ring.e2
+    axis = np.cos(lean) * ring.axis + np.sin(lean) * side
+    e1 = side - axis * float(side @ axis)
+    e1 /= np.linalg.norm(e1)
+    along = Placement("needle", ring.centre, axis, e1, np.cross(axis, e1))
+    return _place(along, annulus_solid(0.0, params.needle_mm / 2, 0.0, _NEEDLE_LENGTH_MM), "needle")
+
+
 def _footprint(kind: str, params: SimParams) -> float:
     if kind == "ring":
         return params.surround_mm if params.surround else g.RING.outer_radius_mm
@@ -331,4 +345,8 @@ def build_scene(params: SimParams) -> Scene:
     meshes.append(Mesh("bed", to_cam(bed), np.array([[0, 2, 1], [1, 2, 3]], dtype=np.int32)))
     for p in placements:
         meshes.extend(_object_meshes(p, params))
+    rings = [p for p in placements if p.kind == "ring"]
+    if params.needle_mm > 0 and rings:
+        # Drawn last, so a scene with a needle is otherwise the scene without one.
+        meshes.append(_needle(rings[0], params, float(rng.uniform(0.0, 2 * np.pi))))
     return Scene(tuple(meshes), tuple(placements), rot @ np.array([0.0, 0.0, -1.0]))

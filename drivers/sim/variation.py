@@ -10,7 +10,7 @@ end of its range that ``ringlocd bench robustness`` sweeps.
 The effects are applied where the physics puts them:
 
 - geometry (scene.py): the rounded edges of the ceramic (``fillet_mm``), the surround's width and
-  reflectance;
+  reflectance, a needle in the first ring's hole;
 - radiance (render.py, before the optics): skin texture, the glazed highlight, the flood's hot spot
   and vignetting;
 - optics: the PSF (``psf_px`` at the ring's distance, Gaussian or defocus disc, ``focus_mm``);
@@ -62,6 +62,12 @@ class ImagingParams:
     # The skin's near-infrared reflectance at 850 nm: about 0.35 for the darkest skin, 0.65 for
     # fair skin (melanin absorbs far less there than in visible light).
     skin_albedo: float = field(default=0.5, metadata={"range": (0.2, 0.8)})
+    # A needle in the first ring's hole, its tip on the entry point, as during the puncture the
+    # navigation guides: its diameter (0: none; 18 G is 1.27 mm, a 14 G biopsy or ablation
+    # needle 2.1 mm) and its angle from the ring's axis (the hole's 10 mm leave room for about
+    # 40 degrees). Steel, seen diffusely (scene.ALBEDO).
+    needle_mm: float = field(default=0.0, metadata={"range": (0.0, 3.0)})
+    needle_deg: float = field(default=20.0, metadata={"range": (0.0, 40.0)})
     # Depth.
     depth_noise: float = field(default=1.0, metadata={"range": (0.0, 5.0)})
     fatten_px: int = field(default=0, metadata={"range": (0, 4)})
@@ -109,6 +115,7 @@ AXES: dict[str, tuple[Any, ...]] = {
     "surround_mm": (14.0, 18.0, 26.0),
     "texture": (0.0, 0.5, 1.0),
     "skin_albedo": (0.5, 0.3, 0.7),
+    "needle_mm": (0.0, 1.3, 2.5),
     "depth_noise": (0.5, 1.0, 2.0, 3.0),
     "fatten_px": (0, 1, 2, 3),
     "clusters": (0.0, 0.5, 1.0),
@@ -154,11 +161,16 @@ def draw(rng: np.random.Generator) -> dict[str, Any]:
     }
 
 
-def draw_skin(rng: np.random.Generator) -> float:
-    """A random scene's skin reflectance (``skin_albedo``). Drawn apart from :func:`draw`, after
-    the scene's other draws, so the bench's mixed scenes drawn before this axis existed keep
-    every other value they had."""
-    return round(float(rng.uniform(0.3, 0.7)), 3)
+def draw_later(rng: np.random.Generator) -> dict[str, Any]:
+    """The axes added since the bench's mixed row was first drawn (the skin's reflectance; a
+    needle in one scene of two), as URL parameter values. Drawn apart from :func:`draw`, after a
+    scene's other draws, so the mixed scenes keep every other value they had."""
+    values: dict[str, Any] = {"skin_albedo": round(float(rng.uniform(0.3, 0.7)), 3)}
+    needle = rng.random() < 0.5
+    mm, deg = round(float(rng.uniform(1.0, 2.5)), 2), round(float(rng.uniform(0.0, 40.0)), 1)
+    if needle:
+        values.update(needle_mm=mm, needle_deg=deg)
+    return values
 
 
 def draw_stereo(rng: np.random.Generator) -> str:

@@ -38,7 +38,7 @@ import numpy as np
 from ringlocd.bench.matching import AS_THE_DEVICE, match_in_reach, repeatability, share_interval
 from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
-from ringlocd.drivers.sim.variation import AXES, draw, draw_skin, draw_stereo, shows_in
+from ringlocd.drivers.sim.variation import AXES, draw, draw_later, draw_stereo, shows_in
 from ringlocd.exposure import next_exposure
 from ringlocd.modes import get_mode
 from ringlocd.pipeline import locate_pair
@@ -98,7 +98,7 @@ def scene_url(cell: Cell, k: int) -> tuple[str, str, float]:
         params.update(draw(rng))
         mode = str(rng.choice(MODES))
         params["stereo"] = draw_stereo(rng)
-        params["skin_albedo"] = draw_skin(rng)
+        params.update(draw_later(rng))
     elif cell.axis == "mode":
         mode = str(cell.level)
     elif cell.axis != "nominal":

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ringlocd.geometry import RING
 from ringlocd.pipeline.fit import mad_scale
 from ringlocd.pipeline.numeric import norms
 from ringlocd.pipeline.types import Box, Detection
@@ -155,22 +156,39 @@ LEVELS = (0.5, 0.35, 0.65, 0.25, 0.75, 0.85)
 # The detector's box is the ring's outer outline (its training labels are the projected rims), so
 # the blob's major semi-axis is about half the box's longer side (0.85-1.0 of it measured on our
 # takes). Outside this band the blob took in skin as bright as the ring, or lost part of the
-# ring; the hole's outline is 10/24 of the ring's, less where a tilted wall hides part of it.
+# ring. The hole's outline is 10/24 of the ring's; a tilted wall hides part of it across the
+# tilt, but not along its major axis, and moves the hole seen and the outline seen alike (each
+# by half the wall's shift), so the two stay concentric. A hole much smaller than that, or off
+# centre, is a gap in the ceramic's blob (where an occluder cut it, below), not the ring's hole.
 OUTER_TO_BOX = (0.7, 1.25)
 GRID_PX = 0.5  # a traced contour's pixel steps: outlines closer than this fit equally well
-HOLE_TO_OUTER_MAX = 0.7
+HOLE_TO_OUTER = (0.25, 0.7)
+HOLE_OFFSET_MAX = 0.25  # of the outline's major semi-axis
+# A thin occluder across the annulus (a needle in the hole, an ECG lead) cuts the white ring open,
+# and its hole then runs out into the skin: no level finds it. Where none does, the levels are
+# tried again with each binary image closed by a disc of this fraction of the hole's radius that
+# the box implies (RING's 5/12 of its half side): a closing bridges a gap narrower than its disc and
+# leaves a convex outline, and a hole whose curvature radius is wider than it, as they were (at
+# 45 degrees the hole's sharpest curvature radius is half its radius). A 2.5 mm needle is a
+# quarter of the hole's 10 mm, so the disc, 0.8 of the hole's radius across, bridges it with room
+# for the blur.
+CLOSING_OF_HOLE = 0.4
+RING_HOLE_TO_OUTER = RING.hole_radius_mm / RING.outer_radius_mm
 
 
 def plausible(blob: Blob, box: Box) -> bool:
-    """The blob's outline fits the detector's box, and its hole fits inside the ring."""
+    """The blob's outline fits the detector's box, and its hole is the ring's: concentric with
+    it and of a ring's hole's size."""
     if blob.hole is None:
         return False
     outer = max(blob.outer.a, blob.outer.b)
     half_box = max(box[2], box[3]) / 2.0
     hole = max(blob.hole.a, blob.hole.b)
+    offset = float(np.hypot(blob.hole.cx - blob.outer.cx, blob.hole.cy - blob.outer.cy))
     return bool(
         OUTER_TO_BOX[0] * half_box <= outer <= OUTER_TO_BOX[1] * half_box
-        and hole <= HOLE_TO_OUTER_MAX * outer
+        and HOLE_TO_OUTER[0] * outer <= hole <= HOLE_TO_OUTER[1] * outer
+        and offset <= HOLE_OFFSET_MAX * outer
     )
 
 
@@ -227,19 +245,47 @@ def _blob_in(window: np.ndarray, roi: Box, det: Detection, gray: np.ndarray) -> 
     bx, by, bw, bh = det.box
     box = (slice(by - y, by - y + bh), slice(bx - x, bx - x + bw))
     cu, cv_ = round(det.centre[0]) - x, round(det.centre[1]) - y
-    r = max(1, min(bw, bh) // 12)
-    centre = (slice(cv_ - r, cv_ + r + 1), slice(cu - r, cu + r + 1))
+    centre = _centre_of(cu, cv_, max(1, min(bw, bh) // 12))
     centre_level = float(np.median(patch[centre]))
     white = float(np.percentile(patch[box], 90))
     contrast = float(np.percentile(window[box], 90)) - float(np.median(window[centre]))
     noise = pixel_noise(window)
     if contrast < max(CONTRAST_SIGMAS * noise, 1.0):
         return _no_contrast(gray, det.box, contrast, noise)
+    found = _best_level(patch, roi, det, _levels(centre_level, white), 0)
+    if isinstance(found, Blob) and plausible(found, det.box):
+        return found
+    # An occluder (above): what the centre shows is then the needle's tip, darker than the skin
+    # through the hole, and a level half-way from it to the ceramic counts that skin as white.
+    # So the skin's level is read where most of a wider centre shows it (its upper quartile:
+    # the needle covers under half of it), and the cut the occluder leaves is closed.
+    skin = float(np.percentile(patch[_centre_of(cu, cv_, max(1, min(bw, bh) // 10))], 75))
+    closing = max(1, round(CLOSING_OF_HOLE * max(bw, bh) / 2.0 * RING_HOLE_TO_OUTER))
+    closed = _best_level(patch, roi, det, _levels(skin, white), closing)
+    return closed if isinstance(closed, Blob) and plausible(closed, det.box) else found
+
+
+def _centre_of(cu: int, cv: int, r: int) -> tuple[slice, slice]:
+    """The square of half-width ``r`` (px) about (cu, cv), as the window's slices."""
+    return (slice(cv - r, cv + r + 1), slice(cu - r, cu + r + 1))
+
+
+def _levels(centre_level: float, white: float) -> list[float]:
+    """The binarisation levels (LEVELS) between what the centre shows and the ring's white."""
+    return [centre_level + frac * (white - centre_level) for frac in LEVELS]
+
+
+def _best_level(
+    patch: np.ndarray, roi: Box, det: Detection, levels: list[float], closing_px: int
+) -> Blob | str:
+    """The blob at the first of ``levels`` whose outline is within GRID_PX of the truest
+    plausible one; failing any plausible blob, the first with a hole, or the first at all (the
+    binary images closed by a ``closing_px`` disc first, where it is not 0)."""
     candidates: list[tuple[Blob, float]] = []
     with_hole: Blob | None = None
     first: Blob | None = None
-    for frac in LEVELS:
-        blob = _blob_at(patch, roi, det, centre_level + frac * (white - centre_level))
+    for level in levels:
+        blob = _blob_at(patch, roi, det, level, closing_px)
         if blob is not None and plausible(blob, det.box):
             candidates.append((blob, outline_rms_px(blob)))
             if candidates[0][1] <= GRID_PX:  # no later outline can beat it by more than that
@@ -290,10 +336,18 @@ def _no_contrast(gray: np.ndarray, box: Box, contrast: float, noise: float) -> s
     )
 
 
-def _blob_at(patch: np.ndarray, roi: Box, det: Detection, level: float) -> Blob | None:
-    """The blob nearest the detection's centre in ``patch`` binarised at ``level``."""
+def _blob_at(
+    patch: np.ndarray, roi: Box, det: Detection, level: float, closing_px: int = 0
+) -> Blob | None:
+    """The blob nearest the detection's centre in ``patch`` binarised at ``level`` (and closed
+    by a disc of radius ``closing_px``, where it is not 0)."""
     x, y = roi[0], roi[1]
     _, binary = cv2.threshold(patch, level, 255, cv2.THRESH_BINARY)
+    if closing_px > 0:
+        disc = cv2.getStructuringElement(
+            cv2.MORPH_ELLIPSE, (2 * closing_px + 1, 2 * closing_px + 1)
+        )
+        binary = cv2.morphologyEx(binary, cv2.MORPH_CLOSE, disc)
     contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
     if hierarchy is None:
         return None
