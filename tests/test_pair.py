@@ -87,6 +87,36 @@ def test_an_affine_disparity_is_found_on_a_dotted_pair_to_a_hundredth_of_a_pixel
     )
 
 
+def test_pixels_an_occluder_covers_leave_the_fit_instead_of_inflating_its_sigma() -> None:
+    """A needle nearer than the face covers a sixth of the window, with its own dots, and each
+    camera sees it at its own disparity: its pixels are no part of the face's affine disparity,
+    in either view. The fit keeps the clean pair's precision (the test above) and says how
+    many pixels it kept; least squares stated 0.040 px there, for an error of 0.019 px."""
+    rng = np.random.default_rng(3)
+    shape, n = (120, 420), 120 * 420 // 16
+    xs, ys = rng.uniform(0, shape[1], n), rng.uniform(0, shape[0], n)
+    truth = np.array([0.04, -0.03, 150.37])
+    origin = (330.0, 60.0)
+    d = truth[0] * (xs - origin[0]) + truth[1] * (ys - origin[1]) + truth[2]
+    left = 60 * _dots(xs, ys, shape, 0.9) + 10 + rng.normal(0, 1.0, shape)
+    right = 55 * _dots(xs - d, ys, shape, 0.9) + 12 + rng.normal(0, 1.0, shape)
+    needle = 60 * _dots(xs + 7.3, ys + 3.1, shape, 0.9) + 10  # 8 px nearer than the face
+    cols = np.arange(shape[1])[None, :]
+    left = np.where((cols >= 310) & (cols < 330), needle, left)
+    right = np.where((cols >= 152) & (cols < 172), np.roll(needle, -158, axis=1), right)
+    pair = PairCrops(
+        left[:, 250:420].astype(np.float32), (250, 0), right.astype(np.float32), (0, 0)
+    )
+    vv, uu = np.mgrid[20:100, 270:400]
+    fit = fit_disparity(pair, uu.ravel(), vv.ravel(), truth + np.array([0.0, 0.0, 0.4]), origin)
+    assert fit is not None
+    err, sd = fit.abc[2] - truth[2], float(np.sqrt(fit.cov[2, 2]))
+    assert abs(err) < 0.01 and abs(err) < 4 * sd and sd < 0.01
+    # Of the needle's 20 of 130 columns in the left view, and as many the right view's needle
+    # spoils, the dotted pixels are left out (those between the dots match anything as dark).
+    assert 0.6 * uu.size < fit.pixels < 0.95 * uu.size
+
+
 @pytest.mark.parametrize("rows", [0.3, -0.6])
 def test_the_fit_holds_where_the_right_views_rows_are_off(rows: float) -> None:
     """A real rectification leaves the right view's rows a little off the left's (a knock, heat

@@ -31,7 +31,7 @@ import numpy as np
 from ringlocd.frames import Intrinsics
 from ringlocd.geometry import RING
 from ringlocd.pipeline.cloud import axis_distance, pixel_rays
-from ringlocd.pipeline.fit import Plane
+from ringlocd.pipeline.fit import Plane, mad_scale
 from ringlocd.pipeline.height import Height
 from ringlocd.pipeline.uncertainty import depth_inflation
 
@@ -96,8 +96,9 @@ def crops(
 @dataclass(frozen=True)
 class PairFit:
     """An affine disparity d = a (u - u0) + b (v - v0) + c fitted on a pixel set, and its
-    covariance (px^2 over a, b, c; a and b per px); ``rows_px``, how far the right view's rows
-    lay from the left's there (the rectification's local error, fitted or held)."""
+    covariance (px^2 over a, b, c; a and b per px); ``pixels``, how many of the set it kept (an
+    occluder's are left out); ``rows_px``, how far the right view's rows lay from the left's
+    there (the rectification's local error, fitted or held)."""
 
     abc: np.ndarray
     cov: np.ndarray
@@ -172,6 +173,12 @@ def fit_disparity(
     free = ([0, 1] if slopes_free else []) + [2, 3, 4] + ([5] if rows_px is None else [])
     res = np.zeros(len(us))
     jac = np.zeros((len(us), len(free)))
+    w = np.ones(len(us))
+    # Tukey's weights, from each step's residuals: the pixels something else covers in either
+    # view (a needle in the hole, nearer than the face by millimetres; a glint one camera sees)
+    # leave the fit instead of inflating its sigma. With a sixth of a dotted window covered by
+    # other dots at another disparity, least squares stated 0.040 px for an error of 0.019 px,
+    # the weighted fit 0.002 px for 0.001 (tests/test_pair.py).
     for _ in range(ITERATIONS):
         d = p[0] * du + p[1] * dv + p[2]
         mx = (us - d - rx).astype(np.float32)[None, :]
@@ -186,7 +193,8 @@ def fit_disparity(
         dd = -p[3] * slope
         full = np.column_stack([dd * du, dd * dv, dd, warped, np.ones_like(warped), p[3] * drop])
         jac = full[:, free]
-        step = _least_squares(jac, res)
+        w = _tukey(res)
+        step = _least_squares(jac * w[:, None], res * w)
         if step is None:
             return None
         p[free] = p[free] + step
@@ -198,14 +206,30 @@ def fit_disparity(
             break
     else:
         return None
-    inflation = depth_inflation(us.astype(float), vs.astype(float), res)
-    s2 = float(res @ res) / max(len(res) - len(free), 1) * inflation
-    cov_free = np.linalg.inv(jac.T @ jac) * s2
+    used = w > 0
+    if used.sum() < max(len(free) + 1, len(us) // 2):
+        return None  # most of the pixels are not what it fitted: it has found something else
+    inflation = depth_inflation(us[used].astype(float), vs[used].astype(float), res[used])
+    r_w = res * w
+    s2 = float(r_w @ r_w) / max(float(w @ w) - len(free), 1.0) * inflation
+    jw = jac * w[:, None]
+    cov_free = np.linalg.inv(jw.T @ jw) * s2
     cov = np.zeros((3, 3))
     k = [free.index(i) for i in (0, 1, 2) if i in free]
     idx = [i for i in (0, 1, 2) if i in free]
     cov[np.ix_(idx, idx)] = cov_free[np.ix_(k, k)]
-    return PairFit(p[:3].copy(), cov, origin, len(us), float(p[5]))
+    return PairFit(p[:3].copy(), cov, origin, int(used.sum()), float(p[5]))
+
+
+TUKEY_C = 4.685  # of the residuals' robust sigma: 95 % efficiency where nothing is amiss
+
+
+def _tukey(res: np.ndarray) -> np.ndarray:
+    """Square roots of Tukey's biweights of ``res`` at TUKEY_C of their robust sigma (a weighted
+    least-squares step multiplies its rows by them); 0 beyond it."""
+    scale = TUKEY_C * max(mad_scale(res), 1e-6)
+    u = res / scale
+    return np.where(np.abs(u) < 1.0, 1.0 - u * u, 0.0)
 
 
 def _least_squares(jac: np.ndarray, res: np.ndarray) -> np.ndarray | None:
