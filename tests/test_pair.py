@@ -58,18 +58,29 @@ def test_plane_and_affine_disparity_are_one_and_the_same() -> None:
     assert abc[2] == pytest.approx(INTR.fx * INTR.baseline_mm / z)
 
 
-def test_an_affine_disparity_is_found_on_a_dotted_pair_to_a_hundredth_of_a_pixel() -> None:
-    # A slanted face's dots seen from both cameras, rendered exactly (the right camera sees a dot
-    # at x - d(x, y)), with sensor-like noise. The fit starts 0.4 px off, as far as a block
-    # matcher's bias leaves it, and must land within a hundredth of a pixel, honestly stated.
+_FACE_SHAPE = (120, 420)
+
+
+def _slanted_face() -> tuple[
+    np.ndarray, np.ndarray, np.ndarray, tuple[float, float], np.ndarray, np.ndarray
+]:
+    """A slanted face's dots (x, y), its affine disparity about ``origin``, and the two views:
+    rendered exactly (the right camera sees a dot at x - d(x, y)), with sensor-like noise."""
     rng = np.random.default_rng(3)
-    shape, n = (120, 420), 120 * 420 // 16
+    shape, n = _FACE_SHAPE, _FACE_SHAPE[0] * _FACE_SHAPE[1] // 16
     xs, ys = rng.uniform(0, shape[1], n), rng.uniform(0, shape[0], n)
     truth = np.array([0.04, -0.03, 150.37])
     origin = (330.0, 60.0)
     d = truth[0] * (xs - origin[0]) + truth[1] * (ys - origin[1]) + truth[2]
     left = 60 * _dots(xs, ys, shape, 0.9) + 10 + rng.normal(0, 1.0, shape)
     right = 55 * _dots(xs - d, ys, shape, 0.9) + 12 + rng.normal(0, 1.0, shape)
+    return xs, ys, truth, origin, left, right
+
+
+def test_an_affine_disparity_is_found_on_a_dotted_pair_to_a_hundredth_of_a_pixel() -> None:
+    # The fit starts 0.4 px off, as far as a block matcher's bias leaves it, and must land
+    # within a hundredth of a pixel, honestly stated.
+    _, _, truth, origin, left, right = _slanted_face()
     pair = PairCrops(
         left[:, 250:420].astype(np.float32), (250, 0), right.astype(np.float32), (0, 0)
     )
@@ -92,16 +103,9 @@ def test_pixels_an_occluder_covers_leave_the_fit_instead_of_inflating_its_sigma(
     camera sees it at its own disparity: its pixels are no part of the face's affine disparity,
     in either view. The fit keeps the clean pair's precision (the test above) and says how
     many pixels it kept; least squares stated 0.040 px there, for an error of 0.019 px."""
-    rng = np.random.default_rng(3)
-    shape, n = (120, 420), 120 * 420 // 16
-    xs, ys = rng.uniform(0, shape[1], n), rng.uniform(0, shape[0], n)
-    truth = np.array([0.04, -0.03, 150.37])
-    origin = (330.0, 60.0)
-    d = truth[0] * (xs - origin[0]) + truth[1] * (ys - origin[1]) + truth[2]
-    left = 60 * _dots(xs, ys, shape, 0.9) + 10 + rng.normal(0, 1.0, shape)
-    right = 55 * _dots(xs - d, ys, shape, 0.9) + 12 + rng.normal(0, 1.0, shape)
-    needle = 60 * _dots(xs + 7.3, ys + 3.1, shape, 0.9) + 10  # 8 px nearer than the face
-    cols = np.arange(shape[1])[None, :]
+    xs, ys, truth, origin, left, right = _slanted_face()
+    needle = 60 * _dots(xs + 7.3, ys + 3.1, _FACE_SHAPE, 0.9) + 10  # 8 px nearer than the face
+    cols = np.arange(_FACE_SHAPE[1])[None, :]
     left = np.where((cols >= 310) & (cols < 330), needle, left)
     right = np.where((cols >= 152) & (cols < 172), np.roll(needle, -158, axis=1), right)
     pair = PairCrops(

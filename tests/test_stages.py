@@ -160,7 +160,8 @@ def test_a_needle_across_the_annulus_leaves_the_ring_its_hole() -> None:
     the white ring open: its hole runs out into the skin at every level, and the centre shows
     the needle, darker than the skin through the hole. The blob is found again with the skin's
     level read off a wider centre and the cut closed: concentric, and close enough to a ring's
-    hole's size to seed the edge search (+-5 px here). A sliver is no ring's hole."""
+    hole's size to seed the edge search (+-5 px here). A hole too small or off centre is no
+    ring's (a sliver between needle and ceramic)."""
     img = np.full((200, 200), 70, np.uint8)
     yy, xx = np.mgrid[0:200, 0:200]
     rr = np.hypot(xx - 100.0, yy - 100.0)
@@ -170,13 +171,14 @@ def test_a_needle_across_the_annulus_leaves_the_ring_its_hole() -> None:
     across = -(xx - 100.0) * np.sin(0.52) + (yy - 100.0) * np.cos(0.52)
     img[(np.abs(across) <= 2.0) & (along > -2.0) & (along < 60)] = 30
     img = cv2.GaussianBlur(img, (0, 0), 1.0)
-    sliver = mask.Blob(
-        RING_DET.box,
-        mask.Ellipse(100, 100, 24, 24, 0),
-        mask.Ellipse(117, 108, 1.5, 1, 0),
-        np.zeros((5, 1, 2), np.int32),
-    )
-    assert not mask.plausible(sliver, RING_DET.box)
+    outer = mask.Ellipse(100, 100, 24, 24, 0)
+
+    def blob(hole: mask.Ellipse) -> mask.Blob:
+        return mask.Blob(RING_DET.box, outer, hole, np.zeros((5, 1, 2), np.int32))
+
+    assert mask.plausible(blob(mask.Ellipse(101, 99, 10, 9, 0)), RING_DET.box)
+    assert not mask.plausible(blob(mask.Ellipse(100, 100, 4, 3, 0)), RING_DET.box)  # too small
+    assert not mask.plausible(blob(mask.Ellipse(108, 100, 10, 9, 0)), RING_DET.box)  # off centre
     blob = mask.analyse_blob(img, RING_DET)
     assert (
         isinstance(blob, mask.Blob) and blob.hole is not None and mask.plausible(blob, RING_DET.box)

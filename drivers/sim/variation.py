@@ -60,7 +60,8 @@ class ImagingParams:
     surround_albedo: float = field(default=0.04, metadata={"range": (0.01, 0.4)})
     texture: float = field(default=0.0, metadata={"range": (0.0, 1.0)})
     # The skin's near-infrared reflectance at 850 nm: about 0.35 for the darkest skin, 0.65 for
-    # fair skin (melanin absorbs far less there than in visible light).
+    # fair skin (melanin absorbs far less there than in visible light); the bench sweeps 0.3 and
+    # 0.7, a little beyond both.
     skin_albedo: float = field(default=0.5, metadata={"range": (0.2, 0.8)})
     # A needle in the first ring's hole, its tip on the entry point, as during the puncture the
     # navigation guides: its diameter (0: none; 18 G is 1.27 mm, a 14 G biopsy or ablation
@@ -167,7 +168,7 @@ def draw_later(rng: np.random.Generator) -> dict[str, Any]:
     scene's other draws, so the mixed scenes keep every other value they had."""
     values: dict[str, Any] = {"skin_albedo": round(float(rng.uniform(0.3, 0.7)), 3)}
     needle = rng.random() < 0.5
-    mm, deg = round(float(rng.uniform(1.0, 2.5)), 2), round(float(rng.uniform(0.0, 40.0)), 1)
+    mm, deg = round(float(rng.uniform(1.3, 2.5)), 2), round(float(rng.uniform(0.0, 40.0)), 1)
     if needle:
         values.update(needle_mm=mm, needle_deg=deg)
     return values

@@ -162,8 +162,11 @@ LEVELS = (0.5, 0.35, 0.65, 0.25, 0.75, 0.85)
 # centre, is a gap in the ceramic's blob (where an occluder cut it, below), not the ring's hole.
 OUTER_TO_BOX = (0.7, 1.25)
 GRID_PX = 0.5  # a traced contour's pixel steps: outlines closer than this fit equally well
-HOLE_TO_OUTER = (0.25, 0.7)
-HOLE_OFFSET_MAX = 0.25  # of the outline's major semi-axis
+HOLE_TO_OUTER = (0.25, 0.7)  # a ring's 5/12, with room for the mask's levels and the blur
+# Of the outline's major semi-axis. Only perspective and the pixel grid part the two centres
+# (the wall moves both alike); an eighth of the rim's radius is what one wall's shift would be
+# at 45 degrees, and twice that is clear of anything a ring shows.
+HOLE_OFFSET_MAX = 0.25
 # A thin occluder across the annulus (a needle in the hole, an ECG lead) cuts the white ring open,
 # and its hole then runs out into the skin: no level finds it. Where none does, the levels are
 # tried again with each binary image closed by a disc of this fraction of the hole's radius that
@@ -171,7 +174,8 @@ HOLE_OFFSET_MAX = 0.25  # of the outline's major semi-axis
 # leaves a convex outline, and a hole whose curvature radius is wider than it, as they were (at
 # 45 degrees the hole's sharpest curvature radius is half its radius). A 2.5 mm needle is a
 # quarter of the hole's 10 mm, so the disc, 0.8 of the hole's radius across, bridges it with room
-# for the blur.
+# for the blur. It fills the hole seen once that is under 0.8 of its radius across the tilt
+# (the wall hides 3 tan(theta) mm of it), beyond about 50 degrees (the bench draws up to 45).
 CLOSING_OF_HOLE = 0.4
 RING_HOLE_TO_OUTER = RING.hole_radius_mm / RING.outer_radius_mm
 
@@ -259,6 +263,7 @@ def _blob_in(window: np.ndarray, roi: Box, det: Detection, gray: np.ndarray) -> 
     # through the hole, and a level half-way from it to the ceramic counts that skin as white.
     # So the skin's level is read where most of a wider centre shows it (its upper quartile:
     # the needle covers under half of it), and the cut the occluder leaves is closed.
+    # A tenth of the box each side of the centre: inside the hole seen up to about 50 degrees.
     skin = float(np.percentile(patch[_centre_of(cu, cv_, max(1, min(bw, bh) // 10))], 75))
     closing = max(1, round(CLOSING_OF_HOLE * max(bw, bh) / 2.0 * RING_HOLE_TO_OUTER))
     closed = _best_level(patch, roi, det, _levels(skin, white), closing)

@@ -173,7 +173,6 @@ def fit_disparity(
     free = ([0, 1] if slopes_free else []) + [2, 3, 4] + ([5] if rows_px is None else [])
     res = np.zeros(len(us))
     jac = np.zeros((len(us), len(free)))
-    w = np.ones(len(us))
     # Tukey's weights, from each step's residuals: the pixels something else covers in either
     # view (a needle in the hole, nearer than the face by millimetres; a glint one camera sees)
     # leave the fit instead of inflating its sigma. With a sixth of a dotted window covered by
@@ -206,14 +205,16 @@ def fit_disparity(
             break
     else:
         return None
-    used = w > 0
-    if used.sum() < max(len(free) + 1, len(us) // 2):
-        return None  # most of the pixels are not what it fitted: it has found something else
-    inflation = depth_inflation(us[used].astype(float), vs[used].astype(float), res[used])
-    r_w = res * w
-    s2 = float(r_w @ r_w) / max(float(w @ w) - len(free), 1.0) * inflation
-    jw = jac * w[:, None]
-    cov_free = np.linalg.inv(jw.T @ jw) * s2
+    u = _tukey_u(res)
+    used = np.abs(u) < 1.0
+    n = int(used.sum())
+    if n < max(min_pixels, len(free) + 1):
+        return None  # too few of its pixels are what it fitted
+    psi = (res - float(np.median(res)))[used] * (1.0 - u[used] ** 2) ** 2
+    cov_free = _m_covariance(jac[used], psi, u[used])
+    if cov_free is None:
+        return None
+    cov_free = cov_free * depth_inflation(us[used].astype(float), vs[used].astype(float), psi)
     cov = np.zeros((3, 3))
     k = [free.index(i) for i in (0, 1, 2) if i in free]
     idx = [i for i in (0, 1, 2) if i in free]
@@ -224,12 +225,34 @@ def fit_disparity(
 TUKEY_C = 4.685  # of the residuals' robust sigma: 95 % efficiency where nothing is amiss
 
 
+def _tukey_u(res: np.ndarray) -> np.ndarray:
+    """``res`` about their median, in units of TUKEY_C robust sigmas (Tukey's cut at 1). About
+    the median, not 0: before the gain and the offset settle, the two views' levels differ."""
+    return np.asarray((res - float(np.median(res))) / (TUKEY_C * max(mad_scale(res), 1e-6)))
+
+
 def _tukey(res: np.ndarray) -> np.ndarray:
-    """Square roots of Tukey's biweights of ``res`` at TUKEY_C of their robust sigma (a weighted
-    least-squares step multiplies its rows by them); 0 beyond it."""
-    scale = TUKEY_C * max(mad_scale(res), 1e-6)
-    u = res / scale
+    """Square roots of Tukey's biweights of ``res`` (a weighted least-squares step multiplies
+    its rows by them); 0 beyond the cut."""
+    u = _tukey_u(res)
     return np.where(np.abs(u) < 1.0, 1.0 - u * u, 0.0)
+
+
+def _m_covariance(jac: np.ndarray, psi: np.ndarray, u: np.ndarray) -> np.ndarray | None:
+    """The M-estimate's covariance from the kept pixels' Jacobian, Tukey's psi of their
+    residuals and their scaled residuals ``u`` (Huber's): sum(psi^2) / (n - p) over
+    (mean psi')^2, times inv(J' J). Where nothing is amiss it is least squares' own s^2 inv(J' J)
+    within Tukey's 5 % loss of efficiency (the weighted fit's s^2 inv(J' W J) understates it
+    by about 7 % on Gaussian residuals). None where it is singular."""
+    n, k = jac.shape
+    slope = float(np.mean((1.0 - u * u) * (1.0 - 5.0 * u * u)))
+    if n <= k or slope <= 0.0:
+        return None
+    try:
+        info = np.linalg.inv(jac.T @ jac)
+    except np.linalg.LinAlgError:
+        return None
+    return np.asarray(info * float(psi @ psi) / (n - k) / slope**2)
 
 
 def _least_squares(jac: np.ndarray, res: np.ndarray) -> np.ndarray | None:
