@@ -168,6 +168,7 @@ def draw_later(rng: np.random.Generator) -> dict[str, Any]:
     scene's other draws, so the mixed scenes keep every other value they had."""
     values: dict[str, Any] = {"skin_albedo": round(float(rng.uniform(0.3, 0.7)), 3)}
     needle = rng.random() < 0.5
+    # Drawn either way, so every scene takes as many draws from ``rng``.
     mm, deg = round(float(rng.uniform(1.3, 2.5)), 2), round(float(rng.uniform(0.0, 40.0)), 1)
     if needle:
         values.update(needle_mm=mm, needle_deg=deg)

@@ -31,7 +31,7 @@ import numpy as np
 from ringlocd.frames import Intrinsics
 from ringlocd.geometry import RING
 from ringlocd.pipeline.cloud import axis_distance, pixel_rays
-from ringlocd.pipeline.fit import Plane, mad_scale
+from ringlocd.pipeline.fit import TUKEY_C, Plane, mad_scale
 from ringlocd.pipeline.height import Height
 from ringlocd.pipeline.uncertainty import depth_inflation
 
@@ -219,10 +219,7 @@ def fit_disparity(
     k = [free.index(i) for i in (0, 1, 2) if i in free]
     idx = [i for i in (0, 1, 2) if i in free]
     cov[np.ix_(idx, idx)] = cov_free[np.ix_(k, k)]
-    return PairFit(p[:3].copy(), cov, origin, int(used.sum()), float(p[5]))
-
-
-TUKEY_C = 4.685  # of the residuals' robust sigma: 95 % efficiency where nothing is amiss
+    return PairFit(p[:3].copy(), cov, origin, n, float(p[5]))
 
 
 def _tukey_u(res: np.ndarray) -> np.ndarray:
