@@ -17,7 +17,14 @@ from ringlocd.bench import robustness
 from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
 from ringlocd.drivers.sim.stereo import MATCHED_BIAS_PX
-from ringlocd.drivers.sim.variation import AXES, ImagingParams, draw, draw_later, psf_kernel
+from ringlocd.drivers.sim.variation import (
+    AXES,
+    ImagingParams,
+    draw,
+    draw_later,
+    draw_layout,
+    psf_kernel,
+)
 from ringlocd.errors import BadFrame, ConfigError
 from ringlocd.frames import DepthFrame, GrayFrame
 from ringlocd.modes import MODES
@@ -52,7 +59,7 @@ def test_every_axis_is_a_url_parameter_and_draw_stays_in_range() -> None:
     assert set(AXES) <= names
     rng = np.random.default_rng(0)
     for _ in range(20):
-        values = {**draw(rng), **draw_later(rng)}
+        values = {**draw(rng), **draw_later(rng), **draw_layout(rng)}
         assert set(values) <= names
         url = "sim://?" + "&".join(f"{k}={v}" for k, v in values.items())
         camera_for_url(url)  # parses and range-checks every drawn value

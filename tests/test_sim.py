@@ -80,8 +80,11 @@ def _ring_heights(
     return h, radial
 
 
-def test_truth_matches_the_rendered_geometry() -> None:
-    params = SimParams(seed=2, rings=3, tilt_deg=30.0)
+@pytest.mark.parametrize(
+    "layout", [{}, {"gap_mm": 1.0, "surround": False, "distractors": 1}], ids=["slots", "close"]
+)
+def test_truth_matches_the_rendered_geometry(layout: dict[str, object]) -> None:
+    params = SimParams(seed=2, rings=3, tilt_deg=30.0, **layout)  # type: ignore[arg-type]
     scene = build_scene(params)
     renderer = Renderer(scene)
     hits = renderer.hits(np.zeros(3))
@@ -98,6 +101,40 @@ def test_truth_matches_the_rendered_geometry() -> None:
         assert np.abs(h[top] - g.RING.height_mm).max() < 0.01  # the top face is 3 mm above it
         assert np.linalg.norm(m.normal) == pytest.approx(1.0)
         assert m.normal[2] < 0  # the normal points from the skin toward the camera
+
+
+@pytest.mark.parametrize(
+    "surround, reach", [(False, g.RING.outer_radius_mm), (True, g.SURROUND_OUTER_RADIUS_MM)]
+)
+def test_close_objects_lie_the_gap_apart_edge_to_edge(surround: bool, reach: float) -> None:
+    """With gap_mm each object's nearest neighbour is that far from its footprint (the ring's
+    rim, or its surround's), the look-alike's row too; on the body's curve the centres lie a
+    little farther apart in 3D than in its plane, never nearer."""
+    gap = 1.0
+    scene = build_scene(
+        SimParams(seed=3, rings=3, distractors=1, surround=surround, gap_mm=gap, tilt_deg=20.0)
+    )
+    rings = [p.centre for p in scene.placements if p.kind == "ring"]
+    (sticker,) = [p.centre for p in scene.placements if p.kind == "sticker"]
+    apart = [float(np.linalg.norm(rings[0] - r)) for r in rings[1:]]
+    assert apart == pytest.approx([2 * reach + gap] * 2, rel=0.02)
+    assert min(apart) >= 2 * reach + gap
+    below = float(np.linalg.norm(rings[0] - sticker))
+    assert reach + g.STICKER_OUTER_RADIUS_MM + gap <= below
+    assert below == pytest.approx(reach + g.STICKER_OUTER_RADIUS_MM + gap, rel=0.02)
+
+
+def test_a_neighbour_closer_than_the_skins_blend_leaves_each_footprint_flat() -> None:
+    """The skin is pressed flat under each object and blends back over 5 mm outside it: a
+    neighbour 1 mm away must not bend this footprint's edge toward its own plane."""
+    from ringlocd.drivers.sim.scene import _Skin
+
+    skin = _Skin(200.0, np.random.default_rng(0))
+    a, b = np.array([0.0, 0.0, 0.0]), np.array([26.0, 0.0, 1.7])
+    tilt = np.array([0.1, 0.0, -1.0]) / np.linalg.norm([0.1, 0.0, -1.0])
+    skin.flats += [(a, np.array([0.0, 0.0, -1.0]), 12.5), (b, tilt, 12.5)]
+    x = np.linspace(-12.5, 12.5, 51)
+    assert np.array_equal(skin.height(x, np.zeros_like(x)), np.zeros_like(x))
 
 
 def test_noisy_depth_agrees_with_truth_on_average() -> None:

@@ -134,6 +134,13 @@ class _Skin:
             t = np.clip((d - rad) / _BLEND_MM, 0.0, 1.0)
             w = 1.0 - t * t * (3 - 2 * t)  # smoothstep: 1 inside the footprint, 0 past the blend
             h = w * plane + (1 - w) * h
+        # A neighbour closer than the blend (ImagingParams.gap_mm) has bent this footprint's
+        # edge toward its own plane: each footprint is pressed flat again, as the rigid object
+        # holds it. Elsewhere this changes no bit (there the blend's weight was exactly 1).
+        for p, n, rad in self.flats:
+            inside = np.hypot(x - p[0], y - p[1]) <= rad
+            plane = p[2] - (n[0] * (x - p[0]) + n[1] * (y - p[1])) / n[2]
+            h = np.where(inside, plane, h)
         return h
 
 
@@ -280,6 +287,34 @@ def _footprint(kind: str, params: SimParams) -> float:
     return g.ELECTRODE_RADIUS_MM
 
 
+def _gap_layout(kinds: list[str], params: SimParams) -> list[np.ndarray]:
+    """Object centres (body-frame x, y) with ``params.gap_mm`` between neighbouring footprints:
+    the rings in a row across the body, ring 0 in the middle and the others alternately right
+    and left of it, and the look-alikes in a second row below, the same way; the rows are as
+    far apart as the widest of each row and the gap need. Every object's nearest neighbour is
+    then exactly the gap away, wherever the footprints are alike."""
+    reach = [_footprint(k, params) for k in kinds]
+    rows = [
+        [i for i, k in enumerate(kinds) if k == "ring"],
+        [i for i, k in enumerate(kinds) if k != "ring"],
+    ]
+    widest = [max((reach[i] for i in row), default=0.0) for row in rows]
+    out = [np.zeros(2) for _ in kinds]
+    for r, row in enumerate(rows):
+        y = 0.0 if r == 0 or not rows[0] else widest[0] + widest[1] + params.gap_mm
+        ends = {1.0: 0.0, -1.0: 0.0}  # the outer edge of each side of the row so far
+        for n, i in enumerate(row):
+            if n == 0:
+                out[i] = np.array([0.0, y])
+                ends = {1.0: reach[i], -1.0: reach[i]}
+                continue
+            side = 1.0 if n % 2 else -1.0
+            x = side * (ends[side] + params.gap_mm + reach[i])
+            ends[side] = abs(x) + reach[i]
+            out[i] = np.array([x, y])
+    return out
+
+
 def _phantom_slots(path: str) -> tuple[list[np.ndarray], list[str]]:
     """The rings of a phantom file, centred on the view (the plate frame's centroid ahead)."""
     from ringlocd.phantom import load_phantom
@@ -303,6 +338,8 @@ def build_scene(params: SimParams) -> Scene:
     jitter = rng.uniform(-5.0, 5.0, size=(len(_SLOTS), 2))
     spin = rng.uniform(0.0, 2 * np.pi, size=len(_SLOTS))
     slots = [np.array(s, dtype=float) + (jitter[i] if i else 0.0) for i, s in enumerate(_SLOTS)]
+    if params.gap_mm >= 0:
+        slots = _gap_layout(kinds, params)
     if params.phantom:
         slots, kinds = _phantom_slots(params.phantom)
     body_items = []

@@ -69,6 +69,12 @@ class ImagingParams:
     # 40 degrees). Steel, seen diffusely (scene.ALBEDO).
     needle_mm: float = field(default=0.0, metadata={"range": (0.0, 3.0)})
     needle_deg: float = field(default=20.0, metadata={"range": (0.0, 40.0)})
+    # How close the objects lie, edge to edge (mm between neighbouring footprints: a ring's rim,
+    # or its surround's, a look-alike's edge). Negative: the body's slot layout, neighbours
+    # 60-65 mm apart centre to centre (24-36 mm edge to edge with the nominal surround or none).
+    # A clinician may place markers closer, around one planned entry; at 1 mm two rings without
+    # a surround nearly touch (0: they do).
+    gap_mm: float = field(default=-1.0, metadata={"range": (-1.0, 60.0)})
     # Depth.
     depth_noise: float = field(default=1.0, metadata={"range": (0.0, 5.0)})
     fatten_px: int = field(default=0, metadata={"range": (0, 4)})
@@ -117,6 +123,7 @@ AXES: dict[str, tuple[Any, ...]] = {
     "texture": (0.0, 0.5, 1.0),
     "skin_albedo": (0.5, 0.3, 0.7),
     "needle_mm": (0.0, 1.3, 2.5),
+    "gap_mm": (-1.0, 10.0, 4.0, 1.0),
     "depth_noise": (0.5, 1.0, 2.0, 3.0),
     "fatten_px": (0, 1, 2, 3),
     "clusters": (0.0, 0.5, 1.0),
@@ -173,6 +180,15 @@ def draw_later(rng: np.random.Generator) -> dict[str, Any]:
     if needle:
         values.update(needle_mm=mm, needle_deg=deg)
     return values
+
+
+def draw_layout(rng: np.random.Generator) -> dict[str, Any]:
+    """How close the objects lie (``gap_mm``): in one scene of two 0-20 mm edge to edge, in the
+    other the body's slot layout (no value). Drawn after every other draw of a scene, so the
+    scenes drawn before it keep every other value they had."""
+    close = rng.random() < 0.5
+    gap = round(float(rng.uniform(0.0, 20.0)), 1)  # drawn either way, as in draw_later
+    return {"gap_mm": gap} if close else {}
 
 
 def draw_stereo(rng: np.random.Generator) -> str:

@@ -38,7 +38,14 @@ import numpy as np
 from ringlocd.bench.matching import AS_THE_DEVICE, match_in_reach, repeatability, share_interval
 from ringlocd.clock import VirtualClock
 from ringlocd.drivers import camera_for_url
-from ringlocd.drivers.sim.variation import AXES, draw, draw_later, draw_stereo, shows_in
+from ringlocd.drivers.sim.variation import (
+    AXES,
+    draw,
+    draw_later,
+    draw_layout,
+    draw_stereo,
+    shows_in,
+)
 from ringlocd.exposure import next_exposure
 from ringlocd.modes import get_mode
 from ringlocd.pipeline import locate_pair
@@ -99,6 +106,7 @@ def scene_url(cell: Cell, k: int) -> tuple[str, str, float]:
         mode = str(rng.choice(MODES))
         params["stereo"] = draw_stereo(rng)
         params.update(draw_later(rng))
+        params.update(draw_layout(rng))
     elif cell.axis == "mode":
         mode = str(cell.level)
     elif cell.axis != "nominal":

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ringlocd.drivers.sim.variation import draw
+from ringlocd.drivers.sim.variation import draw, draw_later, draw_layout
 from ringlocd.errors import BadRecording
 from ringlocd.frames import Intrinsics, Truth
 from ringlocd.geometry import RING
@@ -43,7 +43,9 @@ RECIPE = (
     "layer (drivers/sim/variation.py draw(): PSF 0.5-2.5 px Gaussian or disc, focus 300-700 mm, "
     "hot spot, vignetting, exposure x0.25-x2, gamma 0.7-1.4, noise x0.5-x3, glaze, fillet, "
     "surround width and reflectance, skin texture, and in oneshot the projector's dots: "
-    "sigma 0.5-2 px, one per 12-83 px)."
+    "sigma 0.5-2 px, one per 12-83 px; draw_later(): the skin's reflectance 0.3-0.7 and in one "
+    "scene of two a needle 1.3-2.5 mm across in the first ring's hole). Layout (draw_layout(), "
+    "every scene): in one scene of two the objects 0-20 mm apart edge to edge, in rows."
 )
 
 
@@ -60,7 +62,8 @@ class SceneSpec:
     surround: bool
     mode: str
     shift_mm: tuple[float, float, float]  # camera moved off the scene axis (position variety)
-    # sim:// variation-layer parameters (name, value); empty for the nominal renderer
+    # sim:// variation-layer parameters (name, value): none but the layout's for the nominal
+    # renderer
     imaging: tuple[tuple[str, object], ...] = ()
 
 
@@ -103,7 +106,10 @@ def draw_spec(stream: str, seed: int, index: int) -> SceneSpec:
     rings = 0 if rng.random() < 0.1 else int(rng.integers(1, 5))
     # Its own generator, so the geometry draws above stay what they were for a given index.
     irng = np.random.default_rng([STREAMS[stream], seed, index, 1])
-    imaging = () if irng.random() < NOMINAL_SHARE else tuple(sorted(draw(irng).items()))
+    varied = irng.random() >= NOMINAL_SHARE
+    imaging: dict[str, object] = {**draw(irng), **draw_later(irng)} if varied else {}
+    # The layout is no imaging: drawn for the nominal scenes too, from a generator of its own.
+    imaging.update(draw_layout(np.random.default_rng([STREAMS[stream], seed, index, 2])))
     return SceneSpec(
         seed=int(rng.integers(0, 2**31 - 1)),
         rings=rings,
@@ -118,7 +124,7 @@ def draw_spec(stream: str, seed: int, index: int) -> SceneSpec:
             float(rng.uniform(-50.0, 50.0)),
             float(rng.uniform(-10.0, 10.0)),
         ),
-        imaging=imaging,
+        imaging=tuple(sorted(imaging.items())),
     )
 
 
