@@ -12,6 +12,7 @@ from ringlocd.drivers import camera_for_url
 from ringlocd.drivers.sim.params import SimParams
 from ringlocd.drivers.sim.render import BASELINE_MM, INTRINSICS, Renderer, depth_sigma_mm
 from ringlocd.drivers.sim.scene import build_scene
+from ringlocd.errors import ConfigError
 from ringlocd.frames import Truth
 from ringlocd.modes import MODES
 
@@ -103,38 +104,68 @@ def test_truth_matches_the_rendered_geometry(layout: dict[str, object]) -> None:
         assert m.normal[2] < 0  # the normal points from the skin toward the camera
 
 
-@pytest.mark.parametrize(
-    "surround, reach", [(False, g.RING.outer_radius_mm), (True, g.SURROUND_OUTER_RADIUS_MM)]
-)
-def test_close_objects_lie_the_gap_apart_edge_to_edge(surround: bool, reach: float) -> None:
-    """With gap_mm each object's nearest neighbour is that far from its footprint (the ring's
-    rim, or its surround's), the look-alike's row too; on the body's curve the centres lie a
-    little farther apart in 3D than in its plane, never nearer."""
-    gap = 1.0
-    scene = build_scene(
-        SimParams(seed=3, rings=3, distractors=1, surround=surround, gap_mm=gap, tilt_deg=20.0)
-    )
-    rings = [p.centre for p in scene.placements if p.kind == "ring"]
-    (sticker,) = [p.centre for p in scene.placements if p.kind == "sticker"]
-    apart = [float(np.linalg.norm(rings[0] - r)) for r in rings[1:]]
-    assert apart == pytest.approx([2 * reach + gap] * 2, rel=0.02)
-    assert min(apart) >= 2 * reach + gap
-    below = float(np.linalg.norm(rings[0] - sticker))
-    assert reach + g.STICKER_OUTER_RADIUS_MM + gap <= below
-    assert below == pytest.approx(reach + g.STICKER_OUTER_RADIUS_MM + gap, rel=0.02)
+def _rim(p: object, radius: float, n: int = 1440) -> np.ndarray:
+    """Points of a footprint's rim: the circle of ``radius`` about a Placement's centre, in the
+    plane its axis is normal to."""
+    t = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    e1, e2 = p.e1, p.e2  # type: ignore[attr-defined]
+    return p.centre + radius * (np.cos(t)[:, None] * e1 + np.sin(t)[:, None] * e2)  # type: ignore[attr-defined,no-any-return]
 
 
-def test_a_neighbour_closer_than_the_skins_blend_leaves_each_footprint_flat() -> None:
-    """The skin is pressed flat under each object and blends back over 5 mm outside it: a
-    neighbour 1 mm away must not bend this footprint's edge toward its own plane."""
-    from ringlocd.drivers.sim.scene import _Skin
+def _edge_to_edge(a: object, ra: float, b: object, rb: float) -> float:
+    ra_pts, rb_pts = _rim(a, ra), _rim(b, rb)
+    return float(np.min(np.linalg.norm(ra_pts[:, None, :] - rb_pts[None, :, :], axis=2)))
 
-    skin = _Skin(200.0, np.random.default_rng(0))
-    a, b = np.array([0.0, 0.0, 0.0]), np.array([26.0, 0.0, 1.7])
-    tilt = np.array([0.1, 0.0, -1.0]) / np.linalg.norm([0.1, 0.0, -1.0])
-    skin.flats += [(a, np.array([0.0, 0.0, -1.0]), 12.5), (b, tilt, 12.5)]
-    x = np.linspace(-12.5, 12.5, 51)
-    assert np.array_equal(skin.height(x, np.zeros_like(x)), np.zeros_like(x))
+
+REACH = {"sticker": g.STICKER_OUTER_RADIUS_MM, "electrode": g.ELECTRODE_RADIUS_MM}
+
+
+@pytest.mark.parametrize("surround", [False, True])
+@pytest.mark.parametrize("gap", [1.0, 4.0])
+def test_close_objects_lie_the_gap_apart_edge_to_edge_with_the_skin_flat_under_each(
+    surround: bool, gap: float
+) -> None:
+    """With gap_mm each object's neighbour in its row is that far from its footprint, rim to rim
+    on the skin (the ring's rim, or its surround's; a sticker beside an electrode), no
+    look-alike comes nearer a ring."""
+    params = SimParams(seed=3, rings=3, distractors=2, surround=surround, gap_mm=gap, tilt_deg=20.0)
+    scene = build_scene(params)
+    ring_reach = g.SURROUND_OUTER_RADIUS_MM if surround else g.RING.outer_radius_mm
+    reach = {"ring": ring_reach, **REACH}
+    ring0, ring1, ring2, sticker, electrode = scene.placements
+    pairs = [(ring0, ring1), (ring0, ring2), (sticker, electrode)]
+    for a, b in pairs:
+        assert _edge_to_edge(a, reach[a.kind], b, reach[b.kind]) == pytest.approx(gap, abs=0.02)
+    for ring in (ring0, ring1, ring2):
+        for look in (sticker, electrode):
+            assert _edge_to_edge(ring, ring_reach, look, reach[look.kind]) >= gap - 0.05
+
+
+@pytest.mark.parametrize("surround", [False, True])
+@pytest.mark.parametrize("gap", [0.0, 0.3, 1.0])
+def test_each_footprint_stays_its_tangent_plane_however_close_its_neighbours(
+    surround: bool, gap: float
+) -> None:
+    """Under each object the skin is pressed flat onto its tangent plane, however near the next
+    one lies (its own flat margin and blend then reach into this footprint)."""
+    params = SimParams(seed=3, rings=3, distractors=2, surround=surround, gap_mm=gap, tilt_deg=20.0)
+    scene = build_scene(params)
+    ring_reach = g.SURROUND_OUTER_RADIUS_MM if surround else g.RING.outer_radius_mm
+    reach = {"ring": ring_reach, **REACH}
+    (skin,) = [m for m in scene.meshes if m.material == "skin"]
+    for p in scene.placements:
+        rel = skin.vertices - p.centre
+        height = rel @ p.axis
+        under = np.linalg.norm(rel - height[:, None] * p.axis, axis=1) <= reach[p.kind] - 0.1
+        assert under.sum() > 100
+        assert np.abs(height[under]).max() < 1e-9, p.kind
+
+
+def test_a_layout_that_runs_off_the_body_or_onto_a_phantom_is_refused() -> None:
+    with pytest.raises(ConfigError, match=r"gap_mm=20 lays 6 rings.*past its skin"):
+        build_scene(SimParams(rings=6, gap_mm=20.0))
+    with pytest.raises(ConfigError, match="phantom"):
+        build_scene(SimParams(rings=1, gap_mm=1.0, phantom="plate.json"))
 
 
 def test_noisy_depth_agrees_with_truth_on_average() -> None:

@@ -38,7 +38,8 @@ _NEEDLE_LENGTH_MM = 100.0  # what the view holds of it short of the hub and the 
 _SEGMENTS = 256  # chord error on the 12 mm rim: 12 * (1 - cos(pi / 256)) < 0.001 mm
 _BODY_STEP_MM = 1.5
 _BED_DEPTH_MM = 260.0  # bed surface behind the skin apex, along the body axis
-_BLEND_MM = 5.0  # skin returns to its natural shape over this distance outside a footprint
+_PAD_MM = 0.5  # the skin is pressed flat this far beyond an object's footprint
+_BLEND_MM = 5.0  # and returns to its natural shape over this distance beyond that
 # Candidate object centres on the skin (body-frame x, y in mm); ring 0 takes the first.
 _SLOTS = (
     (0, 0), (65, 0), (-65, 0), (0, 60), (0, -60), (65, 60),
@@ -106,7 +107,8 @@ class _Skin:
         self.bump_xy = rng.uniform([-150, -250], [150, 250], size=(n, 2))
         self.bump_sigma = rng.uniform(30, 70, size=n)
         self.bump_amp = rng.uniform(-3.0, 3.0, size=n)
-        self.flats: list[tuple[np.ndarray, np.ndarray, float]] = []  # (point, normal, radius)
+        # (point, normal, footprint radius): pressed flat to _PAD_MM beyond it, then blended
+        self.flats: list[tuple[np.ndarray, np.ndarray, float]] = []
 
     def natural(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         if self.flat:
@@ -128,17 +130,18 @@ class _Skin:
     def height(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """The skin with every footprint pressed flat onto its tangent plane."""
         h = self.natural(x, y)
-        for p, n, rad in self.flats:
+        for p, n, footprint in self.flats:
             plane = p[2] - (n[0] * (x - p[0]) + n[1] * (y - p[1])) / n[2]
             d = np.hypot(x - p[0], y - p[1])
-            t = np.clip((d - rad) / _BLEND_MM, 0.0, 1.0)
+            t = np.clip((d - (footprint + _PAD_MM)) / _BLEND_MM, 0.0, 1.0)
             w = 1.0 - t * t * (3 - 2 * t)  # smoothstep: 1 inside the footprint, 0 past the blend
             h = w * plane + (1 - w) * h
-        # A neighbour closer than the blend (ImagingParams.gap_mm) has bent this footprint's
-        # edge toward its own plane: each footprint is pressed flat again, as the rigid object
-        # holds it. Elsewhere this changes no bit (there the blend's weight was exactly 1).
-        for p, n, rad in self.flats:
-            inside = np.hypot(x - p[0], y - p[1]) <= rad
+        # A neighbour nearer than its blend (ImagingParams.gap_mm; or, on the body's slots, four
+        # or more objects with surrounds over about 24 mm) has bent this footprint's edge toward
+        # its own plane: each footprint is pressed flat again, as the object holds it. Where no
+        # blend reached into a footprint this changes no bit (the blend's weight there was 1).
+        for p, n, footprint in self.flats:
+            inside = np.hypot(x - p[0], y - p[1]) <= footprint
             plane = p[2] - (n[0] * (x - p[0]) + n[1] * (y - p[1])) / n[2]
             h = np.where(inside, plane, h)
         return h
@@ -287,12 +290,15 @@ def _footprint(kind: str, params: SimParams) -> float:
     return g.ELECTRODE_RADIUS_MM
 
 
-def _gap_layout(kinds: list[str], params: SimParams) -> list[np.ndarray]:
-    """Object centres (body-frame x, y) with ``params.gap_mm`` between neighbouring footprints:
-    the rings in a row across the body, ring 0 in the middle and the others alternately right
-    and left of it, and the look-alikes in a second row below, the same way; the rows are as
-    far apart as the widest of each row and the gap need. Every object's nearest neighbour is
-    then exactly the gap away, wherever the footprints are alike."""
+def _gap_layout(kinds: list[str], params: SimParams, skin: _Skin) -> list[np.ndarray]:
+    """Object centres (body-frame x, y) with ``params.gap_mm`` between neighbouring footprints,
+    edge to edge on the skin: the rings in a row across the body, ring 0 in the middle and the
+    others alternately right and left of it, and the look-alikes in a row below it, the same way.
+    The rows lie as far apart as the widest footprint of each and the gap need, so no look-alike
+    comes nearer a ring than the gap (the body's bumps aside, which tilt the footprints by a
+    degree or so). Raises ConfigError where the row runs off the body's skin."""
+    if params.phantom:
+        raise ConfigError("sim://: gap_mm does not apply to a phantom, whose file places its rings")
     reach = [_footprint(k, params) for k in kinds]
     rows = [
         [i for i, k in enumerate(kinds) if k == "ring"],
@@ -301,18 +307,72 @@ def _gap_layout(kinds: list[str], params: SimParams) -> list[np.ndarray]:
     widest = [max((reach[i] for i in row), default=0.0) for row in rows]
     out = [np.zeros(2) for _ in kinds]
     for r, row in enumerate(rows):
-        y = 0.0 if r == 0 or not rows[0] else widest[0] + widest[1] + params.gap_mm
-        ends = {1.0: 0.0, -1.0: 0.0}  # the outer edge of each side of the row so far
+        y = 0.0
+        if r == 1 and rows[0]:
+            y = _beside(skin, np.zeros(2), widest[0], widest[1], np.array([0.0, 1.0]), params)[1]
+        ends: dict[float, int] = {}  # the outermost object on each side of the row so far
         for n, i in enumerate(row):
             if n == 0:
                 out[i] = np.array([0.0, y])
-                ends = {1.0: reach[i], -1.0: reach[i]}
+                ends = {1.0: i, -1.0: i}
                 continue
             side = 1.0 if n % 2 else -1.0
-            x = side * (ends[side] + params.gap_mm + reach[i])
-            ends[side] = abs(x) + reach[i]
-            out[i] = np.array([x, y])
+            last = ends[side]
+            out[i] = _beside(skin, out[last], reach[last], reach[i], np.array([side, 0.0]), params)
+            ends[side] = i
+    for xy, radius in zip(out, reach, strict=True):
+        _on_the_skin(xy, radius, params)
     return out
+
+
+def _beside(
+    skin: _Skin, at: np.ndarray, r_at: float, reach: float, way: np.ndarray, params: SimParams
+) -> np.ndarray:
+    """Where, from the footprint of radius ``r_at`` at ``at`` (body-frame x, y) along ``way``, a
+    footprint of radius ``reach`` lies ``params.gap_mm`` from it edge to edge on the skin. Each
+    footprint lies in the skin's tangent plane at its centre, so on the body's curve its rim
+    stands off the skin and the gap is not the plan's; solved by bisection on the plan distance
+    (the edge gap grows with it). Two rims that stand off by different heights (footprints of
+    different sizes: 0.6 mm between a sticker and an electrode) come no nearer than that: a
+    smaller gap gives the nearest they can lie."""
+    lo, hi = 0.5 * (r_at + reach), r_at + reach + params.gap_mm + 20.0
+    for _ in range(60):  # 80 mm of bracket to 1e-16 mm: exact to the float
+        mid = 0.5 * (lo + hi)
+        if _edge_gap(skin, at, r_at, at + mid * way, reach) < params.gap_mm:
+            lo = mid
+        else:
+            hi = mid
+    return at + 0.5 * (lo + hi) * way
+
+
+def _edge_gap(skin: _Skin, a: np.ndarray, ra: float, b: np.ndarray, rb: float) -> float:
+    """The gap between two footprints (radii ``ra``, ``rb`` at body-frame points ``a``, ``b``):
+    the distance between their rims' points toward each other, each in its own tangent plane
+    (on the body's curve they stand off the skin by different heights), negative where the
+    footprints overlap."""
+    ca, cb = (np.array([*p, float(skin.natural(np.array(p[0]), np.array(p[1])))]) for p in (a, b))
+    rims = []
+    for c, r, other in ((ca, ra, cb), (cb, rb, ca)):
+        n = skin.natural_normal(float(c[0]), float(c[1]))
+        d = other - c
+        d -= n * float(d @ n)
+        rims.append(c + r * d / np.linalg.norm(d))
+    apart = rims[1] - rims[0]
+    return float(np.copysign(np.linalg.norm(apart), apart @ (cb - ca)))
+
+
+def _on_the_skin(xy: np.ndarray, reach: float, params: SimParams) -> None:
+    """Refuse a layout whose footprint, with the skin's blend around it, leaves the body's skin
+    (its mesh spans 0.9 of the radius across and 400 mm along)."""
+    across = abs(float(xy[0])) + reach + _PAD_MM + _BLEND_MM
+    along = abs(float(xy[1])) + reach + _PAD_MM + _BLEND_MM
+    if across > 0.9 * params.radius_mm or along > 400.0:
+        raise ConfigError(
+            f"sim://: gap_mm={params.gap_mm:g} lays {params.rings} rings and "
+            f"{params.distractors} look-alikes out {across:.0f} mm across a body of radius "
+            f"{params.radius_mm:g} mm, past its skin ({0.9 * params.radius_mm:.0f} mm): "
+            "fewer objects, a smaller gap or a larger radius_mm"
+        )
 
 
 def _phantom_slots(path: str) -> tuple[list[np.ndarray], list[str]]:
@@ -339,7 +399,7 @@ def build_scene(params: SimParams) -> Scene:
     spin = rng.uniform(0.0, 2 * np.pi, size=len(_SLOTS))
     slots = [np.array(s, dtype=float) + (jitter[i] if i else 0.0) for i, s in enumerate(_SLOTS)]
     if params.gap_mm >= 0:
-        slots = _gap_layout(kinds, params)
+        slots = _gap_layout(kinds, params, skin)
     if params.phantom:
         slots, kinds = _phantom_slots(params.phantom)
     body_items = []
@@ -347,7 +407,7 @@ def build_scene(params: SimParams) -> Scene:
         x, y = slots[i]
         z = float(skin.natural(np.array(x), np.array(y)))
         n = skin.natural_normal(x, y)
-        skin.flats.append((np.array([x, y, z]), n, _footprint(kind, params) + 0.5))
+        skin.flats.append((np.array([x, y, z]), n, _footprint(kind, params)))
         body_items.append((kind, np.array([x, y, z]), n, spin[i]))
 
     def to_cam(p: np.ndarray) -> np.ndarray:

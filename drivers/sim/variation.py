@@ -70,10 +70,11 @@ class ImagingParams:
     needle_mm: float = field(default=0.0, metadata={"range": (0.0, 3.0)})
     needle_deg: float = field(default=20.0, metadata={"range": (0.0, 40.0)})
     # How close the objects lie, edge to edge (mm between neighbouring footprints: a ring's rim,
-    # or its surround's, a look-alike's edge). Negative: the body's slot layout, neighbours
-    # 60-65 mm apart centre to centre (24-36 mm edge to edge with the nominal surround or none).
-    # A clinician may place markers closer, around one planned entry; at 1 mm two rings without
-    # a surround nearly touch (0: they do).
+    # or its surround's, a look-alike's edge), on the skin. Negative: the body's slot layout,
+    # neighbours 60-65 mm apart centre to centre (rings about 20 mm apart edge to edge with the
+    # nominal surround, 40 without, jittered by up to 5 mm). A clinician may place markers
+    # closer, around one planned entry; at 1 mm two rings without a surround nearly touch (0:
+    # they do). Rings in a row across the body, look-alikes in a row below (scene.py).
     gap_mm: float = field(default=-1.0, metadata={"range": (-1.0, 60.0)})
     # Depth.
     depth_noise: float = field(default=1.0, metadata={"range": (0.0, 5.0)})
