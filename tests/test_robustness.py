@@ -146,6 +146,42 @@ def test_a_ring_with_a_needle_in_its_hole_is_still_located_within_its_r95() -> N
         assert near <= m.quality["r95_mm"]
 
 
+def test_rings_stuck_a_millimetre_apart_are_each_located_and_the_sticker_below_refused() -> None:
+    """Markers a clinician sticks close round one entry: three rings without surrounds 1 mm apart
+    in a row and a sticker 1 mm below the middle one, at 530 mm. The detector trained on the
+    body's slots alone proposed no box for the middle ring (its heatmap peak 0.07 against the
+    threshold 0.1; 2 of 3 found on each of eight seeds); every ring is located within its r95
+    now, and the sticker is refused on its height."""
+    url = (
+        "sim://?seed=1&rings=3&distractors=1&distance_mm=530&tilt_deg=8&surround=0&gap_mm=1"
+        "&clock=virtual"
+    )
+    gray, depth, intr = _pair(url)
+    assert depth.truth is not None
+    res = locate_pair(gray, depth, intr)  # type: ignore[arg-type]
+    assert len(res.markers) == 3, [r.reason for r in res.rejected]
+    matched = set()
+    for m in res.markers:
+        errs = [
+            float(np.linalg.norm(np.subtract(m.entry_point_mm, t.entry_point_mm)))
+            for t in depth.truth.markers
+        ]
+        j = int(np.argmin(errs))
+        matched.add(j)
+        assert errs[j] <= m.quality["r95_mm"]
+    assert matched == {0, 1, 2}
+    (sticker,) = depth.truth.distractors
+    near = intr.project(np.array([sticker.centre_mm]))[0]  # type: ignore[attr-defined]
+    refused = [
+        r
+        for r in res.rejected
+        if np.hypot(*(np.add(r.roi[:2], np.divide(r.roi[2:], 2)) - near)) < 30
+    ]
+    # The sticker is refused on its height (a box that spans it and its neighbour, refused for
+    # want of depth on the blob it finds, may come with it).
+    assert any(r.reason.startswith("height") for r in refused)
+
+
 # --- blur-proof radii ---------------------------------------------------------------------------
 def _blurred_disc(radius: float, sigma: float, bright_inside: bool) -> np.ndarray:
     h, c = 160, 80.3

@@ -110,7 +110,7 @@ def grow_box(box: Box, shape: tuple[int, int], grow: float = ROI_GROW) -> Box:
 # between the dots more often. For the edge stage, where that texture moves the pose, the disc is
 # as wide as the ring's bright annulus at its narrowest (the blob's: top face and lit walls), so
 # the opening cannot take the ring off there, and at most DESPECKLE_MAX_PX, the best of 5-11 px on
-# three dot patterns (README, "Robustness across imaging", the dots' step). The mask stage has
+# three dot patterns (docs/robustness-history.md, the dots' step). The mask stage has
 # only the detector's box at first, which cannot tell the annulus's narrowest width (an
 # axis-aligned box round a turned ellipse is wider than its minor axis), so it starts with the
 # smallest disc, wider than the simulator's nominal dots (about 2 px), and runs again with the
