@@ -122,9 +122,7 @@ REACH = {"sticker": g.STICKER_OUTER_RADIUS_MM, "electrode": g.ELECTRODE_RADIUS_M
 
 @pytest.mark.parametrize("surround", [False, True])
 @pytest.mark.parametrize("gap", [1.0, 4.0])
-def test_close_objects_lie_the_gap_apart_edge_to_edge_with_the_skin_flat_under_each(
-    surround: bool, gap: float
-) -> None:
+def test_close_objects_lie_the_gap_apart_edge_to_edge(surround: bool, gap: float) -> None:
     """With gap_mm each object's neighbour in its row is that far from its footprint, rim to rim
     on the skin (the ring's rim, or its surround's; a sticker beside an electrode), no
     look-alike comes nearer a ring."""

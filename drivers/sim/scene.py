@@ -38,6 +38,10 @@ _NEEDLE_LENGTH_MM = 100.0  # what the view holds of it short of the hub and the 
 _SEGMENTS = 256  # chord error on the 12 mm rim: 12 * (1 - cos(pi / 256)) < 0.001 mm
 _BODY_STEP_MM = 1.5
 _BED_DEPTH_MM = 260.0  # bed surface behind the skin apex, along the body axis
+# The skin's mesh: this share of the body's radius either side across it, and this far either
+# way along it.
+_SKIN_ACROSS = 0.9
+_SKIN_ALONG_MM = 400.0
 _PAD_MM = 0.5  # the skin is pressed flat this far beyond an object's footprint
 _BLEND_MM = 5.0  # and returns to its natural shape over this distance beyond that
 # Candidate object centres on the skin (body-frame x, y in mm); ring 0 takes the first.
@@ -363,14 +367,14 @@ def _edge_gap(skin: _Skin, a: np.ndarray, ra: float, b: np.ndarray, rb: float) -
 
 def _on_the_skin(xy: np.ndarray, reach: float, params: SimParams) -> None:
     """Refuse a layout whose footprint, with the skin's blend around it, leaves the body's skin
-    (its mesh spans 0.9 of the radius across and 400 mm along)."""
+    (its mesh, _SKIN_ACROSS and _SKIN_ALONG_MM)."""
     across = abs(float(xy[0])) + reach + _PAD_MM + _BLEND_MM
     along = abs(float(xy[1])) + reach + _PAD_MM + _BLEND_MM
-    if across > 0.9 * params.radius_mm or along > 400.0:
+    if across > _SKIN_ACROSS * params.radius_mm or along > _SKIN_ALONG_MM:
         raise ConfigError(
             f"sim://: gap_mm={params.gap_mm:g} lays {params.rings} rings and "
             f"{params.distractors} look-alikes out {across:.0f} mm across a body of radius "
-            f"{params.radius_mm:g} mm, past its skin ({0.9 * params.radius_mm:.0f} mm): "
+            f"{params.radius_mm:g} mm, past its skin ({_SKIN_ACROSS * params.radius_mm:.0f} mm): "
             "fewer objects, a smaller gap or a larger radius_mm"
         )
 
@@ -425,8 +429,8 @@ def build_scene(params: SimParams) -> Scene:
         placements.append(Placement(kind, to_cam(at), axis, e1, e2))
 
     r = params.radius_mm
-    xs = np.arange(-0.9 * r, 0.9 * r + 1e-9, _BODY_STEP_MM)
-    ys = np.arange(-400.0, 400.0 + 1e-9, _BODY_STEP_MM)
+    xs = np.arange(-_SKIN_ACROSS * r, _SKIN_ACROSS * r + 1e-9, _BODY_STEP_MM)
+    ys = np.arange(-_SKIN_ALONG_MM, _SKIN_ALONG_MM + 1e-9, _BODY_STEP_MM)
     gx, gy = np.meshgrid(xs, ys)
     bv, bt = _grid_mesh(xs, ys, skin.height(gx, gy))
     meshes = [Mesh("skin", to_cam(bv), bt)]
