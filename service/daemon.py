@@ -330,7 +330,14 @@ class Daemon:
             self._health.set_state("stopping", "signal")
             self._notify.stopping()
             log.info("stopping")
-            self._join(threads, deadline=time.monotonic() + JOIN_S)
+            stop_began = time.monotonic()
+            self._join(threads, deadline=stop_began + JOIN_S)
+        # A loop left behind inside a driver's native code (a render, a USB transfer) must not be
+        # running when the interpreter finalises: that aborts the process (SIGABRT, exit -6;
+        # seen with a sim render on a loaded machine). It gets what is left of the stop's budget,
+        # a second short of faulthandler's, which ends one that is truly stuck.
+        for t in threads:
+            t.join(timeout=max(0.0, stop_began + STOP_DEADLINE_S - 1.0 - time.monotonic()))
         log.info("stopped")
         self._notify.close()
         if install_signals:

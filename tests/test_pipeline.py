@@ -150,8 +150,20 @@ def test_all_zero_depth_rejects_every_ring_with_a_reason(
     gray, depth, intr = scene
     result = locate_frame(gray.image, np.zeros_like(depth.depth), intr)
     assert result.markers == ()
-    assert len(result.rejected) >= 3
-    assert all("depth points" in r.reason for r in result.rejected)
+    assert len(result.rejected) >= 3 and all(r.reason for r in result.rejected)
+    # Each ring's box is refused for its depth; a stray box (skin, a look-alike) may stop at the
+    # blob analysis before its depth is read.
+    assert depth.truth is not None
+    for m in depth.truth.markers:
+        u, v = intr.project(np.array([m.entry_point_mm]))[0]
+        on_ring = [
+            r
+            for r in result.rejected
+            if r.roi[0] <= u <= r.roi[0] + r.roi[2]
+            and r.roi[1] <= v <= r.roi[1] + r.roi[3]
+            and "depth points" in r.reason
+        ]
+        assert on_ring, (m, [(r.roi, r.reason) for r in result.rejected])
 
 
 @pytest.mark.parametrize(
